@@ -139,8 +139,10 @@ def solve_tangential(
 ) -> TangentialSolution:
     """Coulomb tractions for a rigid in-plane motion ``target`` (ny, nx, 2) mm of the object surface.
 
-    ``tol`` bounds the last step's traction change relative to the largest Coulomb limit; the default
-    leaves displacement errors of about a micrometre, at or below real marker-tracking noise.
+    ``tol`` bounds the last step's traction change relative to the largest Coulomb limit. Against a
+    solve to 1e-6, the default leaves surface-displacement errors of 1 um (median) and 7 um (worst) on
+    the benchmark's mix of touches: at the level of real marker-tracking noise. (A zero start beat a
+    full-slip or a local start in iteration count on that mix.)
     """
     limit = friction * pressure
     contact = pressure > 0
@@ -176,3 +178,4 @@ def solve_tangential(
     displacement = tangential_displacement(k, tau, pressure)
     stick = contact & (jnp.linalg.norm(tau, axis=-1) < 0.999 * limit)
     return TangentialSolution(traction=tau, displacement=displacement, stick=stick, iterations=iterations)
+

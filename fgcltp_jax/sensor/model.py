@@ -105,14 +105,41 @@ def check_inputs(profile: SensorProfile, height, motion: Motion) -> None:
         )
 
 
+def default_chunk() -> int | None:
+    """Touches per vmapped chunk: small on CPU, where a working set that fits the caches beats one
+    huge vectorised batch (measured: 111 touches/s at 64 against 67 at 1024 on 2 cores); the whole
+    batch on accelerators."""
+    return 64 if jax.default_backend() == "cpu" else None
+
+
+def _chunked(fn, xs, chunk: int | None):
+    """vmap ``fn`` over the leading axis of ``xs``, ``chunk`` items at a time (None: all at once)."""
+    n = jax.tree.leaves(xs)[0].shape[0]
+    if chunk is None or n <= chunk:
+        return jax.vmap(fn)(xs)
+    return jax.lax.map(fn, xs, batch_size=chunk)
+
+
+def sense_batch(profile: SensorProfile, heights: jax.Array, motions: Motion, chunk: int | None = -1) -> Reading:
+    """``sense`` over a leading batch axis of heights (B, ny, nx) and motions (B,), pure and jit-able.
+
+    ``chunk`` touches are vectorised at a time (``lax.map`` over chunks): -1 picks ``default_chunk()``,
+    None vectorises the whole batch.
+    """
+    chunk = default_chunk() if chunk == -1 else chunk
+    return _chunked(lambda hm: sense(profile, hm[0], hm[1]), (heights, motions), chunk)
+
+
 @functools.lru_cache(maxsize=64)
 def _compiled(profile: SensorProfile, batch_axes: int, frame_axes: int):
     fn = lambda height, motion: sense(profile, height, motion)  # noqa: E731
     for _ in range(frame_axes):
         fn = jax.vmap(fn, in_axes=(None, 0))
-    for _ in range(batch_axes):
+    if batch_axes == 0:
+        return jax.jit(fn)
+    for _ in range(batch_axes - 1):
         fn = jax.vmap(fn, in_axes=(0, 0))
-    return jax.jit(fn)
+    return jax.jit(lambda heights, motion: _chunked(lambda hm: fn(*hm), (heights, motion), default_chunk()))
 
 
 def simulate(profile: SensorProfile, height, motion: Motion) -> Reading:

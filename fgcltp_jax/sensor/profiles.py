@@ -152,9 +152,9 @@ GELSTEREO2 = SensorProfile(
     image_size=(128, 128),
     lighting=Lighting(
         directions=((0.0, 0.94, 0.34), (0.81, -0.47, 0.34), (-0.81, -0.47, 0.34)),
-        colors=((0.45, 0.40, 0.38), (0.40, 0.44, 0.40), (0.38, 0.40, 0.46)),
-        ambient=(0.30, 0.30, 0.31),
-        relief_gain=5.0,
+        colors=((0.50, 0.30, 0.22), (0.22, 0.46, 0.30), (0.24, 0.30, 0.55)),
+        ambient=(0.28, 0.28, 0.30),
+        relief_gain=8.0,
         marker_color=(0.04, 0.04, 0.05),
         marker_radius=0.2,
     ),

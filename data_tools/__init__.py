@@ -1,0 +1,1 @@
+"""Dataset generation and inspection commands: ``python -m data_tools.<name>``."""

@@ -1,0 +1,95 @@
+"""The project's main job on an embedded default.
+
+    python -m experiments.main [PRESET] [--out-dir DIR] [--seed N] ...
+
+For now it simulates a handful of touches (press, slide, twist; three sensor profiles and the
+real-proxy perturbation), prints their forces and solver statistics, and writes a gallery PNG.
+Later stages (data, pretraining, evaluation) join this run as they land.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import tyro
+
+from fgcltp_jax import sensor
+from fgcltp_jax.eval.gallery import GalleryItem, write_gallery
+from fgcltp_jax.objects import analytic
+from fgcltp_jax.sensor import real_proxy
+
+
+@dataclasses.dataclass(frozen=True)
+class MainConfig:
+    out_dir: Path = Path("outputs/main")
+    """Folder for everything this run writes."""
+    seed: int = 0
+    """Seed of the real-proxy perturbation."""
+    profiles: tuple[str, ...] = ("gelstereo2", "dmtac", "gelsight_mini")
+    """Sensor profiles to show (the first gets every primitive)."""
+
+
+PRESETS = {"cpu-small": MainConfig()}
+
+
+def _touches(profile):
+    """(title, height field, motion) of one press, slide and twist each."""
+    depth = min(1.2, 0.8 * profile.max_depth)
+    return [
+        ("sphere R 8 mm, press", analytic.sphere(profile, 8.0), sensor.Motion.make(depth=depth)),
+        ("cylinder R 4 mm at 30 deg, slide 1 mm along +x", analytic.cylinder(profile, 4.0, np.deg2rad(30)), sensor.Motion.make(depth=depth, slide=(1.0, 0.0))),
+        ("box edge at 60 deg, press", analytic.box_edge(profile, np.deg2rad(60), offset=-1.0), sensor.Motion.make(depth=0.6 * depth)),
+        ("flat punch R 3 mm, twist +6 deg", analytic.flat_punch(profile, 3.0), sensor.Motion.make(depth=0.5 * depth, twist=np.deg2rad(6))),
+    ]
+
+
+def run(config: MainConfig) -> Path:
+    profiles = [sensor.get_profile(name) for name in config.profiles]
+    items = []
+    print(f"{'touch':58s} {'Fz [N]':>8s} {'|Ft| [N]':>8s} {'area mm2':>8s} {'iters n/t':>9s} {'ms':>7s}")
+    for index, profile in enumerate(profiles):
+        touches = _touches(profile) if index == 0 else _touches(profile)[:1]
+        for title, height, motion in touches:
+            start = time.perf_counter()
+            reading = jax.block_until_ready(sensor.simulate(profile, height, motion))
+            ms = (time.perf_counter() - start) * 1e3
+            w = np.asarray(reading.wrench)
+            area = float(np.asarray(reading.contact_mask).sum()) * profile.cell_size**2
+            label = f"{profile.name}: {title}"
+            print(f"{label:58s} {w[2]:8.3f} {np.hypot(w[0], w[1]):8.3f} {area:8.2f} {int(reading.normal_iterations):4d}/{int(reading.tangential_iterations):<4d} {ms:7.1f}")
+            items.append(GalleryItem.from_reading(label, profile, reading))
+    first = profiles[0]
+    title, height, motion = _touches(first)[0]
+    clean = sensor.simulate(first, height, motion)
+    proxy = real_proxy.perturb(first, clean, jax.random.key(config.seed))
+    lost = int((~np.asarray(proxy.marker_valid)).sum())
+    items.append(
+        GalleryItem(
+            f"{first.name}: {title} (real-proxy)", first, np.asarray(proxy.image), np.asarray(clean.depth_map),
+            np.asarray(clean.pressure), np.asarray(proxy.marker_rest), np.asarray(proxy.marker_displacement),
+            np.asarray(proxy.wrench), notes=f"{lost} markers lost",
+        )
+    )
+    path = write_gallery(items, config.out_dir / "gallery.png")
+    print(f"wrote {path}")
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    preset = "cpu-small"
+    if argv and not argv[0].startswith("-"):
+        preset = argv.pop(0)
+        if preset not in PRESETS:
+            raise SystemExit(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+    config = tyro.cli(MainConfig, default=PRESETS[preset], args=argv, description=__doc__)
+    run(config)
+
+
+if __name__ == "__main__":
+    main()
