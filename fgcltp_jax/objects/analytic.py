@@ -39,6 +39,15 @@ def cylinder(profile: SensorProfile, radius: float, angle: float = 0.0, center=(
     return np.where(inside, h, NO_SURFACE).astype(np.float32)
 
 
+def capsule(profile: SensorProfile, radius: float, length: float, angle: float = 0.0, center=(0.0, 0.0)) -> np.ndarray:
+    """A capsule (a cylinder of ``length`` with hemispherical ends) lying on the face at ``angle``."""
+    along, across = _along_across(*_grid(profile, center), angle)
+    beyond = np.maximum(np.abs(along) - 0.5 * length, 0.0)
+    d2 = across * across + beyond * beyond
+    inside = d2 < radius * radius
+    return np.where(inside, radius - np.sqrt(np.maximum(radius * radius - d2, 0.0)), NO_SURFACE).astype(np.float32)
+
+
 def box_edge(profile: SensorProfile, angle: float = 0.0, offset: float = 0.0, tilt: float = np.deg2rad(5.0), edge_radius: float = 0.5) -> np.ndarray:
     """The straight edge of a box, tilted by ``tilt`` so the edge meets the gel first.
 
@@ -64,4 +73,4 @@ def flat_punch(profile: SensorProfile, radius: float, center=(0.0, 0.0)) -> np.n
     return np.where(dx * dx + dy * dy <= radius * radius, 0.0, NO_SURFACE).astype(np.float32)
 
 
-ANALYTIC = {"sphere": sphere, "cylinder": cylinder, "box_edge": box_edge, "flat_punch": flat_punch}
+ANALYTIC = {"sphere": sphere, "cylinder": cylinder, "capsule": capsule, "box_edge": box_edge, "flat_punch": flat_punch}

@@ -80,11 +80,19 @@ class NormalSolution:
     residual: jax.Array  # max complementarity violation, mm
 
 
-def solve_normal(k: Kernels, gap0: jax.Array, *, tol: float = 1e-4, max_iter: int = 200) -> NormalSolution:
-    """Polonsky-Keer CG for a rigid punch at a fixed approach; ``gap0`` in mm, (ny, nx)."""
+def solve_normal(
+    k: Kernels, gap0: jax.Array, *, init: jax.Array | None = None, tol: float = 1e-4, max_iter: int = 200
+) -> NormalSolution:
+    """Polonsky-Keer CG for a rigid punch at a fixed approach; ``gap0`` in mm, (ny, nx).
+
+    ``init``: a starting pressure (e.g. the previous frame's); by default the pressure that would
+    close each overlap on its own cell.
+    """
     kernel = k.nn
-    # Start from the pressure that would close each overlap on its own cell.
     p0 = jnp.maximum(-gap0, 0.0) / k.lipschitz_n
+    if init is not None:
+        # Keep the warm start only where the object still overlaps; elsewhere use the local guess.
+        p0 = jnp.where(gap0 < 0, jnp.maximum(init, p0), 0.0)
 
     def body(state):
         p, t, g_norm_old, reset, it, _ = state
@@ -134,6 +142,7 @@ def solve_tangential(
     target: jax.Array,
     friction: float,
     *,
+    init: jax.Array | None = None,
     tol: float = 3e-4,
     max_iter: int = 300,
 ) -> TangentialSolution:
@@ -141,8 +150,9 @@ def solve_tangential(
 
     ``tol`` bounds the last step's traction change relative to the largest Coulomb limit. Against a
     solve to 1e-6, the default leaves surface-displacement errors of 1 um (median) and 7 um (worst) on
-    the benchmark's mix of touches: at the level of real marker-tracking noise. (A zero start beat a
-    full-slip or a local start in iteration count on that mix.)
+    the benchmark's mix of touches: at the level of real marker-tracking noise. ``init`` is a starting
+    traction (the previous frame's, projected onto the new Coulomb discs); by default zero, which beat a
+    full-slip or a local start in iteration count on that mix.
     """
     limit = friction * pressure
     contact = pressure > 0
@@ -172,9 +182,9 @@ def solve_tangential(
         *_, it, change = state
         return (it < max_iter) & (change > tol)
 
-    zero = jnp.zeros_like(target)
-    init = (zero, zero, jnp.asarray(1.0, pressure.dtype), jnp.asarray(0), jnp.asarray(jnp.inf, pressure.dtype))
-    tau, _, _, iterations, _ = jax.lax.while_loop(cond, body, init)
+    start = jnp.zeros_like(target) if init is None else _project(init, limit)
+    state = (start, start, jnp.asarray(1.0, pressure.dtype), jnp.asarray(0), jnp.asarray(jnp.inf, pressure.dtype))
+    tau, _, _, iterations, _ = jax.lax.while_loop(cond, body, state)
     displacement = tangential_displacement(k, tau, pressure)
     stick = contact & (jnp.linalg.norm(tau, axis=-1) < 0.999 * limit)
     return TangentialSolution(traction=tau, displacement=displacement, stick=stick, iterations=iterations)

@@ -1,0 +1,69 @@
+"""Generate (or resume) a Contact3D-Sim dataset.
+
+    python -m data_tools.generate [PRESET] --out DIR [--profiles gelstereo2 dmtac] [--config.num-samples N] ...
+
+PRESET is ``cpu-small`` (default: 1,536 frames, a minute or two on a laptop CPU) or ``full``
+(100,000 frames, the paper's size). Several profiles write one dataset each, under DIR/<profile>.
+A killed run picks up where it stopped when run again with the same arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import tyro
+from tqdm import tqdm
+
+from fgcltp_jax.data.generate import GeneratorConfig, generate
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateArgs:
+    out: Path = Path("outputs/contact3d")
+    """Output folder."""
+    profiles: tuple[str, ...] = ("gelstereo2",)
+    """Sensor profiles; more than one writes DIR/<profile> for each."""
+    config: GeneratorConfig = GeneratorConfig()
+
+
+PRESETS = {
+    "cpu-small": GenerateArgs(config=GeneratorConfig(num_samples=1536, touches_per_shard=32)),
+    "full": GenerateArgs(config=GeneratorConfig(num_samples=100_000, touches_per_shard=64)),
+}
+
+
+def run(args: GenerateArgs) -> list[Path]:
+    roots = []
+    for name in args.profiles:
+        config = dataclasses.replace(args.config, profile=name)
+        root = args.out / name if len(args.profiles) > 1 else args.out
+        start = time.perf_counter()
+        with tqdm(total=config.num_samples, unit="sample", desc=name, dynamic_ncols=True, mininterval=1.0) as bar:
+
+            def progress(finished, total):
+                samples = min(finished * config.samples_per_shard, config.num_samples)
+                bar.update(samples - bar.n)
+
+            dataset = generate(config, root, progress=progress)
+            bar.update(len(dataset) - bar.n)
+        seconds = time.perf_counter() - start
+        print(f"{name}: {len(dataset)} samples in {dataset.num_finished_shards} shards at {root} ({seconds:.1f} s)")
+        roots.append(root)
+    return roots
+
+
+def main(argv=None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    preset = "cpu-small"
+    if argv and not argv[0].startswith("-"):
+        preset = argv.pop(0)
+        if preset not in PRESETS:
+            raise SystemExit(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+    run(tyro.cli(GenerateArgs, default=PRESETS[preset], args=argv, description=__doc__))
+
+
+if __name__ == "__main__":
+    main()

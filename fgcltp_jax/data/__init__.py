@@ -1,0 +1,1 @@
+"""Touches, labels, language, dataset files and loaders."""

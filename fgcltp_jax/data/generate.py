@@ -1,0 +1,225 @@
+"""Contact3D-Sim dataset generation: objects x touches -> sensor readings + labels -> a sharded store.
+
+Shard ``i`` is a pure function of (config, i): its numpy generator is seeded by ``(seed, i)`` and the
+JAX stages are deterministic, so a killed run resumes without losing or duplicating samples, and the
+same seed gives the same bytes. A sample is one frame; the frames of one touch share a touch id and a
+split, so no touch straddles train and test.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fgcltp_jax.data import labels as label_rules
+from fgcltp_jax.data import store, vocab
+from fgcltp_jax.data.touches import PRIMITIVES, TouchConfig, plan_touch
+from fgcltp_jax.objects.library import TactileObject, build_library
+from fgcltp_jax.sensor import heightfield, model
+from fgcltp_jax.sensor.profiles import SensorProfile, get_profile
+
+GENERATOR_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class GeneratorConfig:
+    profile: str = "gelstereo2"
+    """Sensor profile name."""
+    num_samples: int = 100_000
+    """Frames in all (the last shard is cut to fit)."""
+    touches_per_shard: int = 64
+    seed: int = 0
+    test_fraction: float = 0.1
+    """Share of touches (or of objects, with split_by_object) in the test split."""
+    split_by_object: bool = False
+    """Hold out whole objects instead of touches."""
+    mesh_folder: str | None = None
+    """A folder of STL/OBJ/PLY meshes to touch instead of the built-in library."""
+    touch: TouchConfig = TouchConfig()
+
+    def __post_init__(self):
+        if self.num_samples < 1 or self.touches_per_shard < 1:
+            raise ValueError("num_samples and touches_per_shard must be >= 1")
+        if not 0 <= self.test_fraction < 1:
+            raise ValueError(f"test_fraction must lie in [0, 1), got {self.test_fraction}")
+
+    @property
+    def samples_per_shard(self) -> int:
+        return self.touches_per_shard * self.touch.frames
+
+    @property
+    def num_shards(self) -> int:
+        return math.ceil(self.num_samples / self.samples_per_shard)
+
+
+def load_objects(config: GeneratorConfig) -> tuple[TactileObject, ...]:
+    if config.mesh_folder is None:
+        return build_library()
+    from fgcltp_jax.objects.mesh_loader import load_mesh_folder
+
+    return load_mesh_folder(config.mesh_folder)
+
+
+def test_objects(config: GeneratorConfig, num_objects: int) -> np.ndarray:
+    """Indices of the held-out objects (empty unless split_by_object)."""
+    if not config.split_by_object or config.test_fraction == 0:
+        return np.zeros(0, np.int64)
+    count = max(1, round(config.test_fraction * num_objects))
+    return np.sort(np.random.default_rng([config.seed, 2**31 - 1]).choice(num_objects, count, replace=False))
+
+
+def fields(profile: SensorProfile) -> list[store.FieldSpec]:
+    ny, nx = profile.grid
+    h, w = profile.image_size
+    n = profile.num_markers
+    F = store.FieldSpec
+    return [
+        F("markers", (n, 3), "float32"),
+        F("image", (h, w, 3), "uint8"),
+        F("depth_map", (ny, nx), "float16"),
+        F("contact_mask", (ny, nx), "bool"),
+        F("wrench", (6,), "float32"),
+        F("depth", (), "float32"),
+        F("area", (), "float32"),
+        F("position_px", (2,), "float32"),
+        F("position_region", (), "int8"),
+        F("position_valid", (), "bool"),
+        F("axis_deg", (), "float32"),
+        F("axis_ratio", (), "float32"),
+        F("axis_valid", (), "bool"),
+        F("slide_deg", (), "float32"),
+        F("slide_mm", (), "float32"),
+        F("slide_valid", (), "bool"),
+        F("twist_rad", (), "float32"),
+        F("twist_sign", (), "int8"),
+        F("twist_valid", (), "bool"),
+        F("shape", (), "int16"),
+        F("texture", (), "int16"),
+        F("object", (), "int16"),
+        F("touch", (), "int32"),
+        F("frame", (), "int8"),
+        F("primitive", (), "int8"),
+        F("split", (), "int8"),
+        F("motion_depth", (), "float32"),
+        F("motion_slide", (2,), "float32"),
+        F("motion_twist", (), "float32"),
+    ]
+
+
+@functools.lru_cache(maxsize=8)
+def _simulate_fn(profile: SensorProfile, margin: int):
+    """Jitted: surface points of B touches + their (B, T) motions -> readings and labels, (B, T, ...)."""
+
+    def one_touch(points, motions):
+        height = heightfield.splat(profile, points, jnp.ones(points.shape[0], bool), margin)
+        readings = jax.vmap(lambda m: model.sense(profile, height, m))(motions)
+        labels = jax.vmap(lambda r: label_rules.compute(profile, r.marker_displacement, r.contact_mask, r.wrench))(readings)
+        return readings, labels
+
+    def run(points, motions):
+        # As many touches per vectorised chunk as the sensor's default chunk has frames.
+        chunk = model.default_chunk()
+        touches = None if chunk is None else max(1, chunk // motions.depth.shape[1])
+        return model.chunked(lambda pm: one_touch(*pm), (points, motions), touches)
+
+    return jax.jit(run)
+
+
+def make_shard(config: GeneratorConfig, objects: tuple[TactileObject, ...], index: int) -> dict[str, np.ndarray]:
+    """Shard ``index``: its touches, simulated and labelled, flattened to one row per frame."""
+    profile = get_profile(config.profile)
+    rng = np.random.default_rng([config.seed, index])
+    frames = config.touch.frames
+    first_sample = index * config.samples_per_shard
+    count = min(config.samples_per_shard, config.num_samples - first_sample)
+    touches = math.ceil(count / frames)
+    held_out = set(test_objects(config, len(objects)).tolist())
+    plans, object_ids, splits = [], [], []
+    for _ in range(touches):
+        obj_id = int(rng.integers(len(objects)))
+        plans.append(plan_touch(objects[obj_id], profile, config.touch, rng))
+        object_ids.append(obj_id)
+        is_test = (obj_id in held_out) if config.split_by_object else (rng.uniform() < config.test_fraction)
+        splits.append(int(is_test))
+    points = np.stack([p.points for p in plans])
+    motions = jax.tree.map(lambda *x: jnp.stack(x), *[p.motion for p in plans])
+    readings, labels = _simulate_fn(profile, config.touch.margin_cells(profile))(jnp.asarray(points), motions)
+
+    def flat(x):
+        x = np.asarray(x)
+        return x.reshape((-1,) + x.shape[2:])[:count]
+
+    def per_touch(values, dtype):
+        return np.repeat(np.asarray(values, dtype), frames)[:count]
+
+    out = {
+        "markers": flat(readings.markers).astype(np.float32),
+        "image": np.round(flat(readings.image) * 255.0).astype(np.uint8),
+        "depth_map": flat(readings.depth_map).astype(np.float16),
+        "contact_mask": flat(readings.contact_mask).astype(bool),
+        "wrench": flat(readings.wrench).astype(np.float32),
+        "depth": flat(labels.depth).astype(np.float32),
+        "area": flat(labels.area).astype(np.float32),
+        "position_px": flat(labels.position_px).astype(np.float32),
+        "position_region": flat(labels.position_region).astype(np.int8),
+        "position_valid": flat(labels.position_valid).astype(bool),
+        "axis_deg": flat(labels.axis_deg).astype(np.float32),
+        "axis_ratio": flat(labels.axis_ratio).astype(np.float32),
+        "axis_valid": flat(labels.axis_valid).astype(bool),
+        "slide_deg": flat(labels.slide_deg).astype(np.float32),
+        "slide_mm": flat(labels.slide_mm).astype(np.float32),
+        "slide_valid": flat(labels.slide_valid).astype(bool),
+        "twist_rad": flat(labels.twist_rad).astype(np.float32),
+        "twist_sign": flat(labels.twist_sign).astype(np.int8),
+        "twist_valid": flat(labels.twist_valid).astype(bool),
+        "shape": per_touch([vocab.class_index(vocab.SHAPE_CLASSES, objects[i].shape_class) for i in object_ids], np.int16),
+        "texture": per_touch([vocab.class_index(vocab.TEXTURE_CLASSES, objects[i].texture_class) for i in object_ids], np.int16),
+        "object": per_touch(object_ids, np.int16),
+        "touch": per_touch(index * config.touches_per_shard + np.arange(touches), np.int32),
+        "frame": np.tile(np.arange(frames, dtype=np.int8), touches)[:count],
+        "primitive": per_touch([p.primitive for p in plans], np.int8),
+        "split": per_touch(splits, np.int8),
+        "motion_depth": flat(motions.depth).astype(np.float32),
+        "motion_slide": flat(motions.slide).astype(np.float32),
+        "motion_twist": flat(motions.twist).astype(np.float32),
+    }
+    return out
+
+
+def metadata(config: GeneratorConfig, objects: tuple[TactileObject, ...]) -> dict:
+    profile = get_profile(config.profile)
+    return {
+        "generator_version": GENERATOR_VERSION,
+        "config": dataclasses.asdict(config),
+        "profile": dataclasses.asdict(profile),
+        "marker_rest": profile.marker_rest().round(6).tolist(),
+        "objects": [{"name": o.name, "category": o.category, "shape": o.shape_class, "texture": o.texture_class} for o in objects],
+        "test_objects": test_objects(config, len(objects)).tolist(),
+        "vocab": {"shape": list(vocab.SHAPE_CLASSES), "texture": list(vocab.TEXTURE_CLASSES), "primitive": list(PRIMITIVES)},
+        "label_rules": {
+            "axis_ratio_min": label_rules.AXIS_RATIO_MIN,
+            "min_axis_markers": label_rules.MIN_AXIS_MARKERS,
+            "slide_min_mm": label_rules.SLIDE_MIN_MM,
+            "twist_min_rad": label_rules.TWIST_MIN_RAD,
+        },
+    }
+
+
+def generate(config: GeneratorConfig, root: str | Path, *, progress=None) -> store.Dataset:
+    """Write (or resume) the dataset of ``config`` under ``root``."""
+    objects = load_objects(config)
+    profile = get_profile(config.profile)
+    return store.write_dataset(
+        root,
+        fields=fields(profile),
+        num_shards=config.num_shards,
+        make_shard=lambda i: make_shard(config, objects, i),
+        metadata=metadata(config, objects),
+        progress=progress,
+    )

@@ -1,0 +1,195 @@
+"""Surface textures embossed on an object's geometry as a normal displacement field.
+
+A texture is not baked into the mesh: the mesh stays coarse (and watertight), and the relief is added
+where the sensor samples the surface (``library.sample_surface``), so a 0.1 mm rib costs nothing until it
+is touched. ``displacement`` gives the offset along the outward normal (mm, + out of the material) at
+object-frame surface points; it is pure numpy, vectorised and deterministic (``rough`` is seeded).
+
+Axis conventions: ``threaded`` and ``knurled`` are helical about the object z axis (through the
+bounding-box centre), so parts that carry them are built with their axis along z.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from fgcltp_jax.data.vocab import TEXTURE_CLASSES
+
+_TWO_PI = 2.0 * np.pi
+_ROUGH_TERMS = 16
+_GROOVE_WIDTH = 0.22   # groove width as a fraction of the wavelength
+_DOT_RADIUS = 0.35     # bump radius as a fraction of the lattice spacing
+
+
+@dataclasses.dataclass(frozen=True)
+class Texture:
+    """A surface finish: ``kind`` in TEXTURE_CLASSES, relief ``amplitude`` (mm) and ``wavelength`` (mm).
+
+    ``direction`` (object frame) is the axis along which ribs / grooves repeat (they run across it).
+    ``unknown`` is allowed for loaded meshes whose finish is untagged; it displaces nothing, as does
+    any kind with zero amplitude (a scanned mesh tagged "ribbed" already has its ribs in the geometry).
+    """
+
+    kind: str
+    amplitude: float = 0.0
+    wavelength: float = 1.0
+    direction: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.kind not in TEXTURE_CLASSES:
+            raise ValueError(f"unknown texture kind {self.kind!r}; known: {', '.join(TEXTURE_CLASSES)}")
+        if not (self.amplitude >= 0.0 and np.isfinite(self.amplitude)):
+            raise ValueError(f"texture amplitude must be finite and >= 0, got {self.amplitude}")
+        if not (self.wavelength > 0.0 and np.isfinite(self.wavelength)):
+            raise ValueError(f"texture wavelength must be finite and > 0, got {self.wavelength}")
+        d = np.asarray(self.direction, dtype=np.float64)
+        n = float(np.linalg.norm(d))
+        if d.shape != (3,) or not n > 0.0:
+            raise ValueError(f"texture direction must be a non-zero 3-vector, got {self.direction}")
+        object.__setattr__(self, "direction", tuple(float(v) for v in d / n))
+
+
+SMOOTH = Texture("smooth")
+
+
+def _tri(u: np.ndarray) -> np.ndarray:
+    """Unit triangle wave of period 1: 0 at integers, 1 at half-integers."""
+    return 1.0 - 2.0 * np.abs(u - np.floor(u) - 0.5)
+
+
+def _ribbed(t: Texture, p, n):
+    s = p @ np.asarray(t.direction)
+    return t.amplitude * 0.5 * (1.0 + np.cos(_TWO_PI * s / t.wavelength))
+
+
+def _grooved(t: Texture, p, n):
+    # Distance (in periods) to the nearest groove centre; a raised-cosine dip keeps the edges smooth
+    # (a sharp step would make the sampled surface normal-discontinuous for no physical reason).
+    s = p @ np.asarray(t.direction) / t.wavelength
+    d = np.abs(s - np.round(s))
+    half = 0.5 * _GROOVE_WIDTH
+    return np.where(d < half, -t.amplitude * 0.5 * (1.0 + np.cos(np.pi * d / half)), 0.0)
+
+
+def _knurled(t: Texture, p, n):
+    # Diamond knurl = min of two crossed triangular ridge families (raised pyramids). Around the z axis
+    # the families are helices of opposite hand with an integer number of starts (seamless at θ = ±π,
+    # ~45° lead); on surfaces that do not face away from the axis (end caps, flat faces) they are two
+    # straight families in the plane of the two coordinates other than the normal's dominant one.
+    lam = t.wavelength
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    r = np.hypot(x, y)
+    theta = np.arctan2(y, x)
+    radial = np.abs(n[:, 0] * x + n[:, 1] * y) / np.maximum(r, 1e-12)
+    helical = (radial >= 0.5) & (r >= lam)
+    starts = np.maximum(1.0, np.round(_TWO_PI * r / lam))
+    h1 = z / lam + starts * theta / _TWO_PI
+    h2 = z / lam - starts * theta / _TWO_PI
+    axis = np.argmax(np.abs(n), axis=1)
+    c1 = np.take_along_axis(p, ((axis + 1) % 3)[:, None], axis=1)[:, 0]
+    c2 = np.take_along_axis(p, ((axis + 2) % 3)[:, None], axis=1)[:, 0]
+    q1 = (c1 + c2) / (np.sqrt(2.0) * lam)
+    q2 = (c1 - c2) / (np.sqrt(2.0) * lam)
+    u1 = np.where(helical, h1, q1)
+    u2 = np.where(helical, h2, q2)
+    return t.amplitude * np.minimum(_tri(u1), _tri(u2))
+
+
+def _dotted(t: Texture, p, n):
+    lam = t.wavelength
+    d = np.linalg.norm(p - lam * np.round(p / lam), axis=1)
+    rb = _DOT_RADIUS * lam
+    return np.where(d < rb, t.amplitude * 0.5 * (1.0 + np.cos(np.pi * d / rb)), 0.0)
+
+
+def _threaded(t: Texture, p, n):
+    theta = np.arctan2(p[:, 1], p[:, 0])
+    return t.amplitude * _tri(p[:, 2] / t.wavelength - theta / _TWO_PI)
+
+
+def _rough_terms(t: Texture):
+    """The seeded sinusoids and the gain that makes their peak-to-peak ≈ 2·amplitude."""
+    rng = np.random.default_rng(t.seed)
+    dirs = rng.normal(size=(_ROUGH_TERMS, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    wl = rng.uniform(0.5 * t.wavelength, 2.0 * t.wavelength, size=_ROUGH_TERMS)
+    k = dirs * (_TWO_PI / wl)[:, None]
+    phase = rng.uniform(0.0, _TWO_PI, size=_ROUGH_TERMS)
+    # The peak-to-peak of a random-phase sum is measured, not bounded (the bound Σ|a| = 16 is never
+    # reached), on a fixed seeded probe cloud spanning many wavelengths.
+    probe = np.random.default_rng(0x5EED).uniform(-8.0 * t.wavelength, 8.0 * t.wavelength, size=(8192, 3))
+    f = _cos_sum(probe, k, phase)
+    gain = 2.0 * t.amplitude / max(float(f.max() - f.min()), 1e-12)
+    return k, phase, gain
+
+
+def _cos_sum(p, k, phase):
+    # float32 on purpose: numpy's float32 cos is SIMD-vectorised (~40x faster than float64) and a
+    # (P, 3) @ (3, 16) float32 product avoids a slow float64 BLAS path (~200x); the phase error at
+    # |arg| ~ 1e3 rad is ~1e-4 rad, i.e. ~1e-4 of the amplitude.
+    arg = p.astype(np.float32) @ k.T.astype(np.float32) + phase.astype(np.float32)
+    return np.cos(arg).sum(axis=1, dtype=np.float64)
+
+
+def _rough(t: Texture, p, n):
+    k, phase, gain = _rough_terms(t)
+    return gain * _cos_sum(p, k, phase)
+
+
+_KINDS = {
+    "ribbed": _ribbed, "grooved": _grooved, "knurled": _knurled, "dotted": _dotted,
+    "threaded": _threaded, "rough": _rough,
+}
+
+
+def displacement(texture: Texture, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(P,) mm offset along the outward normal at object-frame surface ``points`` (P, 3)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    fn = _KINDS.get(texture.kind)
+    if fn is None or texture.amplitude == 0.0 or len(points) == 0:
+        return np.zeros(len(points))
+    return fn(texture, points, normals)
+
+
+# Spatial period that must be resolved to see each kind, as a fraction of its ``wavelength``:
+#
+#   kind      period        why
+#   smooth    -             nothing to resolve
+#   ribbed    λ             rib pitch
+#   grooved   λ             groove pitch (the groove itself, ~0.22 λ wide, needs the image)
+#   knurled   λ/√2          spacing of one helical ridge family measured across the ridges
+#   dotted    λ             lattice spacing
+#   threaded  λ             thread pitch
+#   rough     λ             band centre (components span λ/2 … 2λ)
+RESOLVABLE: dict[str, float | None] = {
+    "smooth": None, "unknown": None, "ribbed": 1.0, "grooved": 1.0, "knurled": 1.0 / np.sqrt(2.0),
+    "dotted": 1.0, "threaded": 1.0, "rough": 1.0,
+}
+
+
+def resolvable_by(texture: Texture, marker_pitch: float = 0.95, pixel: float = 0.203) -> str:
+    """Which channel can resolve ``texture`` by Nyquist (period >= 2 × sample spacing).
+
+    ======== =================================== =====================================
+    answer   condition (period from RESOLVABLE)   meaning
+    ======== =================================== =====================================
+    markers  period >= 2 · marker_pitch           the marker flow field sees the pattern
+    image    2 · pixel <= period < 2 · pitch      only the tactile image sees it
+    neither  period < 2 · pixel, smooth, A = 0    aliased or nothing to see
+    ======== =================================== =====================================
+
+    With the defaults (0.95 mm markers, 0.203 mm pixels): markers from 1.9 mm, image from 0.406 mm.
+    """
+    factor = RESOLVABLE.get(texture.kind)
+    if factor is None or texture.amplitude <= 0.0:
+        return "neither"
+    period = texture.wavelength * factor
+    if period >= 2.0 * marker_pitch:
+        return "markers"
+    if period >= 2.0 * pixel:
+        return "image"
+    return "neither"
