@@ -28,7 +28,7 @@ from fgcltp_jax.sensor.profiles import SensorProfile, get_profile  # noqa: E402
 _HISTOGRAMS = [
     ("depth", None, "mm"), ("area", None, "fraction of face"), ("position_region", "position_valid", "region (0-8)"),
     ("axis_deg", "axis_valid", "deg"), ("slide_deg", "slide_valid", "deg"), ("slide_mm", None, "mm"),
-    ("twist_rad", "twist_valid", "rad"), ("shape", None, "class"), ("texture", None, "class"),
+    ("twist_rad", "twist_valid", "rad"), ("shape", None, "class"), ("texture", "texture_valid", "class"),
     ("primitive", None, "primitive"), ("wrench_fz", None, "N"), ("split", None, "0 train / 1 test"),
 ]
 

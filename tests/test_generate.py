@@ -65,6 +65,12 @@ def test_same_seed_same_bytes_and_resume(tiny, tmp_path):
     assert digest(other) == digest(root)
 
 
+def test_planner_processes_change_no_byte(tiny, tmp_path):
+    root, _ = tiny
+    gen.generate(TINY, tmp_path / "pooled", workers=2)
+    assert digest(tmp_path / "pooled") == digest(root)
+
+
 def test_different_seed_differs_and_split_by_object(tmp_path):
     config = dataclasses.replace(TINY, num_samples=24, seed=3, split_by_object=True, test_fraction=0.25)
     ds = gen.generate(config, tmp_path / "by_object")

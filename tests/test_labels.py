@@ -77,3 +77,16 @@ def test_rotating_a_touch_rotates_slide_and_axis(phi, axis):
     assert abs(d_slide) < 3.0 and abs(d_axis) < 3.0
     assert float(lab.depth[1]) == pytest.approx(float(lab.depth[0]), abs=0.03)
     assert float(lab.area[1]) == pytest.approx(float(lab.area[0]), rel=0.05)
+
+
+def test_texture_resolvability_follows_the_sensor():
+    from fgcltp_jax.objects.textures import Texture
+
+    m3_thread = Texture("threaded", amplitude=0.1, wavelength=0.5)
+    coarse_ribs = Texture("ribbed", amplitude=0.1, wavelength=2.5)
+    assert not labels.texture_resolvable(GS2, m3_thread)  # 0.5 mm pitch < 2 x 0.41 mm grid
+    assert labels.texture_resolvable(GS2, coarse_ribs)
+    assert labels.texture_resolvable(GS2, Texture("smooth"))
+    assert not labels.texture_resolvable(GS2, Texture("unknown"))
+    fine = GS2.replace(grid=(128, 128), cell_size=GS2.cell_size / 2, image_size=(256, 256))
+    assert labels.texture_resolvable(fine, m3_thread)

@@ -1,16 +1,18 @@
 """Contact3D-Sim dataset generation: objects x touches -> sensor readings + labels -> a sharded store.
 
-Shard ``i`` is a pure function of (config, i): its numpy generator is seeded by ``(seed, i)`` and the
-JAX stages are deterministic, so a killed run resumes without losing or duplicating samples, and the
-same seed gives the same bytes. A sample is one frame; the frames of one touch share a touch id and a
+Shard ``i`` is a pure function of (config, i): touch ``t`` of it draws from a numpy generator seeded by
+``(seed, i, t)`` and the JAX stages are deterministic, so a killed run resumes without losing or
+duplicating samples, and the same seed gives the same bytes, however many planner processes ran. A sample is one frame; the frames of one touch share a touch id and a
 split, so no touch straddles train and test.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import math
+import multiprocessing
 from pathlib import Path
 
 import jax
@@ -58,12 +60,15 @@ class GeneratorConfig:
         return math.ceil(self.num_samples / self.samples_per_shard)
 
 
-def load_objects(config: GeneratorConfig) -> tuple[TactileObject, ...]:
-    if config.mesh_folder is None:
-        return build_library()
+@functools.lru_cache(maxsize=4)
+def _load_folder(folder: str) -> tuple[TactileObject, ...]:
     from fgcltp_jax.objects.mesh_loader import load_mesh_folder
 
-    return load_mesh_folder(config.mesh_folder)
+    return load_mesh_folder(folder)
+
+
+def load_objects(config: GeneratorConfig) -> tuple[TactileObject, ...]:
+    return build_library() if config.mesh_folder is None else _load_folder(config.mesh_folder)
 
 
 def test_objects(config: GeneratorConfig, num_objects: int) -> np.ndarray:
@@ -101,6 +106,7 @@ def fields(profile: SensorProfile) -> list[store.FieldSpec]:
         F("twist_valid", (), "bool"),
         F("shape", (), "int16"),
         F("texture", (), "int16"),
+        F("texture_valid", (), "bool"),
         F("object", (), "int16"),
         F("touch", (), "int32"),
         F("frame", (), "int8"),
@@ -131,22 +137,36 @@ def _simulate_fn(profile: SensorProfile, margin: int):
     return jax.jit(run)
 
 
-def make_shard(config: GeneratorConfig, objects: tuple[TactileObject, ...], index: int) -> dict[str, np.ndarray]:
-    """Shard ``index``: its touches, simulated and labelled, flattened to one row per frame."""
+def _plan(config: GeneratorConfig, shard: int, touch: int):
+    """Touch ``touch`` of shard ``shard``: (object id, plan, split), from its own seeded generator."""
+    objects = load_objects(config)
+    rng = np.random.default_rng([config.seed, shard, touch])
+    obj_id = int(rng.integers(len(objects)))
+    plan = plan_touch(objects[obj_id], get_profile(config.profile), config.touch, rng)
+    if config.split_by_object:
+        is_test = obj_id in set(test_objects(config, len(objects)).tolist())
+    else:
+        is_test = rng.uniform() < config.test_fraction
+    return obj_id, plan, int(is_test)
+
+
+def make_shard(
+    config: GeneratorConfig, objects: tuple[TactileObject, ...], index: int, pool: concurrent.futures.Executor | None = None
+) -> dict[str, np.ndarray]:
+    """Shard ``index``: its touches, simulated and labelled, flattened to one row per frame. ``pool``
+    (a process pool) plans the touches in parallel: the result is the same without it."""
     profile = get_profile(config.profile)
-    rng = np.random.default_rng([config.seed, index])
     frames = config.touch.frames
     first_sample = index * config.samples_per_shard
     count = min(config.samples_per_shard, config.num_samples - first_sample)
     touches = math.ceil(count / frames)
-    held_out = set(test_objects(config, len(objects)).tolist())
-    plans, object_ids, splits = [], [], []
-    for _ in range(touches):
-        obj_id = int(rng.integers(len(objects)))
-        plans.append(plan_touch(objects[obj_id], profile, config.touch, rng))
-        object_ids.append(obj_id)
-        is_test = (obj_id in held_out) if config.split_by_object else (rng.uniform() < config.test_fraction)
-        splits.append(int(is_test))
+    if pool is None:
+        planned = [_plan(config, index, t) for t in range(touches)]
+    else:
+        planned = list(pool.map(functools.partial(_plan, config, index), range(touches), chunksize=8))
+    object_ids = [p[0] for p in planned]
+    plans = [p[1] for p in planned]
+    splits = [p[2] for p in planned]
     points = np.stack([p.points for p in plans])
     motions = jax.tree.map(lambda *x: jnp.stack(x), *[p.motion for p in plans])
     readings, labels = _simulate_fn(profile, config.touch.margin_cells(profile))(jnp.asarray(points), motions)
@@ -180,6 +200,7 @@ def make_shard(config: GeneratorConfig, objects: tuple[TactileObject, ...], inde
         "twist_valid": flat(labels.twist_valid).astype(bool),
         "shape": per_touch([vocab.class_index(vocab.SHAPE_CLASSES, objects[i].shape_class) for i in object_ids], np.int16),
         "texture": per_touch([vocab.class_index(vocab.TEXTURE_CLASSES, objects[i].texture_class) for i in object_ids], np.int16),
+        "texture_valid": per_touch([label_rules.texture_resolvable(profile, objects[i].texture) for i in object_ids], bool),
         "object": per_touch(object_ids, np.int16),
         "touch": per_touch(index * config.touches_per_shard + np.arange(touches), np.int32),
         "frame": np.tile(np.arange(frames, dtype=np.int8), touches)[:count],
@@ -211,15 +232,26 @@ def metadata(config: GeneratorConfig, objects: tuple[TactileObject, ...]) -> dic
     }
 
 
-def generate(config: GeneratorConfig, root: str | Path, *, progress=None) -> store.Dataset:
-    """Write (or resume) the dataset of ``config`` under ``root``."""
+def generate(config: GeneratorConfig, root: str | Path, *, progress=None, workers: int = 0) -> store.Dataset:
+    """Write (or resume) the dataset of ``config`` under ``root``.
+
+    ``workers`` > 0 plans touches in that many processes (worth it where spare CPU cores feed an
+    accelerator; on a 2-core CPU run the JAX stages already use both cores). It changes no byte.
+    """
     objects = load_objects(config)
     profile = get_profile(config.profile)
-    return store.write_dataset(
-        root,
-        fields=fields(profile),
-        num_shards=config.num_shards,
-        make_shard=lambda i: make_shard(config, objects, i),
-        metadata=metadata(config, objects),
-        progress=progress,
-    )
+    # "spawn": forking a process that already runs JAX's threads can deadlock the child.
+    spawn = multiprocessing.get_context("spawn")
+    pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=spawn) if workers > 0 else None
+    try:
+        return store.write_dataset(
+            root,
+            fields=fields(profile),
+            num_shards=config.num_shards,
+            make_shard=lambda i: make_shard(config, objects, i, pool),
+            metadata=metadata(config, objects),
+            progress=progress,
+        )
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)

@@ -23,7 +23,11 @@ Definitions (sensor frame: x right, y up on the face, z out of the gel; angles i
 * ``twist``: rotation of the in-contact markers about their centroid,
   ``w = sum(r x u) / sum(|r|^2)`` (radians); ``twist_sign`` = +1 counter-clockwise seen from the object
   (about +z), -1 clockwise; invalid when ``|w| < TWIST_MIN_RAD`` or fewer than 3 markers touch.
-* ``shape`` / ``texture``: indices into ``vocab.SHAPE_CLASSES`` / ``vocab.TEXTURE_CLASSES``.
+* ``shape`` / ``texture``: indices into ``vocab.SHAPE_CLASSES`` / ``vocab.TEXTURE_CLASSES``, from the
+  object's tags. ``texture_valid`` (``texture_resolvable``) is False where this sensor cannot see the
+  texture: its period is below twice the marker pitch *and* below twice the finer of the image pixel
+  and the contact grid the image is rendered from (e.g. an M3 thread, 0.5 mm pitch, on gelstereo2's
+  0.41 mm grid), or the texture is untagged ("unknown"). "smooth" is always decidable.
 * ``wrench``: force (N) and torque (N mm) on the sensor, from the simulation.
 """
 
@@ -33,6 +37,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from fgcltp_jax.objects.textures import Texture, resolvable_by
 from fgcltp_jax.sensor import heightfield
 from fgcltp_jax.sensor.profiles import SensorProfile
 
@@ -60,6 +65,14 @@ class Labels:
     twist_sign: jax.Array  # int32
     twist_valid: jax.Array
     wrench: jax.Array  # (6,)
+
+
+def texture_resolvable(profile: SensorProfile, texture: Texture) -> bool:
+    """Whether ``profile``'s markers or image can resolve ``texture`` (see the module notes)."""
+    if texture.kind == "smooth":
+        return True
+    pixel = profile.face[0] / profile.image_size[1]
+    return resolvable_by(texture, marker_pitch=profile.marker_pitch, pixel=pixel, cell=profile.cell_size) != "neither"
 
 
 def markers_in_contact(profile: SensorProfile, contact_mask: jax.Array) -> jax.Array:

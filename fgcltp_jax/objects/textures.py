@@ -171,7 +171,7 @@ RESOLVABLE: dict[str, float | None] = {
 }
 
 
-def resolvable_by(texture: Texture, marker_pitch: float = 0.95, pixel: float = 0.203) -> str:
+def resolvable_by(texture: Texture, marker_pitch: float = 0.95, pixel: float = 0.203, cell: float | None = None) -> str:
     """Which channel can resolve ``texture`` by Nyquist (period >= 2 × sample spacing).
 
     ======== =================================== =====================================
@@ -183,7 +183,11 @@ def resolvable_by(texture: Texture, marker_pitch: float = 0.95, pixel: float = 0
     ======== =================================== =====================================
 
     With the defaults (0.95 mm markers, 0.203 mm pixels): markers from 1.9 mm, image from 0.406 mm.
+    ``cell``: the contact solve's grid spacing, when the image is rendered from a simulation; the
+    image then resolves no finer than that grid (gelstereo2: 0.406 mm cells, image from 0.81 mm).
     """
+    if cell is not None:
+        pixel = max(pixel, cell)
     factor = RESOLVABLE.get(texture.kind)
     if factor is None or texture.amplitude <= 0.0:
         return "neither"
