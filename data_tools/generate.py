@@ -10,13 +10,12 @@ A killed run picks up where it stopped when run again with the same arguments.
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from pathlib import Path
 
-import tyro
 from tqdm import tqdm
 
+from fgcltp_jax.cli import parse_with_presets
 from fgcltp_jax.data.generate import GeneratorConfig, generate
 
 
@@ -57,15 +56,8 @@ def run(args: GenerateArgs) -> list[Path]:
     return roots
 
 
-def main(argv=None) -> None:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    preset = "cpu-small"
-    if argv and not argv[0].startswith("-"):
-        preset = argv.pop(0)
-        if preset not in PRESETS:
-            raise SystemExit(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
-    run(tyro.cli(GenerateArgs, default=PRESETS[preset], args=argv, description=__doc__))
-
+def main(argv: list[str] | None = None) -> None:
+    run(parse_with_presets(GenerateArgs, PRESETS, "cpu-small", argv, __doc__))
 
 if __name__ == "__main__":
     main()

@@ -3,23 +3,24 @@
     python -m experiments.main [PRESET] [--out-dir DIR] [--seed N] ...
 
 For now it simulates a handful of touches (press, slide, twist; three sensor profiles and the
-real-proxy perturbation), prints their forces and solver statistics, and writes a gallery PNG.
+real-proxy perturbation), prints their forces and solver statistics, writes a gallery PNG, and
+describes one touch in the three caption styles (numeric tokens, plain numbers, words).
 Later stages (data, pretraining, evaluation) join this run as they land.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
-import tyro
 
 from fgcltp_jax import sensor
+from fgcltp_jax.cli import parse_with_presets
 from fgcltp_jax.eval.gallery import GalleryItem, write_gallery
+from fgcltp_jax.data import labels, language, vocab
 from fgcltp_jax.objects import analytic
 from fgcltp_jax.sensor import real_proxy
 
@@ -77,19 +78,26 @@ def run(config: MainConfig) -> Path:
     )
     path = write_gallery(items, config.out_dir / "gallery.png")
     print(f"wrote {path}")
+    describe_touch(first, *_touches(first)[1])
     return path
 
 
-def main(argv: list[str] | None = None) -> None:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    preset = "cpu-small"
-    if argv and not argv[0].startswith("-"):
-        preset = argv.pop(0)
-        if preset not in PRESETS:
-            raise SystemExit(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
-    config = tyro.cli(MainConfig, default=PRESETS[preset], args=argv, description=__doc__)
-    run(config)
+def describe_touch(profile, title, height, motion, shape="cylinder", texture="smooth") -> None:
+    reading = sensor.simulate(profile, height, motion)
+    lab = labels.compute(profile, reading.marker_displacement, reading.contact_mask, reading.wrench)
+    sample = {name: np.asarray(value) for name, value in vars(lab).items()}
+    sample.update(
+        shape=vocab.class_index(vocab.SHAPE_CLASSES, shape),
+        texture=vocab.class_index(vocab.TEXTURE_CLASSES, texture),
+        texture_valid=True,
+    )
+    print(f"\n{profile.name}: {title}")
+    for style in language.STYLES:
+        print(f"  {style:8s} {language.describe_sample(sample, style, profile.image_size)}")
 
+
+def main(argv: list[str] | None = None) -> None:
+    run(parse_with_presets(MainConfig, PRESETS, "cpu-small", argv, __doc__))
 
 if __name__ == "__main__":
     main()

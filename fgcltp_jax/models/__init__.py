@@ -1,0 +1,1 @@
+"""Encoders and heads: point / image / text towers."""
