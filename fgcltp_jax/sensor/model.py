@@ -111,9 +111,9 @@ def check_inputs(profile: SensorProfile, height, motion: Motion) -> None:
 
 def default_chunk() -> int | None:
     """Touches per vmapped chunk: small on CPU, where a working set that fits the caches beats one
-    huge vectorised batch (measured: 111 touches/s at 64 against 67 at 1024 on 2 cores); the whole
-    batch on accelerators."""
-    return 64 if jax.default_backend() == "cpu" else None
+    huge vectorised batch (2 cores, batch 1024: 67 touches/s unchunked; chunks of 16 / 32 / 64 gave
+    106 / 100 / 99, and on a batch of 256, 99 / 107 / 108); the whole batch on accelerators."""
+    return 32 if jax.default_backend() == "cpu" else None
 
 
 def chunked(fn, xs, chunk: int | None):
