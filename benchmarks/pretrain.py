@@ -1,0 +1,95 @@
+"""Train-step speed of FG-CLTP pretraining: samples/s and model FLOPs utilisation.
+
+    python -m benchmarks.pretrain [--quick] [--preset tiny|base] [--batch N] [--bf16]
+
+Synthetic batches of the real shapes (529-point clouds, 128 x 128 images, 64-token captions); the
+text tower has MiniLM's real size with random weights. FLOPs per step come from XLA's cost analysis
+of the compiled step; MFU divides the achieved FLOP/s by the device's peak (bf16 dense: H100 SXM
+989 TFLOP/s, H200 the same; unknown devices, the CPU among them, report FLOP/s only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import jax
+import numpy as np
+
+from benchmarks.common import report, time_call
+from fgcltp_jax.data.targets import NUM_TARGETS
+from fgcltp_jax.train import loop, sharding
+from fgcltp_jax.train.model import ModelConfig
+
+PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
+
+
+def synthetic_batch(batch: int, seed: int = 0, length: int = 64) -> dict:
+    rng = np.random.default_rng(seed)
+    return {
+        "points": rng.normal(size=(batch, 529, 3)).astype(np.float32) * 0.5,
+        "image": rng.uniform(size=(batch, 128, 128, 3)).astype(np.float32),
+        "input_ids": rng.integers(1000, 30000, size=(batch, length)).astype(np.int32),
+        "attention_mask": np.ones((batch, length), np.int32),
+        "caption_id": rng.integers(0, 2**62, size=batch).astype(np.int64),
+        "targets": rng.uniform(size=(batch, NUM_TARGETS)).astype(np.float32),
+        "target_valid": np.ones((batch, NUM_TARGETS), bool),
+    }
+
+
+def peak_flops() -> float | None:
+    kind = getattr(jax.devices()[0], "device_kind", "")
+    return next((v * jax.device_count() for k, v in PEAK_BF16.items() if k in kind), None)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--preset", default=None, help="tower preset: tiny or base (default: tiny on CPU, base elsewhere)")
+    parser.add_argument("--batch", type=int, default=None)
+    parser.add_argument("--bf16", action="store_true")
+    args = parser.parse_args(argv)
+    on_cpu = jax.default_backend() == "cpu"
+    preset = args.preset or ("tiny" if on_cpu else "base")
+    batch_size = args.batch or (16 if on_cpu else 256)
+    config = loop.PretrainConfig(
+        model=ModelConfig(point_preset=preset, image_preset=preset, embed_dim=256 if preset == "tiny" else 512, bf16=args.bf16),
+        batch_size=batch_size,
+        pretrained_text=False,
+    )
+    mesh = sharding.make_mesh()
+    batch = synthetic_batch(batch_size)
+    model, optimizer, state = loop.build(config, batch)
+    state = jax.device_put(state, sharding.replicated(mesh))
+    step = loop.make_train_step(model, optimizer, config, mesh)
+    device_batch = sharding.shard_batch(batch, mesh)
+    compiled = step.lower(state, device_batch).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", 0.0)) if cost else 0.0
+
+    holder = {"state": state}
+
+    def run(b):
+        holder["state"], metrics = step(holder["state"], b)
+        return metrics["loss"]
+
+    seconds = time_call(run, device_batch, repeats=2 if args.quick else 10, min_seconds=1.0 if args.quick else 5.0)
+    rate = batch_size / seconds
+    achieved = flops / seconds
+    peak = peak_flops()
+    mfu = achieved / peak if peak else None
+    params = sum(x.size for x in jax.tree.leaves(state.params))
+    rows = [[preset, batch_size, "bf16" if args.bf16 else "f32", f"{params / 1e6:.1f}M", f"{seconds * 1e3:.1f}", f"{rate:.1f}",
+             f"{achieved / 1e12:.3f}", "n/a" if mfu is None else f"{100 * mfu:.1f} %"]]
+    report(
+        "pretrain",
+        ["preset", "batch", "dtype", "params", "ms/step", "samples/s", "TFLOP/s", "MFU"],
+        rows,
+        {"preset": preset, "batch": batch_size, "bf16": args.bf16, "params": int(params), "flops_per_step": flops,
+         "samples_per_s": round(rate, 2), "tflops": round(achieved / 1e12, 4), "mfu": None if mfu is None else round(mfu, 4)},
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Training objectives (paper IV-C/D) and the optimiser with partial fine-tuning."""

@@ -1,0 +1,220 @@
+"""The pretraining loop: one jitted, donated, data-parallel step; orbax checkpoints; exact resume.
+
+``train(config)`` starts or resumes the run in ``config.workdir``: it restores the latest checkpoint
+when there is one and continues at the same step of the same epoch (the loader's order is a pure
+function of (seed, epoch), so a resumed run sees exactly the batches the uninterrupted one would).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from tqdm import tqdm
+
+from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader
+from fgcltp_jax.models.text_minilm import magnitude_order_loss
+from fgcltp_jax.train import losses, sharding
+from fgcltp_jax.train.checkpoints import Checkpointer
+from fgcltp_jax.train.metrics import MetricsWriter
+from fgcltp_jax.train.model import FGCLTP, ModelConfig
+from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, make_optimizer
+
+MODEL_INPUTS = ("points", "image", "input_ids", "attention_mask", "caption_id", "targets", "target_valid")
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainConfig:
+    data: str = "outputs/contact3d"
+    """Dataset folder (data_tools.generate)."""
+    workdir: str = "outputs/pretrain/fgcltp"
+    model: ModelConfig = ModelConfig()
+    optimizer: OptimizerConfig = OptimizerConfig()
+    batch_size: int = 32
+    epochs: int = 2
+    max_steps: int | None = None
+    """Stop after this many steps in all (None: the epochs decide)."""
+    seed: int = 0
+    lambda_tactile_text: float = 1.0
+    lambda_tactile_image: float = 1.0
+    lambda_text_image: float = 1.0
+    regression_weight: float = 1.0
+    magnitude_order_weight: float = 0.0
+    """Weight of the optional magnitude-ordering regulariser of the numeric-token rows (0 = off)."""
+    pretrained_text: bool = True
+    """Start the text tower from the MiniLM weights (else random; for tests and benchmarks)."""
+    paraphrases: bool = True
+    augment: AugmentConfig = AugmentConfig()
+    """Marker dropout and in-plane rotations (labels rotated to match) of training batches."""
+    log_every: int = 10
+    checkpoint_every: int = 100
+    keep_checkpoints: int = 3
+    progress: bool = True
+    coordinator_address: str | None = None
+    """Multi-host: jax.distributed coordinator host:port (with num_processes and process_id)."""
+    num_processes: int | None = None
+    process_id: int | None = None
+
+
+class TrainState(struct.PyTreeNode):
+    step: jax.Array
+    params: dict
+    opt_state: optax.OptState
+
+
+def align_weights(config: PretrainConfig) -> dict[tuple[str, str], float]:
+    weights = {
+        ("tactile", "text"): config.lambda_tactile_text,
+        ("tactile", "image"): config.lambda_tactile_image,
+        ("text", "image"): config.lambda_text_image,
+    }
+    present = set(config.model.modalities)
+    return {pair: w for pair, w in weights.items() if set(pair) <= present and w > 0}
+
+
+def loss_fn(params, batch, model: FGCLTP, config: PretrainConfig):
+    out = model.apply({"params": params}, batch)
+    same_text = losses.same_text_matrix(batch["caption_id"])
+    embeddings = {k: out[k] for k in config.model.modalities}
+    align, metrics = losses.tri_modal_loss(embeddings, out["logit_scale"], weights=align_weights(config), same_text=same_text)
+    total = align
+    if config.model.regression:
+        regression = losses.regression_loss(out["regression"], batch["targets"], batch["target_valid"])
+        metrics["regression"] = regression
+        total = losses.total_loss(align, regression, config.regression_weight)
+    if config.magnitude_order_weight > 0:
+        order = magnitude_order_loss(params["text"]["word_embeddings"]["numeric"])
+        metrics["magnitude_order"] = order
+        total = total + config.magnitude_order_weight * order
+    metrics["align"] = align
+    metrics["loss"] = total
+    return total, metrics
+
+
+def make_train_step(model: FGCLTP, optimizer: optax.GradientTransformation, config: PretrainConfig, mesh):
+    """The jitted step: state donated, batch split over the mesh, everything else replicated."""
+
+    def step(state: TrainState, batch):
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, batch, model, config)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        params = {**params, "logit_scale": losses.clamp_logit_scale(params["logit_scale"])}
+        metrics["grad_norm"] = optax.tree.norm(grads)
+        return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    replicated = sharding.replicated(mesh)
+    data = sharding.data_sharding(mesh)
+    return jax.jit(step, in_shardings=(replicated, data), out_shardings=(replicated, replicated), donate_argnums=0)
+
+
+def _model_batch(batch: dict) -> dict:
+    return {k: batch[k] for k in MODEL_INPUTS if k in batch}
+
+
+def build(config: PretrainConfig, sample_batch: dict):
+    """(model, optimizer, initial state) for ``config``; the text tower from MiniLM if asked."""
+    model = FGCLTP(config.model)
+    params = model.init(jax.random.key(config.seed), jax.tree.map(jnp.asarray, _model_batch(sample_batch)))["params"]
+    params = jax.tree.map(lambda x: x, params)  # plain dict
+    if config.pretrained_text:
+        from fgcltp_jax.models.text_minilm import load_minilm
+
+        _, text_params, _ = load_minilm()
+        if jax.tree.structure(text_params) != jax.tree.structure(params["text"]):
+            raise ValueError("the pretrained MiniLM parameters do not fit the model's text tower config")
+        params = {**params, "text": text_params}
+    optimizer = make_optimizer(config.optimizer, params)
+    state = TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=optimizer.init(params))
+    return model, optimizer, state
+
+
+def loader_for(config: PretrainConfig, split: str = "train", tokenizer=None) -> TactileLoader:
+    loader_config = LoaderConfig(
+        batch_size=config.batch_size,
+        split=split,
+        seed=config.seed,
+        shuffle=split == "train",
+        caption_style=config.model.caption_style,
+        paraphrases=config.paraphrases and split == "train",
+        displacement_channels=config.model.displacement_channels,
+        augment=config.augment if split == "train" else AugmentConfig(),
+    )
+    return TactileLoader(config.data, loader_config, tokenizer=tokenizer)
+
+
+def _record(config: PretrainConfig) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+
+
+def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
+    """Train (or resume) and return the last logged metrics; checkpoints and metrics in the workdir.
+
+    ``stop_after``: leave after this many steps of this call without a final checkpoint, as a
+    preemption would (for time-sliced jobs and tests); the next call resumes from the last checkpoint.
+    """
+    sharding.initialize_distributed(config.coordinator_address, config.num_processes, config.process_id)
+    mesh = sharding.make_mesh()
+    sharding.check_batch_size(config.batch_size, mesh)
+    workdir = Path(config.workdir)
+    loader = loader_for(config)
+    steps_per_epoch = len(loader)
+    total_steps = steps_per_epoch * config.epochs
+    if config.max_steps is not None:
+        total_steps = min(total_steps, config.max_steps)
+    warmup = min(config.optimizer.schedule.warmup_steps, max(total_steps - 1, 0))
+    schedule = dataclasses.replace(config.optimizer.schedule, warmup_steps=warmup, total_steps=max(total_steps, warmup + 1))
+    config = dataclasses.replace(config, optimizer=dataclasses.replace(config.optimizer, schedule=schedule))
+
+    first = next(iter(loader.epoch(0)))
+    model, optimizer, state = build(config, first)
+    checkpointer = Checkpointer(workdir / "checkpoints", keep=config.keep_checkpoints)
+    start = checkpointer.latest_step()
+    if start is not None:
+        state, _ = checkpointer.restore(start, state)
+    start = int(state.step)
+    state = jax.device_put(state, sharding.replicated(mesh))
+    step_fn = make_train_step(model, optimizer, config, mesh)
+    writer = MetricsWriter(workdir)
+    last: dict = {}
+    bar = tqdm(total=total_steps, initial=start, unit="step", disable=not config.progress, dynamic_ncols=True)
+    clock, seen = time.perf_counter(), 0
+    try:
+        step = start
+        for epoch in itertools.count(start // steps_per_epoch):
+            if step >= total_steps or (stop_after is not None and step - start >= stop_after):
+                break
+            batches = loader.epoch(epoch, start=step - epoch * steps_per_epoch)
+            for batch in batches:
+                if step >= total_steps or (stop_after is not None and step - start >= stop_after):
+                    break
+                state, metrics = step_fn(state, sharding.shard_batch(_model_batch(batch), mesh))
+                # Await each step: back-to-back sharded steps on many host devices can stall a
+                # collective's rendezvous; the wait costs little next to a step.
+                metrics = jax.device_get(jax.block_until_ready(metrics))
+                step += 1
+                seen += config.batch_size
+                if step % config.log_every == 0 or step == total_steps:
+                    rate = seen / max(time.perf_counter() - clock, 1e-9)
+                    last = {**{k: float(v) for k, v in metrics.items()}, "samples_per_s": rate, "epoch": epoch}
+                    writer.write(step, last)
+                    acc = last.get("acc/tactile_to_text", last.get("acc/image_to_text", 0.0))
+                    bar.set_postfix(loss=f"{last['loss']:.3f}", acc=f"{acc:.2f}", sps=f"{rate:.0f}")
+                    clock, seen = time.perf_counter(), 0
+                if step % config.checkpoint_every == 0 or step == total_steps:
+                    checkpointer.save(step, state, {"config": _record(config), "step": step}, {"loss": float(metrics["loss"])})
+                bar.update(1)
+            if hasattr(batches, "close"):
+                batches.close()
+    finally:
+        bar.close()
+        checkpointer.close()
+        writer.close()
+    return {**last, "step": int(state.step), "params": state.params}

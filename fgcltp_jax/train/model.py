@@ -1,0 +1,117 @@
+"""The FG-CLTP model: tactile point, tactile image and text towers projected into one space.
+
+Variants (one config field, ``ModelConfig.variant``):
+
+=================  ==================  =====================  ==========  ===========================
+variant            captions            towers aligned          regression  paper
+=================  ==================  =====================  ==========  ===========================
+``fgcltp``         numeric tokens      points, image, text     yes         FG-CLTP
+``fgcltp_notoken`` plain numbers       points, image, text     yes         "w/o token" ablation
+``cltp``           qualitative words   points, image, text     no          CLTP baseline
+``image2d``        qualitative words   image, text             no          TVL / UniTouch / AnyTouch
+=================  ==================  =====================  ==========  ===========================
+
+The regression head reads the tactile feature of the point tower (of the image tower for
+``image2d``, which has no point tower). One learnable ``logit_scale`` starts at log(1/0.07).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from fgcltp_jax.data.targets import REGRESSION_TARGETS
+from fgcltp_jax.models.heads import ProjectionHead, RegressionHead
+from fgcltp_jax.models.image_encoder import IMAGE_PRESETS, ImageEncoder
+from fgcltp_jax.models.point_encoder import POINT_PRESETS, PointEncoder
+from fgcltp_jax.models.text_minilm import MiniLMConfig, MiniLMEncoder
+from fgcltp_jax.train.losses import LOGIT_SCALE_INIT
+
+VARIANTS = ("fgcltp", "fgcltp_notoken", "cltp", "image2d")
+CAPTION_STYLE = {"fgcltp": "tokens", "fgcltp_notoken": "numbers", "cltp": "words", "image2d": "words"}
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    variant: str = "fgcltp"
+    point_preset: str = "tiny"
+    image_preset: str = "tiny"
+    image_size: tuple[int, int] = (128, 128)
+    displacement_channels: bool = False
+    embed_dim: int = 256
+    text: MiniLMConfig = MiniLMConfig()
+    bf16: bool = False
+    """Compute the towers in bfloat16 (parameters, losses and the optimizer stay float32)."""
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r}; choose from {VARIANTS}")
+        if self.point_preset not in POINT_PRESETS:
+            raise ValueError(f"unknown point preset {self.point_preset!r}; choose from {sorted(POINT_PRESETS)}")
+        if self.image_preset not in IMAGE_PRESETS:
+            raise ValueError(f"unknown image preset {self.image_preset!r}; choose from {sorted(IMAGE_PRESETS)}")
+
+    @property
+    def caption_style(self) -> str:
+        return CAPTION_STYLE[self.variant]
+
+    @property
+    def regression(self) -> bool:
+        return self.variant in ("fgcltp", "fgcltp_notoken")
+
+    @property
+    def modalities(self) -> tuple[str, ...]:
+        return ("image", "text") if self.variant == "image2d" else ("tactile", "image", "text")
+
+
+class FGCLTP(nn.Module):
+    config: ModelConfig
+
+    def setup(self):
+        c = self.config
+        dtype = jnp.bfloat16 if c.bf16 else jnp.float32
+        if "tactile" in c.modalities:
+            point = dataclasses.replace(POINT_PRESETS[c.point_preset], in_channels=6 if c.displacement_channels else 3, dtype=dtype)
+            self.point = PointEncoder(point)
+            self.proj_tactile = ProjectionHead(c.embed_dim)
+        image = dataclasses.replace(IMAGE_PRESETS[c.image_preset], image_size=tuple(c.image_size), dtype=dtype)
+        self.image = ImageEncoder(image)
+        self.proj_image = ProjectionHead(c.embed_dim)
+        self.text = MiniLMEncoder(c.text, normalize=False, dtype=dtype)
+        self.proj_text = ProjectionHead(c.embed_dim)
+        if c.regression:
+            self.regression_head = RegressionHead(len(REGRESSION_TARGETS))
+        self.logit_scale = self.param("logit_scale", lambda _: jnp.asarray(LOGIT_SCALE_INIT, jnp.float32))
+
+    def __call__(self, batch: dict) -> dict:
+        c = self.config
+        out = {"logit_scale": self.logit_scale}
+        image_feature = self.image(batch["image"]).astype(jnp.float32)
+        out["image"] = self.proj_image(image_feature)
+        text_feature = self.text(batch["input_ids"], batch["attention_mask"]).astype(jnp.float32)
+        out["text"] = self.proj_text(text_feature)
+        tactile_feature = image_feature
+        if "tactile" in c.modalities:
+            tactile_feature = self.point(batch["points"]).astype(jnp.float32)
+            out["tactile"] = self.proj_tactile(tactile_feature)
+        if c.regression:
+            out["regression"] = self.regression_head(tactile_feature)
+        out["features"] = tactile_feature
+        return out
+
+    def encode(self, batch: dict) -> jax.Array:
+        """The frozen tactile feature used by the evaluation probes (point tower; image for image2d)."""
+        if "tactile" in self.config.modalities:
+            return self.point(batch["points"]).astype(jnp.float32)
+        return self.image(batch["image"]).astype(jnp.float32)
+
+    def embed_text(self, input_ids: jax.Array, attention_mask: jax.Array) -> jax.Array:
+        return self.proj_text(self.text(input_ids, attention_mask).astype(jnp.float32))
+
+
+def text_params_path() -> str:
+    """Where the text tower's params sit in the model's tree (for loading pretrained weights)."""
+    return "text"

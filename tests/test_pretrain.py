@@ -1,0 +1,147 @@
+"""Pretraining: the loss falls, frozen weights stay put, a resumed run equals an uninterrupted one,
+and a step sharded over 8 host devices equals the single-device step."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from fgcltp_jax.data import generate as gen
+from fgcltp_jax.data.touches import TouchConfig
+from fgcltp_jax.models.text_minilm import MiniLMConfig
+from fgcltp_jax.train.loop import PretrainConfig, train
+from fgcltp_jax.train.metrics import read_metrics
+from fgcltp_jax.train.model import ModelConfig
+from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig
+
+REPO = Path(__file__).resolve().parents[1]
+TINY_TEXT = MiniLMConfig(hidden_size=32, num_layers=1, num_heads=2, intermediate_size=64, max_position=64)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pretrain") / "data"
+    gen.generate(gen.GeneratorConfig(num_samples=96, touches_per_shard=8, touch=TouchConfig(points=16_384)), root)
+    return root
+
+
+def tiny_config(data, workdir, **changes) -> PretrainConfig:
+    config = PretrainConfig(
+        data=str(data),
+        workdir=str(workdir),
+        model=ModelConfig(point_preset="tiny", image_preset="tiny", embed_dim=32, text=TINY_TEXT),
+        optimizer=OptimizerConfig(schedule=ScheduleConfig(peak_lr=1e-3, warmup_steps=6)),
+        batch_size=16,
+        epochs=20,
+        pretrained_text=False,
+        paraphrases=False,
+        log_every=1,
+        checkpoint_every=4,
+        progress=False,
+    )
+    return dataclasses.replace(config, **changes)
+
+
+def flat(params):
+    return {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_flatten_with_path(params)[0]}
+
+
+def test_loss_falls_and_frozen_weights_do_not_move(dataset, tmp_path):
+    from fgcltp_jax.train.loop import build, loader_for
+
+    config = tiny_config(dataset, tmp_path / "run", max_steps=48)
+    first = next(iter(loader_for(config).epoch(0)))
+    _, _, initial = build(config, first)
+    before = flat(initial.params)
+    result = train(config)
+    after = flat(result["params"])
+    losses = [m["loss"] for m in read_metrics(tmp_path / "run")]
+    assert len(losses) == 48
+    assert np.mean(losses[-6:]) < 0.95 * np.mean(losses[:6])
+    text = [k for k in before if k.startswith("['text']")]
+    numeric = [k for k in text if "numeric" in k]
+    assert numeric and len(text) > len(numeric)
+    for k in text:
+        if k in numeric:
+            assert not np.array_equal(before[k], after[k]), k
+        else:
+            assert np.array_equal(before[k], after[k]), k
+    point = [k for k in before if k.startswith("['point']")]
+    assert point and all(not np.array_equal(before[k], after[k]) for k in point if k.endswith("['kernel']"))
+    assert (tmp_path / "run" / "tb").is_dir()
+
+
+def test_resume_gives_the_same_parameters(dataset, tmp_path):
+    whole = train(tiny_config(dataset, tmp_path / "whole", max_steps=10))
+    # Killed after 7 steps (mid-epoch, three steps past its last checkpoint), then run again.
+    train(tiny_config(dataset, tmp_path / "split", max_steps=10), stop_after=7)
+    resumed = train(tiny_config(dataset, tmp_path / "split", max_steps=10))
+    assert resumed["step"] == whole["step"] == 10
+    a, b = flat(whole["params"]), flat(resumed["params"])
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
+
+
+@pytest.mark.parametrize("variant", ["cltp", "image2d", "fgcltp_notoken"])
+def test_every_variant_trains(dataset, tmp_path, variant):
+    config = tiny_config(dataset, tmp_path / variant, max_steps=2, model=dataclasses.replace(tiny_config(dataset, tmp_path).model, variant=variant))
+    result = train(config)
+    assert result["step"] == 2 and np.isfinite(result["loss"])
+    assert ("regression" in result) == config.model.regression
+
+
+SHARDED = textwrap.dedent(
+    """
+    import os, sys, dataclasses
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
+    os.environ["JAX_PLATFORMS"] = "cpu"
+    import jax, numpy as np
+    sys.path.insert(0, {repo!r})
+    from tests.test_pretrain import tiny_config
+    from fgcltp_jax.train import loop, sharding
+    config = tiny_config({data!r}, {work!r})
+    batch = next(iter(loop.loader_for(config).epoch(0)))
+    batch = loop._model_batch(batch)
+    results = []
+    for devices in (jax.devices()[:1], jax.devices()):
+        mesh = sharding.make_mesh(devices)
+        model, optimizer, state = loop.build(config, batch)
+        state = jax.device_put(state, sharding.replicated(mesh))
+        step = loop.make_train_step(model, optimizer, config, mesh)
+        state, metrics = step(state, sharding.shard_batch(batch, mesh))
+        jax.block_until_ready(state)
+        results.append((jax.device_get(state.params), float(metrics["loss"])))
+    (p1, l1), (p8, l8) = results
+    assert len(jax.devices()) == 8
+    assert abs(l1 - l8) < 1e-4 * max(1.0, abs(l1)), (l1, l8)
+    for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p8)):
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
+    print("SHARDED-OK", l1, l8)
+    """
+)
+
+
+def test_step_sharded_over_8_host_devices_equals_one_device(dataset, tmp_path):
+    script = SHARDED.format(repo=str(REPO), data=str(dataset), work=str(tmp_path / "sharded"))
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    # Its own process (the device count is fixed when JAX starts) with a hard time limit, so a stalled
+    # collective can fail this test but never hang the suite.
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600, env=env, cwd=REPO)
+    assert proc.returncode == 0 and "SHARDED-OK" in proc.stdout, proc.stdout[-2000:] + proc.stderr[-4000:]
+
+
+def test_sweep_sets_nested_fields():
+    from experiments.sweep import set_field
+
+    config = set_field(PretrainConfig(), "model.variant", "cltp")
+    config = set_field(config, "optimizer.schedule.peak_lr", "3e-4")
+    config = set_field(config, "max_steps", "12")
+    assert config.model.variant == "cltp" and config.optimizer.schedule.peak_lr == 3e-4 and config.max_steps == 12
+    with pytest.raises(KeyError, match="no field"):
+        set_field(config, "model.nope", "1")
