@@ -29,18 +29,43 @@ Definitions (sensor frame: x right, y up on the face, z out of the gel; angles i
   and the contact grid the image is rendered from (e.g. an M3 thread, 0.5 mm pitch, on gelstereo2's
   0.41 mm grid), or the texture is untagged ("unknown"). "smooth" is always decidable.
 * ``wrench``: force (N) and torque (N mm) on the sensor, from the simulation.
+
+Classes (probes, zero-shot, the qualitative captions; ``classes``):
+
+=========  =====================================================================  ==========
+task       classes                                                                valid when
+=========  =====================================================================  ==========
+depth      light < 0.5 mm <= shallow < 1.2 <= moderate < 2.2 <= deep               always
+area       tiny < 0.02 <= small < 0.06 <= medium < 0.15 <= large (face fraction)   always
+position   the 3 x 3 ``position_region`` (0 upper left ... 8 lower right)          contact
+slide      8 sectors of 45 degrees centred on 0 (+x), 45, ..., 315                 slide valid
+twist      clockwise, counter-clockwise                                            twist valid
+shape      ``vocab.SHAPE_CLASSES``                                                 always
+texture    ``vocab.TEXTURE_CLASSES``                                               texture_valid
+=========  =====================================================================  ==========
+
+The depth and area cut points sit near the quartiles of the default generator's contacts (median
+depth 0.8 mm; median area 0.04, 90 % below 0.21).
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from fgcltp_jax.objects.textures import Texture, resolvable_by
 from fgcltp_jax.sensor import heightfield
 from fgcltp_jax.sensor.profiles import SensorProfile
 
+DEPTH_CLASSES = ("light", "shallow", "moderate", "deep")
+DEPTH_CUTS_MM = (0.5, 1.2, 2.2)
+AREA_CLASSES = ("tiny", "small", "medium", "large")
+AREA_CUTS = (0.02, 0.06, 0.15)
+SLIDE_CLASSES = ("right", "upper right", "up", "upper left", "left", "lower left", "down", "lower right")
+TWIST_CLASSES = ("clockwise", "counter-clockwise")
+REGION_CLASSES = ("upper left", "top", "upper right", "left", "centre", "right", "lower left", "bottom", "lower right")
 AXIS_RATIO_MIN = 2.0
 MIN_AXIS_MARKERS = 4
 SLIDE_MIN_MM = 0.05
@@ -154,3 +179,33 @@ def compute(profile: SensorProfile, marker_displacement: jax.Array, contact_mask
         twist_valid=twist_valid,
         wrench=wrench,
     )
+
+
+def bin_index(value, cuts) -> np.ndarray:
+    """Class of ``value`` under increasing ``cuts`` (value < cuts[0] is class 0)."""
+    return np.searchsorted(np.asarray(cuts, np.float64), np.asarray(value, np.float64), side="right").astype(np.int64)
+
+
+def slide_sector(slide_deg) -> np.ndarray:
+    """8 sectors of 45 degrees centred on 0, 45, ..., 315 (0 = +x)."""
+    return (np.floor((np.mod(np.asarray(slide_deg, np.float64), 360.0) + 22.5) / 45.0).astype(np.int64)) % 8
+
+
+def classes(sample) -> dict[str, tuple[np.ndarray, np.ndarray, tuple[str, ...]]]:
+    """Per task: (class index (N,), valid (N,), class names), from stored label fields (numpy)."""
+    from fgcltp_jax.data import vocab
+
+    n = np.asarray(sample["depth"]).shape
+    always = np.ones(n, bool)
+    slide_valid = np.asarray(sample["slide_valid"], bool)
+    twist_valid = np.asarray(sample["twist_valid"], bool)
+    position_valid = np.asarray(sample["position_valid"], bool)
+    return {
+        "shape": (np.asarray(sample["shape"], np.int64), always, vocab.SHAPE_CLASSES),
+        "texture": (np.asarray(sample["texture"], np.int64), np.asarray(sample["texture_valid"], bool), vocab.TEXTURE_CLASSES),
+        "depth": (bin_index(sample["depth"], DEPTH_CUTS_MM), always, DEPTH_CLASSES),
+        "area": (bin_index(sample["area"], AREA_CUTS), always, AREA_CLASSES),
+        "position": (np.where(position_valid, np.asarray(sample["position_region"], np.int64), -1), position_valid, REGION_CLASSES),
+        "slide": (np.where(slide_valid, slide_sector(np.nan_to_num(np.asarray(sample["slide_deg"], np.float64))), -1), slide_valid, SLIDE_CLASSES),
+        "twist": (np.where(twist_valid, (np.asarray(sample["twist_sign"]) > 0).astype(np.int64), -1), twist_valid, TWIST_CLASSES),
+    }

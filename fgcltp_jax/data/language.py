@@ -74,20 +74,19 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from fgcltp_jax.data import numeric_tokens, vocab
+from fgcltp_jax.data import labels, numeric_tokens, vocab
 
 STYLES: tuple[str, ...] = ("tokens", "numbers", "words")
 
 # --------------------------------------------------------------------------------------- vocabularies
 
 # (exclusive upper bound, category, adverb) on the bin value.
-DEPTH_CUTS: tuple[tuple[float, str, str], ...] = (
-    (0.5, "light", "lightly"), (1.2, "shallow", "shallowly"), (2.2, "moderate", "moderately"), (math.inf, "deep", "deeply"),
+# The cut points and class names are the label module's (``labels.DEPTH_CUTS_MM``, ``labels.AREA_CUTS``).
+DEPTH_CUTS: tuple[tuple[float, str, str], ...] = tuple(
+    zip((*labels.DEPTH_CUTS_MM, math.inf), labels.DEPTH_CLASSES, ("lightly", "shallowly", "moderately", "deeply"))
 )
-AREA_CUTS: tuple[tuple[float, str], ...] = ((0.02, "tiny"), (0.06, "small"), (0.15, "medium"), (math.inf, "large"))
-REGION_WORDS: tuple[str, ...] = (
-    "upper left", "top", "upper right", "left", "centre", "right", "lower left", "bottom", "lower right",
-)
+AREA_CUTS: tuple[tuple[float, str], ...] = tuple(zip((*labels.AREA_CUTS, math.inf), labels.AREA_CLASSES))
+REGION_WORDS: tuple[str, ...] = labels.REGION_CLASSES
 AXIS_WORDS: tuple[str, ...] = ("horizontal", "rising diagonal", "vertical", "falling diagonal")  # centred on 0, 45, 90, 135
 SLIDE_WORDS: tuple[str, ...] = ("right", "upper right", "up", "upper left", "left", "lower left", "down", "lower right")
 _SLIDE_PHRASES: dict[str, str] = {w: ("upwards" if w == "up" else "downwards" if w == "down" else f"to the {w}") for w in SLIDE_WORDS}
