@@ -101,3 +101,14 @@ def test_command_lines(tiny, tmp_path, capsys):
 
     assert verify_main(["verify", str(out)]) == 0
     assert "ok" in capsys.readouterr().out
+
+
+def test_real_proxy_dataset_has_the_same_touches_and_labels(tiny, tmp_path):
+    root, clean = tiny
+    proxy = gen.generate(dataclasses.replace(TINY, real_proxy=True), tmp_path / "proxy")
+    for name in ("depth", "area", "object", "motion_depth", "axis_valid"):
+        np.testing.assert_array_equal(proxy.field(name), clean.field(name))
+    markers = proxy.field("markers")
+    lost = np.isnan(markers).any(axis=-1)
+    assert 0 < lost.mean() < 0.1  # the tracker loses a few markers
+    assert not np.allclose(markers[~lost], clean.field("markers")[~lost])

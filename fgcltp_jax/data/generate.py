@@ -23,7 +23,7 @@ from fgcltp_jax.data import labels as label_rules
 from fgcltp_jax.data import store, vocab
 from fgcltp_jax.data.touches import PRIMITIVES, TouchConfig, plan_touch
 from fgcltp_jax.objects.library import TactileObject, build_library
-from fgcltp_jax.sensor import heightfield, model
+from fgcltp_jax.sensor import heightfield, model, real_proxy
 from fgcltp_jax.sensor.profiles import SensorProfile, get_profile
 
 GENERATOR_VERSION = 1
@@ -43,6 +43,10 @@ class GeneratorConfig:
     """Hold out whole objects instead of touches."""
     mesh_folder: str | None = None
     """A folder of STL/OBJ/PLY meshes to touch instead of the built-in library."""
+    real_proxy: bool = False
+    """Store the real-proxy perturbation of every reading (markers lost as NaN, noise, stiffening,
+    calibration and lighting errors; ``sensor.real_proxy``) instead of the clean one. Labels stay those
+    of the clean reading, and the same seed gives the same touches as the clean dataset."""
     touch: TouchConfig = TouchConfig()
 
     def __post_init__(self):
@@ -119,7 +123,7 @@ def fields(profile: SensorProfile) -> list[store.FieldSpec]:
 
 
 @functools.lru_cache(maxsize=8)
-def _simulate_fn(profile: SensorProfile, margin: int):
+def _simulate_fn(profile: SensorProfile, margin: int, proxy: bool = False):
     """Jitted: surface points of B touches + their (B, T) motions -> readings and labels, (B, T, ...)."""
 
     def one_touch(points, motions):
@@ -128,11 +132,18 @@ def _simulate_fn(profile: SensorProfile, margin: int):
         labels = jax.vmap(lambda r: label_rules.compute(profile, r.marker_displacement, r.contact_mask, r.wrench))(readings)
         return readings, labels
 
-    def run(points, motions):
+    def perturbed(readings, keys):
+        seen = jax.vmap(lambda r, k: real_proxy.perturb(profile, r, k))(readings, keys)
+        return readings.replace(markers=seen.markers, image=seen.image, wrench=seen.wrench)
+
+    def run(points, motions, keys=None):
         # As many touches per vectorised chunk as the sensor's default chunk has frames.
         chunk = model.default_chunk()
         touches = None if chunk is None else max(1, chunk // motions.depth.shape[1])
-        return model.chunked(lambda pm: one_touch(*pm), (points, motions), touches)
+        readings, labels = model.chunked(lambda pm: one_touch(*pm), (points, motions), touches)
+        if proxy:
+            readings = jax.vmap(perturbed)(readings, keys)
+        return readings, labels
 
     return jax.jit(run)
 
@@ -169,7 +180,10 @@ def make_shard(
     splits = [p[2] for p in planned]
     points = np.stack([p.points for p in plans])
     motions = jax.tree.map(lambda *x: jnp.stack(x), *[p.motion for p in plans])
-    readings, labels = _simulate_fn(profile, config.touch.margin_cells(profile))(jnp.asarray(points), motions)
+    simulate = _simulate_fn(profile, config.touch.margin_cells(profile), config.real_proxy)
+    # The proxy's noise has its own seed stream, apart from the touches'.
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(config.seed ^ 0x5EA1), index), touches * frames).reshape(touches, frames)
+    readings, labels = simulate(jnp.asarray(points), motions, keys)
 
     def flat(x):
         x = np.asarray(x)
