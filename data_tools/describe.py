@@ -1,0 +1,103 @@
+"""Describe a touch with a trained run: a dataset sample or a real marker-cloud file.
+
+    python -m data_tools.describe --workdir RUN --data DATASET [--index 5 | --cloud FILE [--rest FILE]] [--style S]
+
+The run's model config is read from its latest checkpoint's JSON record (the training config as a
+dict; ``train.checkpoints``). ``--index`` (default 0) describes that global sample of DATASET and
+prints its true base description next to the decoded one; ``--cloud`` describes a marker cloud
+(``data.real_clouds``: .npy, .txt/.csv or a Tac3D frame; ``--rest`` gives a plain cloud's rest frame).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def read_record(workdir: str | Path) -> dict:
+    """The latest checkpoint's JSON record ({"config": ..., "step": ...})."""
+    import orbax.checkpoint as ocp
+
+    from fgcltp_jax.train.checkpoints import Checkpointer
+
+    ckpt = Checkpointer(Path(workdir) / "checkpoints")
+    try:
+        step = ckpt.latest_step()
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint in {workdir}/checkpoints: train the run first")
+        return ckpt.manager.restore(step, args=ocp.args.Composite(record=ocp.args.JsonRestore()))["record"]
+    finally:
+        ckpt.close()
+
+
+def model_config(record_config: dict):
+    """``ModelConfig`` from the record's ``config["model"]`` dict (unknown keys ignored)."""
+    from fgcltp_jax.models.text_minilm import MiniLMConfig
+    from fgcltp_jax.train.model import ModelConfig
+
+    m = dict(record_config.get("model", {}))
+    fields = {f.name for f in dataclasses.fields(ModelConfig)}
+    kw = {k: v for k, v in m.items() if k in fields}
+    if isinstance(kw.get("text"), dict):
+        tf = {f.name for f in dataclasses.fields(MiniLMConfig)}
+        kw["text"] = MiniLMConfig(**{k: v for k, v in kw["text"].items() if k in tf})
+    if "image_size" in kw:
+        kw["image_size"] = tuple(int(s) for s in kw["image_size"])
+    return ModelConfig(**kw)
+
+
+def pretrain_config(workdir: str, data: str):
+    from fgcltp_jax.train.loop import PretrainConfig
+
+    rec = read_record(workdir)["config"]
+    keep = {k: rec[k] for k in ("batch_size", "seed") if k in rec}
+    return PretrainConfig(data=str(data), workdir=str(workdir), model=model_config(rec), pretrained_text=False,
+                          paraphrases=False, progress=False, **keep)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m data_tools.describe", description=__doc__.split("\n")[0])
+    parser.add_argument("--workdir", required=True, help="the trained run's folder")
+    parser.add_argument("--data", required=True, help="dataset folder (the model is built on its batches)")
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--index", type=int, default=None, help="global sample index of DATASET (default 0)")
+    group.add_argument("--cloud", default=None, help="marker-cloud file (.npy, .txt, .csv, Tac3D)")
+    parser.add_argument("--rest", default=None, help="rest frame of a plain --cloud")
+    parser.add_argument("--style", default=None, choices=("tokens", "numbers", "words"))
+    args = parser.parse_args(argv)
+
+    from fgcltp_jax.data import language, real_clouds
+    from fgcltp_jax.eval.describe import describe_touch
+    from fgcltp_jax.eval.features import eval_loader, trained
+
+    config = pretrain_config(args.workdir, args.data)
+    model, params = trained(config)
+    style = args.style or config.model.caption_style
+    loader = eval_loader(config, args.data, "all", batch_size=1)
+    tokenizer = loader.tokenizer
+    if args.cloud is not None:
+        rest, deformed = real_clouds.load_frame(args.cloud, args.rest)
+        points = real_clouds.to_unified(rest, deformed, displacement_channels=config.model.displacement_channels)
+        if "tactile" not in config.model.modalities:
+            raise SystemExit(f"variant {config.model.variant!r} has no point tower: it cannot read a marker cloud")
+        text, slots = describe_touch(model, params, tokenizer, {"points": points[None].astype(np.float32)}, style)
+        print(f"cloud: {args.cloud} ({rest.shape[0]} markers)")
+    else:
+        index = 0 if args.index is None else args.index
+        if index not in set(loader.indices.tolist()):
+            raise SystemExit(f"{args.data}: no sample {index} (0-{int(loader.indices.max())})")
+        batch = loader._build_batch(np.asarray([index], np.int64), 0)
+        text, slots = describe_touch(model, params, tokenizer, batch, style)
+        sample = {k: np.asarray(batch[k])[0] for k in language.REQUIRED_KEYS}
+        print(f"sample {index}")
+        print(f"true:      {language.describe(sample, style, loader.image_size)}")
+    print(f"described: {text}")
+    print("slots:", json.dumps({k: v for k, v in slots.items() if k != "scores"}))
+
+
+if __name__ == "__main__":
+    main()

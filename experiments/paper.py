@@ -1,0 +1,238 @@
+"""The paper's evaluation, end to end: data, the four pretrained variants, every evaluation, tables.
+
+    python -m experiments.paper [cpu-small | gpu-full] [--out DIR] [--pretrain.batch-size 64] ...
+
+Stages, each written to OUT and reused when run again (delete a stage's output to redo it):
+1. data: a gelstereo2 dataset (the source), its real-proxy twin (the same touches, perturbed
+   observations) and a dmtac dataset (another sensor, never seen in training);
+2. pretraining of fgcltp, fgcltp_notoken, cltp and image2d on the source;
+3. per variant: linear probes (Fig. 5), MLP regression (Table II), zero-shot classification;
+4. cross-sensor transfer of the fgcltp encoder (Table III): probes fitted on the source and applied
+   unchanged to the real-proxy and dmtac test sets, probes fitted on each target for reference;
+5. the report: markdown and CSV tables, PNG plots, ``results.json`` with every number; it ends by
+   printing the tables and describing one touch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fgcltp_jax.cli import parse_with_presets
+from fgcltp_jax.data.generate import GeneratorConfig, generate
+from fgcltp_jax.eval import features as feats
+from fgcltp_jax.eval import report
+from fgcltp_jax.train.loop import PretrainConfig, train
+from fgcltp_jax.train.model import VARIANTS, ModelConfig
+from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig
+
+PROBE_TASKS = ("shape", "texture", "depth", "area", "position", "slide", "twist")
+REGRESSION_QUANTITIES = ("depth", "position", "area", "axis", "slide")
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperConfig:
+    out: Path = Path("outputs/paper/cpu-small")
+    source_samples: int = 2304
+    """Frames of the gelstereo2 source dataset (and of its real-proxy twin)."""
+    target_samples: int = 768
+    """Frames of the dmtac dataset."""
+    touches_per_shard: int = 32
+    variants: tuple[str, ...] = VARIANTS
+    pretrain: PretrainConfig = PretrainConfig(
+        model=ModelConfig(point_preset="tiny", image_preset="tiny", embed_dim=128),
+        optimizer=OptimizerConfig(schedule=ScheduleConfig(peak_lr=1e-3, warmup_steps=10)),
+        batch_size=32,
+        epochs=1,
+        log_every=10,
+        checkpoint_every=100,
+    )
+    eval_batch: int = 64
+    seed: int = 0
+
+
+PRESETS = {
+    "cpu-small": PaperConfig(),
+    "gpu-full": PaperConfig(
+        out=Path("outputs/paper/gpu-full"),
+        source_samples=100_000,
+        target_samples=20_000,
+        touches_per_shard=512,
+        pretrain=PretrainConfig(
+            model=ModelConfig(point_preset="base", image_preset="base", embed_dim=512, bf16=True),
+            optimizer=OptimizerConfig(schedule=ScheduleConfig(peak_lr=5e-4, warmup_steps=500)),
+            batch_size=256,
+            epochs=10,
+            log_every=50,
+            checkpoint_every=1000,
+        ),
+        eval_batch=512,
+    ),
+}
+
+
+def _stage(path: Path, fn):
+    """Run ``fn`` unless ``path`` (its JSON result) exists; return the result."""
+    if path.exists():
+        print(f"  reusing {path}")
+        return json.loads(path.read_text())
+    start = time.perf_counter()
+    result = fn()
+    result = {**result, "seconds": round(time.perf_counter() - start, 1)}
+    report.write_json(result, path)
+    return json.loads(path.read_text())
+
+
+def datasets(config: PaperConfig) -> dict[str, Path]:
+    root = config.out / "data"
+    specs = {
+        "gelstereo2": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.seed),
+        "gelstereo2_proxy": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.seed, real_proxy=True),
+        "dmtac": GeneratorConfig(profile="dmtac", num_samples=config.target_samples, touches_per_shard=config.touches_per_shard, seed=config.seed + 1),
+    }
+    for name, spec in specs.items():
+        print(f"[data] {name}: {spec.num_samples} samples")
+        generate(spec, root / name)  # resumes; a finished dataset returns at once
+    return {name: root / name for name in specs}
+
+
+def run_config(config: PaperConfig, variant: str, data: Path) -> PretrainConfig:
+    model = dataclasses.replace(config.pretrain.model, variant=variant)
+    return dataclasses.replace(config.pretrain, data=str(data), workdir=str(config.out / "runs" / variant), model=model, seed=config.seed)
+
+
+def _features(config: PaperConfig, run: PretrainConfig, model, params, data: Path, split: str):
+    return feats.extract(model, params, feats.eval_loader(run, str(data), split, batch_size=config.eval_batch))
+
+
+def evaluate_variant(config: PaperConfig, variant: str, data: dict[str, Path]) -> dict:
+    from fgcltp_jax.eval import probes, regression, zero_shot
+    from fgcltp_jax.models.tokenizer import TextTokenizer
+
+    run = run_config(config, variant, data["gelstereo2"])
+    model, params = feats.trained(run)
+    train_f = _features(config, run, model, params, data["gelstereo2"], "train")
+    test_f = _features(config, run, model, params, data["gelstereo2"], "test")
+    probe = probes.probe_all(train_f, test_f, tasks=PROBE_TASKS)
+    probe.pop("_probes", None)
+    reg = regression.evaluate_regression(regression.fit_regressor(train_f, seed=config.seed), test_f)
+    loader = feats.eval_loader(run, str(data["gelstereo2"]), "test", batch_size=config.eval_batch)
+    zs = zero_shot.zero_shot(model, params, loader, TextTokenizer.from_pretrained(), run.model.caption_style)
+    return {"probes": probe, "regression": reg, "zero_shot": zs}
+
+
+def evaluate_transfer(config: PaperConfig, data: dict[str, Path]) -> dict:
+    from fgcltp_jax.eval import probes
+
+    run = run_config(config, "fgcltp", data["gelstereo2"])
+    model, params = feats.trained(run)
+    source_train = _features(config, run, model, params, data["gelstereo2"], "train")
+    source_test = _features(config, run, model, params, data["gelstereo2"], "test")
+    fitted = probes.fit_probes(source_train, tasks=PROBE_TASKS)
+    out = {"gelstereo2": {"transfer": probes.evaluate_probes(fitted, source_test)}}
+    for target in ("gelstereo2_proxy", "dmtac"):
+        t_train = _features(config, run, model, params, data[target], "train")
+        t_test = _features(config, run, model, params, data[target], "test")
+        out[target] = {
+            "transfer": probes.evaluate_probes(fitted, t_test),
+            "target_fitted": probes.evaluate_probes(probes.fit_probes(t_train, tasks=PROBE_TASKS), t_test),
+        }
+    src = out["gelstereo2"]["transfer"]["average"]["accuracy"]
+    out["sim_to_real_gap"] = src - out["gelstereo2_proxy"]["transfer"]["average"]["accuracy"]
+    out["cross_sensor_gap"] = src - out["dmtac"]["transfer"]["average"]["accuracy"]
+    return out
+
+
+def _avg(result: dict):
+    avg = result.get("average")
+    return avg.get("accuracy") if isinstance(avg, dict) else avg
+
+
+def write_report(config: PaperConfig, results: dict) -> str:
+    out = config.out / "report"
+    variants = [v for v in config.variants if v in results["variants"]]
+    texts = []
+    # Fig. 5: probe accuracy per task and method.
+    rows = [[v, *[results["variants"][v]["probes"].get(t, {}).get("accuracy") for t in PROBE_TASKS], _avg(results["variants"][v]["probes"])] for v in variants]
+    texts.append(report.write_table(rows, ["method", *PROBE_TASKS, "average"], out / "fig5_classification", "Contact-state classification, linear-probe accuracy (Fig. 5)"))
+    report.plot_bars({v: {t: results["variants"][v]["probes"].get(t, {}).get("accuracy", np.nan) for t in PROBE_TASKS} for v in variants}, out / "fig5_classification.png", "Linear-probe accuracy", "accuracy")
+    # Table II: regression.
+    header = ["method"] + [f"{q} {m}" for q in REGRESSION_QUANTITIES for m in ("MAE", "RMSE", "R2")] + ["avg MAE", "avg RMSE", "avg R2"]
+    rows = []
+    for v in variants:
+        r = results["variants"][v]["regression"]
+        rows.append([v, *[r.get(q, {}).get(m.lower() if m != "R2" else "r2") for q in REGRESSION_QUANTITIES for m in ("MAE", "RMSE", "R2")],
+                     r.get("macro", {}).get("mae"), r.get("macro", {}).get("rmse"), r.get("macro", {}).get("r2")])
+    texts.append(report.write_table(rows, header, out / "table2_regression", "Contact-state regression on normalised targets (Table II)"))
+    # Zero-shot.
+    rows = [[v, *[results["variants"][v]["zero_shot"].get(t, {}).get("accuracy") for t in PROBE_TASKS], _avg(results["variants"][v]["zero_shot"])] for v in variants]
+    texts.append(report.write_table(rows, ["method", *PROBE_TASKS, "average"], out / "zero_shot", "Zero-shot classification from text prompts"))
+    # Table III: transfer.
+    if "transfer" in results:
+        tr = results["transfer"]
+        rows = []
+        for domain, label in (("gelstereo2", "gelstereo2 (source)"), ("gelstereo2_proxy", "gelstereo2 real-proxy"), ("dmtac", "dmtac (unseen sensor)")):
+            for kind in ("transfer", "target_fitted"):
+                if kind in tr.get(domain, {}):
+                    res = tr[domain][kind]
+                    rows.append([label, "source probes" if kind == "transfer" else "target probes", *[res.get(t, {}).get("accuracy") for t in PROBE_TASKS], _avg(res)])
+        texts.append(report.write_table(rows, ["domain", "probes", *PROBE_TASKS, "average"], out / "table3_transfer", "Cross-sensor transfer of the fgcltp encoder (Table III)"))
+        report.plot_bars({d: {t: tr[d]["transfer"].get(t, {}).get("accuracy", np.nan) for t in PROBE_TASKS} for d in ("gelstereo2", "gelstereo2_proxy", "dmtac")}, out / "table3_transfer.png", "Source-fitted probes across domains", "accuracy")
+    for v in variants:
+        p = results["variants"][v]["probes"]
+        for task in ("shape", "depth"):
+            if "confusion" in p.get(task, {}):
+                report.plot_confusion(np.asarray(p[task]["confusion"]), p[task]["classes"], out / f"confusion_{v}_{task}.png", f"{v}: {task}")
+        reg = results["variants"][v]["regression"]
+        pairs = {q: (np.ravel(reg[q]["truth"]), np.ravel(reg[q]["prediction"])) for q in ("depth", "area") if reg.get(q, {}).get("n", 0)}
+        if pairs:
+            report.plot_scatter(pairs, out / f"regression_{v}.png", f"{v}: regression (normalised targets)")
+    report.write_json(results, out / "results.json")
+    return "\n".join(texts)
+
+
+def describe_one(config: PaperConfig, data: dict[str, Path]) -> str:
+    from fgcltp_jax.data import language, store
+    from fgcltp_jax.eval.describe import describe_touch
+    from fgcltp_jax.models.tokenizer import TextTokenizer
+
+    run = run_config(config, "fgcltp", data["gelstereo2"])
+    model, params = feats.trained(run)
+    loader = feats.eval_loader(run, str(data["gelstereo2"]), "test", batch_size=8)
+    batch = next(iter(loader.epoch(0)))
+    sentence, _ = describe_touch(model, params, TextTokenizer.from_pretrained(), {k: v[:1] for k, v in batch.items()})
+    dataset = store.open_dataset(data["gelstereo2"])
+    truth = language.describe_sample(dataset[int(batch["index"][0])], "tokens", tuple(dataset.metadata["profile"]["image_size"]))
+    return f"touch {int(batch['index'][0])}:\n  decoded: {sentence}\n  truth:   {truth}"
+
+
+def run(config: PaperConfig) -> dict:
+    config.out.mkdir(parents=True, exist_ok=True)
+    data = datasets(config)
+    results: dict = {"variants": {}}
+    for variant in config.variants:
+        print(f"[pretrain] {variant}")
+        train(run_config(config, variant, data["gelstereo2"]))
+        print(f"[evaluate] {variant}")
+        results["variants"][variant] = _stage(config.out / "eval" / f"{variant}.json", lambda v=variant: evaluate_variant(config, v, data))
+    if "fgcltp" in config.variants:
+        print("[transfer] fgcltp")
+        results["transfer"] = _stage(config.out / "eval" / "transfer.json", lambda: evaluate_transfer(config, data))
+    tables = write_report(config, results)
+    print(tables)
+    if "fgcltp" in config.variants:
+        print(describe_one(config, data))
+    print(f"report: {config.out / 'report'}")
+    return results
+
+
+def main(argv: list[str] | None = None) -> None:
+    run(parse_with_presets(PaperConfig, PRESETS, "cpu-small", argv, __doc__))
+
+
+if __name__ == "__main__":
+    main()

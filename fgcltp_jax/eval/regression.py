@@ -1,0 +1,217 @@
+"""Regression of contact quantities from frozen features (paper Table II).
+
+A light MLP (Dense 256, GELU, Dense K, sigmoid) on standardised frozen features predicts the K
+normalised targets of ``data.targets`` (all in [0, 1]); it is trained with a masked MSE (entries
+whose ``target_valid`` is False contribute nothing), adam, full-batch or minibatch, the whole
+loop one jitted ``lax.scan``, seeded.
+
+API
+---
+* :func:`fit_regressor` ``(train, *, steps=1000, lr=3e-3, hidden=256, batch_size=None,
+  weight_decay=0.0, seed=0, image_size=None) -> Regressor``; ``Regressor.predict(x) -> (N, K)``.
+* :func:`evaluate_regression` ``(reg, test, *, image_size=None) -> dict``.
+* :func:`circular_error` ``(pred_deg, true_deg, period) -> normalised error in [0, 1]``.
+
+Targets come from the dict's ``targets`` / ``target_valid`` (as ``eval.features.extract`` stores
+them); where absent they are computed with ``targets.targets_from_labels(dict, image_size)``.
+
+Metrics (all on targets normalised to [0, 1]; only valid samples of each quantity count):
+
+* ``depth`` (depth / 4 mm, clipped), ``area`` (as is), ``position`` (u / W and v / H pooled, valid
+  where both are): error e = prediction - truth; MAE = mean |e|, RMSE = sqrt(mean e^2),
+  R^2 = 1 - sum e^2 / sum (t - mean t)^2. For position the sums run over both coordinates, each
+  centred on its own mean (variance-weighted pooled R^2).
+* ``axis`` (period 180) and ``slide`` (period 360): the predicted (cos, sin) target pair is decoded
+  to an angle (``targets.decode_targets``); the error is circular,
+  ``e = min(|d|, P - |d|) / (P / 2)`` with ``d = (pred - truth) mod P``, so e in [0, 1] (axis
+  179 vs 1 deg: 2 / 90; slide 359 vs 1 deg: 2 / 180). MAE = mean e, RMSE = sqrt(mean e^2),
+  R^2 = 1 - sum e^2 / sum c^2 where c is the same normalised circular distance of each true angle
+  from the circular mean of the true angles (for the axis the mean of the doubled angles, halved).
+* R^2 is NaN where the truth has no spread; a quantity with no valid sample has ``n = 0`` and NaN
+  metrics. ``result["macro"]`` = NaN-ignoring means of MAE, RMSE and R^2 over the five quantities.
+
+``result[q]`` = ``{"mae", "rmse", "r2", "n", "truth", "prediction", "error"}``: truth / prediction
+in normalised units ((n, 2) for position) except the angles, which are in degrees; ``error`` is the
+normalised per-sample error (absolute, pooled (n, 2) for position).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Mapping, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from fgcltp_jax.data import targets as targets_lib
+from fgcltp_jax.data.targets import NUM_TARGETS, TARGET_INDEX
+
+QUANTITIES: tuple[str, ...] = ("depth", "position", "area", "axis", "slide")
+_LINEAR = {"depth": ("depth",), "area": ("area",), "position": ("pos_x", "pos_y")}
+_ANGULAR = {"axis": ("axis_cos", "axis_sin", "axis_deg", 180.0), "slide": ("slide_cos", "slide_sin", "slide_deg", 360.0)}
+_STD_FLOOR = 1e-6
+
+
+class MLPHead(nn.Module):
+    hidden: int = 256
+    outputs: int = NUM_TARGETS
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.gelu(nn.Dense(self.hidden)(x))
+        return nn.sigmoid(nn.Dense(self.outputs)(x))
+
+
+@dataclasses.dataclass(frozen=True)
+class Regressor:
+    head: MLPHead
+    params: dict
+    mean: np.ndarray
+    std: np.ndarray
+
+    def predict(self, x) -> np.ndarray:
+        x = np.asarray(x, np.float32)
+        if x.ndim != 2 or x.shape[1] != self.mean.shape[0]:
+            raise ValueError(f"regressor expects features (N, {self.mean.shape[0]}), got {x.shape}")
+        return np.asarray(_apply_fn(self.head)(self.params, jnp.asarray((x - self.mean) / self.std)))
+
+
+@functools.lru_cache(maxsize=8)
+def _apply_fn(head: MLPHead):
+    return jax.jit(lambda params, x: head.apply({"params": params}, x))
+
+
+def targets_of(sample: Mapping[str, np.ndarray], image_size: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(targets (N, K), valid (N, K))`` of a feature dict."""
+    if "targets" in sample and "target_valid" in sample:
+        t = np.asarray(sample["targets"], np.float32)
+        v = np.asarray(sample["target_valid"], bool) & np.isfinite(t)
+        return np.where(v, t, 0.0).astype(np.float32), v
+    if image_size is None:
+        raise KeyError("the dict has no 'targets'/'target_valid': pass image_size to compute them from the labels")
+    return targets_lib.targets_from_labels(sample, image_size)
+
+
+@functools.lru_cache(maxsize=16)
+def _train_fn(head: MLPHead, steps: int, lr: float, weight_decay: float, batch_size: int | None):
+    opt = optax.adamw(lr, weight_decay=weight_decay) if weight_decay > 0 else optax.adam(lr)
+
+    def loss_fn(params, x, t, v):
+        p = head.apply({"params": params}, x)
+        return jnp.sum(v * (p - t) ** 2) / jnp.maximum(jnp.sum(v), 1.0)
+
+    @jax.jit
+    def train(params, x, t, v, key):
+        n = x.shape[0]
+
+        def step(carry, k):
+            params, state = carry
+            if batch_size is None:
+                xb, tb, vb = x, t, v
+            else:
+                idx = jax.random.randint(k, (batch_size,), 0, n)
+                xb, tb, vb = x[idx], t[idx], v[idx]
+            loss, grads = jax.value_and_grad(loss_fn)(params, xb, tb, vb)
+            updates, state = opt.update(grads, state, params)
+            return (optax.apply_updates(params, updates), state), loss
+
+        keys = jax.random.split(key, steps)
+        (params, _), losses = jax.lax.scan(step, (params, opt.init(params)), keys)
+        return params, losses
+
+    return train
+
+
+def fit_regressor(train: Mapping[str, np.ndarray], *, steps: int = 1000, lr: float = 3e-3, hidden: int = 256,
+                  batch_size: int | None = None, weight_decay: float = 0.0, seed: int = 0,
+                  image_size: Sequence[int] | None = None) -> Regressor:
+    """Fit the MLP head on ``train["features"]`` against its normalised targets (masked MSE)."""
+    x = np.asarray(train["features"], np.float32)
+    t, v = targets_of(train, image_size)
+    if x.ndim != 2 or t.shape != (x.shape[0], NUM_TARGETS):
+        raise ValueError(f"fit_regressor: features (N, D) and targets (N, {NUM_TARGETS}), got {x.shape}, {t.shape}")
+    mean = x.mean(axis=0).astype(np.float32)
+    std = np.maximum(x.std(axis=0), _STD_FLOOR).astype(np.float32)
+    head = MLPHead(hidden=hidden)
+    init_key, train_key = jax.random.split(jax.random.PRNGKey(seed))
+    params = head.init(init_key, jnp.zeros((1, x.shape[1]), jnp.float32))["params"]
+    bs = None if batch_size is None or batch_size >= x.shape[0] else int(batch_size)
+    fn = _train_fn(head, int(steps), float(lr), float(weight_decay), bs)
+    params, _ = fn(params, jnp.asarray((x - mean) / std), jnp.asarray(t), jnp.asarray(v, jnp.float32), train_key)
+    return Regressor(head=head, params=jax.device_get(params), mean=mean, std=std)
+
+
+def circular_error(pred_deg, true_deg, period: float) -> np.ndarray:
+    """``min(|d|, P - |d|) / (P / 2)`` with ``d = (pred - true) mod P``: in [0, 1]."""
+    d = np.mod(np.asarray(pred_deg, np.float64) - np.asarray(true_deg, np.float64), period)
+    return np.minimum(d, period - d) / (period / 2.0)
+
+
+def circular_mean(deg, period: float) -> float:
+    """Circular mean (degrees, in [0, period)) of angles of the given period."""
+    a = np.deg2rad(np.asarray(deg, np.float64)) * (360.0 / period)
+    return float(np.mod(np.rad2deg(np.arctan2(np.sin(a).mean(), np.cos(a).mean())) * (period / 360.0), period))
+
+
+def _metrics(err_sq_sum: float, abs_err: np.ndarray, ss_tot: float) -> dict:
+    n = abs_err.size
+    mae = float(abs_err.mean())
+    rmse = float(np.sqrt(err_sq_sum / n))
+    r2 = float(1.0 - err_sq_sum / ss_tot) if ss_tot > 1e-12 else float("nan")
+    return {"mae": mae, "rmse": rmse, "r2": r2}
+
+
+def _empty(shape_tail=()) -> dict:
+    z = np.zeros((0, *shape_tail))
+    return {"mae": float("nan"), "rmse": float("nan"), "r2": float("nan"), "n": 0, "truth": z, "prediction": z.copy(),
+            "error": z.copy()}
+
+
+def regression_metrics(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict:
+    """Table II metrics from predicted and true target arrays (N, K) and the validity mask (N, K)."""
+    pred = np.asarray(pred, np.float64)
+    truth = np.asarray(truth, np.float64)
+    valid = np.asarray(valid, bool)
+    out: dict = {}
+    for q in QUANTITIES:
+        if q in _LINEAR:
+            cols = [TARGET_INDEX[c] for c in _LINEAR[q]]
+            ok = valid[:, cols].all(axis=1)
+            tail = (len(cols),) if len(cols) > 1 else ()
+            if not ok.any():
+                out[q] = _empty(tail)
+                continue
+            t, p = truth[ok][:, cols], pred[ok][:, cols]
+            e = p - t
+            ss_tot = float(np.sum((t - t.mean(axis=0)) ** 2))
+            m = _metrics(float(np.sum(e ** 2)), np.abs(e), ss_tot)
+            shape = (-1, *tail)
+            out[q] = {**m, "n": int(ok.sum()), "truth": t.reshape(shape), "prediction": p.reshape(shape),
+                      "error": np.abs(e).reshape(shape)}
+        else:
+            cos_name, sin_name, key, period = _ANGULAR[q]
+            ok = valid[:, TARGET_INDEX[cos_name]] & valid[:, TARGET_INDEX[sin_name]]
+            if not ok.any():
+                out[q] = _empty()
+                continue
+            t_deg = targets_lib.decode_targets(truth[ok])[key]
+            p_deg = targets_lib.decode_targets(pred[ok])[key]
+            e = circular_error(p_deg, t_deg, period)
+            c = circular_error(t_deg, circular_mean(t_deg, period), period)
+            m = _metrics(float(np.sum(e ** 2)), e, float(np.sum(c ** 2)))
+            out[q] = {**m, "n": int(ok.sum()), "truth": t_deg, "prediction": p_deg, "error": e}
+    out["macro"] = {
+        k: float(np.nanmean(vals)) if np.isfinite(vals := np.array([out[q][k] for q in QUANTITIES])).any() else float("nan")
+        for k in ("mae", "rmse", "r2")
+    }
+    return out
+
+
+def evaluate_regression(reg: Regressor, test: Mapping[str, np.ndarray], *, image_size: Sequence[int] | None = None) -> dict:
+    """Table II metrics of ``reg`` on ``test`` (see the module notes)."""
+    t, v = targets_of(test, image_size)
+    return regression_metrics(reg.predict(test["features"]), t, v)

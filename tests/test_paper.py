@@ -1,0 +1,36 @@
+"""The one-command evaluation on a tiny configuration: every stage runs, tables and plots appear, a
+second run reuses the finished stages."""
+
+import dataclasses
+import json
+
+from experiments import paper
+from tests.test_pretrain import TINY_TEXT
+from fgcltp_jax.train.model import ModelConfig
+
+
+def test_paper_pipeline_tiny(tmp_path, capsys):
+    base = paper.PRESETS["cpu-small"]
+    pretrain = dataclasses.replace(
+        base.pretrain,
+        model=ModelConfig(point_preset="tiny", image_preset="tiny", embed_dim=32, text=TINY_TEXT),
+        pretrained_text=False,
+        paraphrases=False,
+        batch_size=16,
+        max_steps=6,
+        progress=False,
+    )
+    config = dataclasses.replace(base, out=tmp_path / "paper", source_samples=96, target_samples=192, touches_per_shard=8,
+                                 variants=("fgcltp", "image2d"), pretrain=pretrain, eval_batch=32)
+    paper.run(config)
+    report = tmp_path / "paper" / "report"
+    for name in ("fig5_classification.md", "fig5_classification.csv", "table2_regression.md", "table3_transfer.md",
+                 "zero_shot.md", "fig5_classification.png", "table3_transfer.png", "results.json"):
+        assert (report / name).exists(), name
+    results = json.loads((report / "results.json").read_text())
+    assert set(results["variants"]) == {"fgcltp", "image2d"}
+    assert 0.0 <= results["variants"]["fgcltp"]["probes"]["depth"]["accuracy"] <= 1.0
+    out = capsys.readouterr().out
+    assert "Table III" in out and "decoded:" in out
+    paper.run(config)
+    assert "reusing" in capsys.readouterr().out

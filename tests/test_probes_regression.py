@@ -1,0 +1,202 @@
+"""Linear probes and the regression head on synthetic frozen features."""
+
+import numpy as np
+import pytest
+
+from fgcltp_jax.data import labels as labels_lib
+from fgcltp_jax.data import vocab
+from fgcltp_jax.data.targets import targets_from_labels
+from fgcltp_jax.eval import probes, regression
+
+IMAGE = (64, 80)  # (H, W)
+D = 96  # > the ~60 latent columns, so the map is injective
+
+
+def _labels(n, rng):
+    """Label fields in the conventions of data.labels, with some invalid entries."""
+    depth_cls = rng.integers(0, 4, n)
+    edges = np.array([0.05, *labels_lib.DEPTH_CUTS_MM, 3.5])
+    depth = rng.uniform(edges[depth_cls] + 0.02, edges[depth_cls + 1] - 0.02)
+    area_cls = rng.integers(0, 4, n)
+    aedges = np.array([0.005, *labels_lib.AREA_CUTS, 0.3])
+    area = rng.uniform(aedges[area_cls] + 0.002, aedges[area_cls + 1] - 0.002)
+    region = rng.integers(0, 9, n)
+    row, col = region // 3, region % 3
+    h, w = IMAGE
+    u = (col + rng.uniform(0.05, 0.95, n)) * w / 3
+    v = (row + rng.uniform(0.05, 0.95, n)) * h / 3
+    position_valid = rng.random(n) > 0.1
+    axis = rng.uniform(0, 180, n)
+    axis_valid = rng.random(n) > 0.2
+    sector = rng.integers(0, 8, n)
+    slide = np.mod(sector * 45 + rng.uniform(-20, 20, n), 360)
+    slide_valid = rng.random(n) > 0.2
+    twist_valid = rng.random(n) > 0.3
+    twist = np.where(rng.random(n) > 0.5, 1, -1)
+    sample = {
+        "depth": depth.astype(np.float32), "area": area.astype(np.float32),
+        "position_px": np.where(position_valid[:, None], np.stack([u, v], -1), np.nan).astype(np.float32),
+        "position_region": np.where(position_valid, region, -1), "position_valid": position_valid,
+        "axis_deg": np.where(axis_valid, axis, np.nan).astype(np.float32), "axis_valid": axis_valid,
+        "slide_deg": np.where(slide_valid, slide, np.nan).astype(np.float32), "slide_valid": slide_valid,
+        "twist_sign": np.where(twist_valid, twist, 0), "twist_valid": twist_valid,
+        "shape": rng.integers(0, len(vocab.SHAPE_CLASSES), n), "texture": rng.integers(0, 7, n),
+        "texture_valid": rng.random(n) > 0.2,
+    }
+    sample["targets"], sample["target_valid"] = targets_from_labels(sample, IMAGE)
+    return sample
+
+
+def _linear_features(sample, mix_seed=123, noise=0.002, rng=None, onehots=True):
+    """Features = a fixed random linear map of (class one-hots, normalised targets) + noise."""
+    parts = []
+    for task, (y, valid, names) in (labels_lib.classes(sample).items() if onehots else ()):
+        onehot = np.zeros((y.shape[0], len(names)))
+        onehot[valid, y[valid]] = 1.0
+        parts.append(onehot)
+    parts.append(np.where(sample["target_valid"], sample["targets"], 0.5))
+    z = np.concatenate(parts, axis=1)
+    mix = np.random.default_rng(mix_seed).normal(size=(z.shape[1], D)) / np.sqrt(z.shape[1])
+    rng = rng or np.random.default_rng(0)
+    return (z @ mix + noise * rng.normal(size=(z.shape[0], D))).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def data():
+    rng = np.random.default_rng(0)
+    train, test = _labels(1200, rng), _labels(400, rng)
+    train["features"] = _linear_features(train, rng=rng)
+    test["features"] = _linear_features(test, rng=rng)
+    return train, test
+
+
+def test_probes_linear_features_high_accuracy(data):
+    train, test = data
+    result = probes.probe_all(train, test)
+    for task in ("shape", "texture", "depth", "area", "position", "slide", "twist"):
+        r = result[task]
+        assert not r["skipped"], (task, r)
+        assert r["accuracy"] > 0.95, (task, r["accuracy"])
+        c = len(r["classes"])
+        assert r["confusion"].shape == (c, c) and r["confusion"].sum() == r["num_test"]
+    assert result["average"]["accuracy"] > 0.95
+    assert set(result["average"]["tasks"]) == {"shape", "texture", "depth", "area", "position", "slide", "twist"}
+    # valid samples only
+    assert result["twist"]["num_test"] == int(test["twist_valid"].sum())
+    assert result["twist"]["num_train"] == int(train["twist_valid"].sum())
+    assert isinstance(result["_probes"]["depth"], probes.LinearProbe)
+
+
+def test_probe_random_features_near_chance():
+    rng = np.random.default_rng(1)
+    train, test = _labels(600, rng), _labels(600, rng)
+    train["features"] = rng.normal(size=(600, D)).astype(np.float32)
+    test["features"] = rng.normal(size=(600, D)).astype(np.float32)
+    result = probes.probe_all(train, test, tasks=["depth", "twist"])
+    assert abs(result["depth"]["accuracy"] - 0.25) < 0.08
+    assert abs(result["twist"]["accuracy"] - 0.5) < 0.1
+    assert set(result) == {"depth", "twist", "average", "_probes"}
+
+
+def test_probe_skips_invalid_and_single_class_tasks(data):
+    train, test = data
+    train = dict(train, twist_valid=np.zeros_like(train["twist_valid"]))  # all-invalid in train
+    test = dict(test, slide_valid=np.zeros_like(test["slide_valid"]))  # no valid test sample
+    train["shape"] = np.zeros_like(train["shape"])  # a single class present
+    result = probes.probe_all(train, test, tasks=["twist", "slide", "shape", "depth"])
+    for task in ("twist", "slide", "shape"):
+        assert result[task]["skipped"] and result[task]["reason"], task
+    assert result["slide"]["num_test"] == 0
+    assert result["average"]["tasks"] == ("depth",)
+    assert result["average"]["accuracy"] == result["depth"]["accuracy"]
+
+
+def test_probe_predict_proba_and_determinism(data):
+    train, _ = data
+    y, valid, names = labels_lib.classes(train)["depth"]
+    a = probes.fit_linear_probe(train["features"], y, len(names), seed=3)
+    b = probes.fit_linear_probe(train["features"], y, len(names), seed=3)
+    np.testing.assert_array_equal(a.w, b.w)
+    p = a.predict_proba(train["features"][:10])
+    assert p.shape == (10, 4)
+    np.testing.assert_allclose(p.sum(-1), 1.0, rtol=1e-5)
+    np.testing.assert_array_equal(p.argmax(-1), a.predict(train["features"][:10]))
+
+
+def test_apply_probes_across_domains(data):
+    train, test = data
+    fitted = probes.fit_probes(train, tasks=["depth", "area"])
+    # another "sensor": same label structure, features through the same map, shifted statistics are not refitted
+    other = dict(test, features=test["features"].copy())
+    res = probes.apply_probes(fitted, other)
+    same = probes.evaluate_probes(fitted, test)
+    assert res["depth"]["accuracy"] == same["depth"]["accuracy"] > 0.95
+    # a probe stores the train statistics: shifting the test features changes its predictions
+    shifted = dict(test, features=test["features"] + 5.0)
+    assert probes.apply_probes(fitted, shifted)["depth"]["accuracy"] < same["depth"]["accuracy"]
+
+
+def test_circular_error_examples():
+    assert regression.circular_error(179.0, 1.0, 180.0) == pytest.approx(2 / 90)
+    assert regression.circular_error(1.0, 179.0, 180.0) == pytest.approx(2 / 90)
+    assert regression.circular_error(359.0, 1.0, 360.0) == pytest.approx(2 / 180)
+    assert regression.circular_error(90.0, 0.0, 180.0) == pytest.approx(1.0)
+    assert regression.circular_error(180.0, 0.0, 360.0) == pytest.approx(1.0)
+    assert regression.circular_mean([179.0, 1.0], 180.0) == pytest.approx(0.0, abs=1e-9) or \
+        regression.circular_mean([179.0, 1.0], 180.0) == pytest.approx(180.0)
+
+
+def test_regression_metrics_on_exact_and_masked_predictions(data):
+    _, test = data
+    t, v = test["targets"], test["target_valid"]
+    exact = regression.regression_metrics(t, t, v)
+    for q in regression.QUANTITIES:
+        assert exact[q]["mae"] == pytest.approx(0.0, abs=1e-6) and exact[q]["r2"] == pytest.approx(1.0, abs=1e-6), q
+    # garbage in invalid entries changes nothing
+    noisy = np.where(v, t, np.random.default_rng(0).random(t.shape))
+    again = regression.regression_metrics(noisy, t, v)
+    assert again["axis"]["mae"] == pytest.approx(0.0, abs=1e-6)
+    assert again["axis"]["n"] == int(test["axis_valid"].sum())
+    assert again["position"]["truth"].shape == (int(test["position_valid"].sum()), 2)
+    # all invalid: n = 0 and NaN metrics, no crash; the macro average ignores it
+    v2 = v.copy()
+    v2[:, 4:6] = False
+    r = regression.regression_metrics(t, t, v2)
+    assert r["axis"]["n"] == 0 and np.isnan(r["axis"]["mae"])
+    assert r["macro"]["mae"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_regressor_fits_linear_features():
+    rng = np.random.default_rng(5)
+    train, test = _labels(1200, rng), _labels(400, rng)
+    train["features"] = _linear_features(train, rng=rng, onehots=False)
+    test["features"] = _linear_features(test, rng=rng, onehots=False)
+    reg = regression.fit_regressor(train, steps=800, seed=0)
+    res = regression.evaluate_regression(reg, test)
+    for q in regression.QUANTITIES:
+        assert res[q]["r2"] > 0.9, (q, res[q]["r2"])
+        assert res[q]["mae"] < 0.03, (q, res[q]["mae"])
+        assert res[q]["truth"].shape == res[q]["prediction"].shape
+    assert res["macro"]["r2"] > 0.9
+    assert 0.0 <= res["axis"]["error"].max() <= 1.0
+
+
+def test_regressor_deterministic_and_minibatch(data):
+    train, test = data
+    a = regression.fit_regressor(train, steps=50, seed=1).predict(test["features"][:20])
+    b = regression.fit_regressor(train, steps=50, seed=1).predict(test["features"][:20])
+    c = regression.fit_regressor(train, steps=50, seed=2).predict(test["features"][:20])
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    assert a.shape == (20, 8) and (a >= 0).all() and (a <= 1).all()
+    m = regression.fit_regressor(train, steps=50, batch_size=128, seed=1).predict(test["features"][:20])
+    assert np.isfinite(m).all()
+
+
+def test_regressor_targets_from_labels_when_absent(data):
+    train, test = data
+    bare = {k: v for k, v in train.items() if k not in ("targets", "target_valid")}
+    with pytest.raises(KeyError):
+        regression.fit_regressor(bare, steps=5)
+    reg = regression.fit_regressor(bare, steps=5, image_size=IMAGE)
+    assert np.isfinite(regression.evaluate_regression(reg, test)["macro"]["mae"])

@@ -1,0 +1,154 @@
+"""Zero-shot classification, touch-to-text decoding, real marker clouds and the describe CLI."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgcltp_jax.data import labels, numeric_tokens, real_clouds, vocab
+from fgcltp_jax.data import generate as gen
+from fgcltp_jax.data.touches import TouchConfig
+from fgcltp_jax.eval import describe as describe_mod
+from fgcltp_jax.eval.describe import describe_touch
+from fgcltp_jax.eval.features import eval_loader, trained
+from fgcltp_jax.eval.zero_shot import TASKS, prompts, zero_shot
+from fgcltp_jax.models.tokenizer import check_numeric_tokens
+from fgcltp_jax.train.loop import train
+from tests.test_pretrain import tiny_config
+
+REPO = Path(__file__).resolve().parents[1]
+TAC3D = Path(__file__).resolve().parents[2] / "shared" / "real" / "tac3d" / "rest_frame_HDL1.txt"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("zs")
+    data = root / "data"
+    gen.generate(gen.GeneratorConfig(num_samples=48, touches_per_shard=8, touch=TouchConfig(points=16_384)), data)
+    config = tiny_config(data, root / "run", max_steps=10, checkpoint_every=5)
+    train(config)
+    model, params = trained(config)
+    loader = eval_loader(config, str(data), "all", batch_size=16)
+    return config, model, params, loader
+
+
+def test_zero_shot_accuracies_and_class_counts(run):
+    config, model, params, loader = run
+    result = zero_shot(model, params, loader, loader.tokenizer)
+    assert set(TASKS) <= set(result)
+    expected = {"depth": 4, "area": 4, "position": 9, "slide": 8, "twist": 2, "shape": len(vocab.SHAPE_CLASSES),
+                "texture": len(vocab.TEXTURE_CLASSES)}
+    for task, c in expected.items():
+        r = result[task]
+        assert len(r["classes"]) == c and r["confusion"].shape == (c, c)
+        assert r["confusion"].sum() == r["count"]
+        if r["count"]:
+            assert 0.0 <= r["accuracy"] <= 1.0
+    assert result["depth"]["count"] == loader.num_samples
+    assert 0.0 <= result["average"] <= 1.0
+
+
+def test_prompts_cover_every_class_in_every_style():
+    for style in ("tokens", "numbers", "words"):
+        p = prompts(style)
+        for task in TASKS:
+            assert len(set(p[task])) == len(p[task]), (style, task)
+    assert "<depth_0.8>" in prompts("tokens")["depth"][1]
+    assert prompts("words")["depth"][1] == "An object, pressed shallowly."
+    for text in sum(prompts("tokens").values(), []):
+        check_numeric_tokens(text)
+    assert not re.search(r"[<\d]", " ".join(sum(prompts("words").values(), [])))
+
+
+def test_describe_touch_is_a_sentence(run):
+    config, model, params, loader = run
+    batch = next(iter(loader.epoch(0)))
+    out = describe_touch(model, params, loader.tokenizer, batch)
+    assert isinstance(out, list) and len(out) == 16
+    for text, slots in out:
+        assert text.endswith(".") and "nan" not in text.lower() and text[0].isupper()
+        toks = check_numeric_tokens(text)
+        assert toks and all(numeric_tokens.value(t) for t in toks)
+        assert any(t.startswith("<depth_") for t in toks) and any(t.startswith("<area_") for t in toks)
+        assert slots["shape"] in vocab.SHAPE_CLASSES and slots["position"] in labels.REGION_CLASSES
+    # One embedding; cached candidate bank; the words style too.
+    text, slots = describe_touch(model, params, loader.tokenizer, np.ones(model.config.embed_dim))
+    assert text.endswith(".")
+    assert len(describe_mod._CACHE) >= 1
+    text, slots = describe_touch(model, params, loader.tokenizer, np.ones(model.config.embed_dim), style="words")
+    assert text.endswith(".") and "<" not in text
+    with pytest.raises(ValueError, match="embedding"):
+        describe_touch(model, params, loader.tokenizer, np.ones(3))
+
+
+def test_tac3d_rest_frame_gives_zero_indentation():
+    if not TAC3D.is_file():
+        pytest.skip("no Tac3D frame")
+    cloud = real_clouds.load_cloud(TAC3D)
+    assert cloud.shape == (400, 3) and 7.0 < cloud[:, 2].min() < cloud[:, 2].max() < 12.0
+    blocks = real_clouds.load_tac3d(TAC3D)
+    assert blocks["3D_Displacements"].shape == (400, 3) and "3D_Forces" in blocks
+    rest, deformed = real_clouds.load_frame(TAC3D)
+    unified = real_clouds.to_unified(rest, deformed)
+    assert unified.shape == (529, 3) and np.all(np.isfinite(unified))
+    assert np.abs(unified[:, 2]).max() < 1e-6
+    assert np.abs(unified[:, :2]).max() <= 1.0 + 1e-6
+    # A dome's rest z is not read as indentation even when the rest is the cloud itself.
+    assert np.abs(real_clouds.to_unified(cloud, cloud)[:, 2]).max() < 1e-6
+    pressed = cloud.copy()
+    pressed[:, 2] -= 0.5 * np.exp(-np.sum(cloud[:, :2] ** 2, axis=1) / 4.0)
+    dz = real_clouds.to_unified(cloud, pressed)[:, 2] * 10.0
+    assert dz.min() < -0.3 and dz.max() <= 1e-6
+
+
+def test_npy_and_text_round_trips(tmp_path):
+    cloud = np.random.default_rng(0).normal(size=(37, 3))
+    np.save(tmp_path / "c.npy", cloud)
+    np.savetxt(tmp_path / "c.txt", cloud)
+    np.savetxt(tmp_path / "c.csv", cloud, delimiter=",")
+    for name in ("c.npy", "c.txt", "c.csv"):
+        np.testing.assert_allclose(real_clouds.load_cloud(tmp_path / name), cloud, rtol=1e-12, err_msg=name)
+    rest, deformed = real_clouds.load_frame(tmp_path / "c.txt", rest=tmp_path / "c.csv")
+    assert np.abs(real_clouds.to_unified(rest, deformed)[:, 2]).max() < 1e-6
+
+
+@pytest.mark.parametrize(
+    "name, content, match",
+    [
+        ("bad.npy", np.zeros((10, 2)), "shape"),
+        ("nan.npy", np.full((10, 3), np.nan), "no finite"),
+        ("few.npy", np.zeros((2, 3)), "at least"),
+        ("junk.npy", b"not an npy file", "cannot read"),
+        ("cols.txt", "1 2\n3 4\n", "3 columns"),
+        ("words.csv", "a,b,c\n", "not numbers"),
+        ("empty.txt", "", "no marker rows"),
+    ],
+)
+def test_bad_files_raise_naming_the_file(tmp_path, name, content, match):
+    path = tmp_path / name
+    if isinstance(content, np.ndarray):
+        np.save(path, content)
+    elif isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        path.write_text(content)
+    with pytest.raises(ValueError, match=match) as err:
+        real_clouds.load_cloud(path)
+    assert name in str(err.value)
+    with pytest.raises(ValueError, match="missing.txt"):
+        real_clouds.load_cloud(tmp_path / "missing.txt")
+
+
+def test_describe_cli(run):
+    config, *_ = run
+    base = [sys.executable, "-m", "data_tools.describe", "--workdir", config.workdir, "--data", config.data]
+    proc = subprocess.run(base + ["--index", "3"], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "true:" in proc.stdout and "described:" in proc.stdout
+    if TAC3D.is_file():
+        proc = subprocess.run(base + ["--cloud", str(TAC3D)], capture_output=True, text=True, cwd=REPO, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert "described:" in proc.stdout and "400 markers" in proc.stdout
