@@ -2,9 +2,12 @@
 
     python -m experiments.main [PRESET] [--out-dir DIR] [--seed N] ...
 
-For now it simulates a handful of touches (press, slide, twist; three sensor profiles and the
-real-proxy perturbation), prints their forces and solver statistics, writes a gallery PNG, and
-describes one touch in the three caption styles (numeric tokens, plain numbers, words).
+It simulates a handful of touches (press, slide, twist; three sensor profiles and the real-proxy
+perturbation), prints their forces and solver statistics, writes a gallery PNG, describes one touch in
+the three caption styles, and then runs the paper's evaluation end to end on its small CPU preset
+(``experiments.paper cpu-small``: data, the four pretrained variants, probes, regression, zero-shot,
+cross-sensor transfer), printing the tables and describing one touch. About six minutes on a 2-core
+CPU; a second run reuses the finished stages.
 Later stages (data, pretraining, evaluation) join this run as they land.
 """
 
@@ -33,6 +36,8 @@ class MainConfig:
     """Seed of the real-proxy perturbation."""
     profiles: tuple[str, ...] = ("gelstereo2", "dmtac", "gelsight_mini")
     """Sensor profiles to show (the first gets every primitive)."""
+    paper: bool = True
+    """Run the paper's evaluation (experiments.paper) after the gallery."""
 
 
 PRESETS = {"cpu-small": MainConfig()}
@@ -79,6 +84,11 @@ def run(config: MainConfig) -> Path:
     path = write_gallery(items, config.out_dir / "gallery.png")
     print(f"wrote {path}")
     describe_touch(first, *_touches(first)[1])
+    if config.paper:
+        from experiments import paper
+
+        print("\nThe paper's evaluation, cpu-small preset:")
+        paper.run(dataclasses.replace(paper.PRESETS["cpu-small"], out=config.out_dir / "paper"))
     return path
 
 
