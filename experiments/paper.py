@@ -22,13 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.pretrain import PRESETS as PRETRAIN_PRESETS
 from fgcltp_jax.cli import parse_with_presets
 from fgcltp_jax.data.generate import GeneratorConfig, generate
 from fgcltp_jax.eval import features as feats
 from fgcltp_jax.eval import report
 from fgcltp_jax.train.loop import PretrainConfig, train
-from fgcltp_jax.train.model import VARIANTS, ModelConfig
-from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig
+from fgcltp_jax.train.model import VARIANTS
 
 PROBE_TASKS = ("shape", "texture", "depth", "area", "position", "slide", "twist")
 REGRESSION_QUANTITIES = ("depth", "position", "area", "axis", "slide")
@@ -43,14 +43,8 @@ class PaperConfig:
     """Frames of the dmtac dataset."""
     touches_per_shard: int = 32
     variants: tuple[str, ...] = VARIANTS
-    pretrain: PretrainConfig = PretrainConfig(
-        model=ModelConfig(point_preset="tiny", image_preset="tiny", embed_dim=128),
-        optimizer=OptimizerConfig(schedule=ScheduleConfig(peak_lr=1e-3, warmup_steps=10)),
-        batch_size=32,
-        epochs=1,
-        log_every=10,
-        checkpoint_every=100,
-    )
+    pretrain: PretrainConfig = dataclasses.replace(PRETRAIN_PRESETS["cpu-small"], epochs=1, log_every=10, checkpoint_every=100)
+    """The pretraining of every variant (its data and workdir are set per run)."""
     eval_batch: int = 64
     seed: int = 0
 
@@ -62,14 +56,7 @@ PRESETS = {
         source_samples=100_000,
         target_samples=20_000,
         touches_per_shard=512,
-        pretrain=PretrainConfig(
-            model=ModelConfig(point_preset="base", image_preset="base", embed_dim=512, bf16=True),
-            optimizer=OptimizerConfig(schedule=ScheduleConfig(peak_lr=5e-4, warmup_steps=500)),
-            batch_size=256,
-            epochs=10,
-            log_every=50,
-            checkpoint_every=1000,
-        ),
+        pretrain=PRETRAIN_PRESETS["gpu-full"],
         eval_batch=512,
     ),
 }
