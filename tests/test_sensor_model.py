@@ -118,3 +118,15 @@ def test_infinite_height_means_no_object():
     a = sensor.simulate(GS2, h, sensor.Motion.make(depth=1.0))
     b = sensor.simulate(GS2, h_inf, sensor.Motion.make(depth=1.0))
     np.testing.assert_allclose(a.wrench, b.wrench, rtol=1e-6)
+
+
+def test_warm_start_from_a_nearby_frame_gives_the_same_reading():
+    h = analytic.sphere(GS2, 8.0)
+    before = sensor.Motion.make(depth=1.0, slide=(0.30, 0.0))
+    after = sensor.Motion.make(depth=1.05, slide=(0.35, 0.05))
+    fn = jax.jit(lambda height, m, w: sensor.sense(GS2, height, m, warm=w))
+    previous = sensor.simulate(GS2, h, before)
+    warm = fn(jax.numpy.asarray(h), after, previous)
+    cold = sensor.simulate(GS2, h, after)
+    np.testing.assert_allclose(warm.wrench, cold.wrench, rtol=2e-3, atol=2e-3)
+    np.testing.assert_allclose(warm.markers, cold.markers, atol=5e-3)

@@ -111,7 +111,3 @@ class FGCLTP(nn.Module):
     def embed_text(self, input_ids: jax.Array, attention_mask: jax.Array) -> jax.Array:
         return self.proj_text(self.text(input_ids, attention_mask).astype(jnp.float32))
 
-
-def text_params_path() -> str:
-    """Where the text tower's params sit in the model's tree (for loading pretrained weights)."""
-    return "text"
