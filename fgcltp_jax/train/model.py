@@ -40,7 +40,10 @@ class ModelConfig:
     point_preset: str = "tiny"
     image_preset: str = "tiny"
     image_size: tuple[int, int] = (128, 128)
-    displacement_channels: bool = False
+    displacement_channels: bool = True
+    """Feed the point tower the displacement (mm / 10) beside the unified xyz. In the unified cloud the
+    in-plane marker motion is only 0.01-0.1 units; measured on the cpu-small data, fgcltp linear probes
+    for slide went 0.21 -> 0.56 and twist 0.47 -> 0.64 with these channels (average 0.53 -> 0.63)."""
     embed_dim: int = 256
     text: MiniLMConfig = MiniLMConfig()
     bf16: bool = False
