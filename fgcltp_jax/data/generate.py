@@ -195,42 +195,31 @@ def make_shard(
         x = np.asarray(x)
         return x.reshape((-1,) + x.shape[2:])[:count]
 
-    def per_touch(values, dtype):
-        return np.repeat(np.asarray(values, dtype), frames)[:count]
+    def per_touch(values):
+        return np.repeat(np.asarray(values), frames)[:count]
 
-    out = {
-        "markers": flat(readings.markers).astype(np.float32),
-        "image": np.round(flat(readings.image) * 255.0).astype(np.uint8),
-        "depth_map": flat(readings.depth_map).astype(np.float16),
-        "contact_mask": flat(readings.contact_mask).astype(bool),
-        "wrench": flat(readings.wrench).astype(np.float32),
-        "depth": flat(labels.depth).astype(np.float32),
-        "area": flat(labels.area).astype(np.float32),
-        "position_px": flat(labels.position_px).astype(np.float32),
-        "position_region": flat(labels.position_region).astype(np.int8),
-        "position_valid": flat(labels.position_valid).astype(bool),
-        "axis_deg": flat(labels.axis_deg).astype(np.float32),
-        "axis_ratio": flat(labels.axis_ratio).astype(np.float32),
-        "axis_valid": flat(labels.axis_valid).astype(bool),
-        "slide_deg": flat(labels.slide_deg).astype(np.float32),
-        "slide_mm": flat(labels.slide_mm).astype(np.float32),
-        "slide_valid": flat(labels.slide_valid).astype(bool),
-        "twist_rad": flat(labels.twist_rad).astype(np.float32),
-        "twist_sign": flat(labels.twist_sign).astype(np.int8),
-        "twist_valid": flat(labels.twist_valid).astype(bool),
-        "shape": per_touch([vocab.class_index(vocab.SHAPE_CLASSES, objects[i].shape_class) for i in object_ids], np.int16),
-        "texture": per_touch([vocab.class_index(vocab.TEXTURE_CLASSES, objects[i].texture_class) for i in object_ids], np.int16),
-        "texture_valid": per_touch([label_rules.texture_resolvable(profile, objects[i].texture) for i in object_ids], bool),
-        "object": per_touch(object_ids, np.int16),
-        "touch": per_touch(index * config.touches_per_shard + np.arange(touches), np.int32),
-        "frame": np.tile(np.arange(frames, dtype=np.int8), touches)[:count],
-        "primitive": per_touch([p.primitive for p in plans], np.int8),
-        "split": per_touch(splits, np.int8),
-        "motion_depth": flat(motions.depth).astype(np.float32),
-        "motion_slide": flat(motions.slide).astype(np.float32),
-        "motion_twist": flat(motions.twist).astype(np.float32),
+    label_names = [f.name for f in dataclasses.fields(labels) if f.name != "wrench"]
+    raw = {
+        "markers": flat(readings.markers),
+        "image": np.round(flat(readings.image) * 255.0),
+        "depth_map": flat(readings.depth_map),
+        "contact_mask": flat(readings.contact_mask),
+        "wrench": flat(readings.wrench),
+        **{name: flat(getattr(labels, name)) for name in label_names},
+        "shape": per_touch([vocab.class_index(vocab.SHAPE_CLASSES, objects[i].shape_class) for i in object_ids]),
+        "texture": per_touch([vocab.class_index(vocab.TEXTURE_CLASSES, objects[i].texture_class) for i in object_ids]),
+        "texture_valid": per_touch([label_rules.texture_resolvable(profile, objects[i].texture) for i in object_ids]),
+        "object": per_touch(object_ids),
+        "touch": per_touch(index * config.touches_per_shard + np.arange(touches)),
+        "frame": np.tile(np.arange(frames), touches)[:count],
+        "primitive": per_touch([p.primitive for p in plans]),
+        "split": per_touch(splits),
+        "motion_depth": flat(motions.depth),
+        "motion_slide": flat(motions.slide),
+        "motion_twist": flat(motions.twist),
     }
-    return out
+    # Dtypes come from the one field list (``fields``), so the schema is written once.
+    return {spec.name: np.asarray(raw[spec.name]).astype(spec.dtype) for spec in fields(profile)}
 
 
 def metadata(config: GeneratorConfig, objects: tuple[TactileObject, ...]) -> dict:
