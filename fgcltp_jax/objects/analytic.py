@@ -6,6 +6,8 @@ object is absent. Positions are in mm in the sensor frame; angles in radians abo
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from fgcltp_jax.sensor.heightfield import NO_SURFACE
@@ -41,11 +43,31 @@ def cylinder(profile: SensorProfile, radius: float, angle: float = 0.0, center=(
 
 def capsule(profile: SensorProfile, radius: float, length: float, angle: float = 0.0, center=(0.0, 0.0)) -> np.ndarray:
     """A capsule (a cylinder of ``length`` with hemispherical ends) lying on the face at ``angle``."""
-    along, across = _along_across(*_grid(profile, center), angle)
-    beyond = np.maximum(np.abs(along) - 0.5 * length, 0.0)
+    x, y = profile.cell_centers()
+    xy = np.stack(np.meshgrid(x, y), axis=-1)
+    return np.asarray(capsule_over(jnp.asarray(xy, jnp.float32), radius, length, angle, jnp.asarray(center, jnp.float32)))
+
+
+def capsule_over(xy: jax.Array, radius, length, angle, center) -> jax.Array:
+    """JAX form of ``capsule`` on any points ``xy`` (..., 2) mm (a grid with margins, say); traceable
+    in every argument, so a scene can pose the capsule from its state inside jit."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    dx, dy = xy[..., 0] - center[0], xy[..., 1] - center[1]
+    along, across = c * dx + s * dy, -s * dx + c * dy
+    beyond = jnp.maximum(jnp.abs(along) - 0.5 * length, 0.0)
     d2 = across * across + beyond * beyond
     inside = d2 < radius * radius
-    return np.where(inside, radius - np.sqrt(np.maximum(radius * radius - d2, 0.0)), NO_SURFACE).astype(np.float32)
+    return jnp.where(inside, radius - jnp.sqrt(jnp.maximum(radius * radius - d2, 0.0)), NO_SURFACE).astype(jnp.float32)
+
+
+def rectangle_over(xy: jax.Array, half_extents, angle, center) -> jax.Array:
+    """A flat rectangular face (half sides along / across ``angle``) lying on points ``xy`` (..., 2);
+    JAX and traceable like ``capsule_over``: 0 on the face, ``NO_SURFACE`` off it."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    dx, dy = xy[..., 0] - center[0], xy[..., 1] - center[1]
+    along, across = c * dx + s * dy, -s * dx + c * dy
+    inside = (jnp.abs(along) <= half_extents[0]) & (jnp.abs(across) <= half_extents[1])
+    return jnp.where(inside, 0.0, NO_SURFACE).astype(jnp.float32)
 
 
 def box_edge(profile: SensorProfile, angle: float = 0.0, offset: float = 0.0, tilt: float = np.deg2rad(5.0), edge_radius: float = 0.5) -> np.ndarray:

@@ -22,9 +22,12 @@ from fgcltp_jax.sensor.profiles import SensorProfile
 NO_SURFACE = 1.0e3  # mm: "nothing here"; far beyond any press depth, and finite so interpolation stays exact
 
 
-def grid_points(profile: SensorProfile) -> jax.Array:
-    """(ny, nx, 2) cell-centre coordinates (x, y) in mm."""
+def grid_points(profile: SensorProfile, margin: int = 0) -> jax.Array:
+    """(ny + 2m, nx + 2m, 2) cell-centre coordinates (x, y) in mm of the grid with ``margin`` m."""
     x, y = profile.cell_centers()
+    if margin:
+        x = np.concatenate([x[0] - profile.cell_size * np.arange(margin, 0, -1), x, x[-1] + profile.cell_size * np.arange(1, margin + 1)])
+        y = np.concatenate([y[0] - profile.cell_size * np.arange(margin, 0, -1), y, y[-1] + profile.cell_size * np.arange(1, margin + 1)])
     xx, yy = np.meshgrid(x, y)
     return jnp.asarray(np.stack([xx, yy], axis=-1), jnp.float32)
 

@@ -48,7 +48,8 @@ def wrench(profile: SensorProfile, pressure: jax.Array, traction: jax.Array) -> 
 def sense(profile: SensorProfile, height: jax.Array, motion: Motion, warm: Reading | None = None) -> Reading:
     """One frame. Pure and shape-static; ``profile`` is static under jit. Inputs are not checked here
     (use ``simulate`` or ``check_inputs`` outside jit). ``warm``: a nearby reading (the previous frame
-    of a sequence, the last control step of a scene) whose pressure and tractions start the solvers;
+    of a sequence, the last control step of a scene; anything with its ``pressure`` and ``traction``
+    fields will do) whose pressure and tractions start the solvers;
     the answer is the same to within the solvers' tolerances. (Measured on press-slide and press-twist
     sequences: 11 % fewer tangential iterations, so it pays only where frames are close.)"""
     k = contact.kernels_for(profile)

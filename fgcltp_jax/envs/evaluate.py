@@ -1,0 +1,110 @@
+"""Batched evaluation: any policy over B worlds inside one jitted ``lax.scan``.
+
+A policy is two pure functions: ``init(state) -> carry`` and ``act(carry, obs, state, rng) ->
+(carry, action)``. ``state`` is passed for privileged experts only; a learned policy reads ``obs``
+alone. Worlds that are done (success held, horizon reached, unstable) are frozen: their state and
+carry stop changing, so one scan of the horizon serves episodes of every length.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Protocol, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fgcltp_jax.envs.base import State, TactileEnv
+
+
+class Policy(Protocol):
+    def init(self, state: State) -> Any: ...
+
+    def act(self, carry: Any, obs: dict, state: State, rng: jax.Array) -> tuple[Any, jax.Array]: ...
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95 % by default); (0, 1) for no trials."""
+    if trials <= 0:
+        return 0.0, 1.0
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * np.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _freeze(done, old, new):
+    return jax.tree.map(lambda o, n: jnp.where(done.reshape(done.shape + (1,) * (n.ndim - done.ndim)), o, n), old, new)
+
+
+def rollout(env: TactileEnv, policy: Policy, keys: jax.Array, horizon: int | None = None, record: bool = False):
+    """Run ``policy`` from ``env.reset(key)`` for each key (B,). Returns the final states and, with
+    ``record``, per-step (T, B, ...) observations before each action, the actions and the done mask."""
+    horizon = env.horizon if horizon is None else horizon
+    reset_keys, act_keys = jax.vmap(lambda k: jnp.stack(jax.random.split(k)))(keys).transpose(1, 0)
+    states = jax.vmap(env.reset)(reset_keys)
+    carry = jax.vmap(policy.init)(states)
+
+    def body(c, t):
+        states, carry = c
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
+        new_carry, actions = jax.vmap(policy.act)(carry, states.obs, states, keys)
+        new = jax.vmap(env.step)(states, actions)
+        out = None
+        if record:
+            out = {
+                "obs": states.obs, "action": actions, "active": ~states.done,
+                "force": states.metrics["force"], "qpos": states.data.qpos,
+            }
+        return (_freeze(states.done, states, new), _freeze(states.done, carry, new_carry)), out
+
+    (states, _), trace = jax.lax.scan(body, (states, carry), jnp.arange(horizon))
+    return states, trace
+
+
+@dataclasses.dataclass
+class Evaluation:
+    task: str
+    seeds: list[int]
+    success: np.ndarray  # (B,) bool
+    unstable: np.ndarray  # (B,) bool; unstable episodes count as failures
+    steps: np.ndarray  # (B,) control steps taken
+    metrics: dict  # final per-episode task metrics, (B, ...)
+
+    @property
+    def success_rate(self) -> float:
+        return float(self.success.mean()) if self.success.size else 0.0
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return wilson_interval(int(self.success.sum()), int(self.success.size))
+
+    @property
+    def unstable_seeds(self) -> list[int]:
+        return [s for s, u in zip(self.seeds, self.unstable) if u]
+
+    def summary(self) -> dict:
+        lo, hi = self.interval
+        scalars = {k: float(np.mean(v)) for k, v in self.metrics.items() if np.ndim(v) == 1}
+        return {
+            "task": self.task, "episodes": len(self.seeds), "success_rate": self.success_rate,
+            "wilson_95": [lo, hi], "unstable_seeds": self.unstable_seeds, "mean_steps": float(self.steps.mean()),
+            "mean_metrics": scalars,
+        }
+
+
+def evaluate(env: TactileEnv, policy: Policy, seeds: Sequence[int], horizon: int | None = None, jit: bool = True) -> Evaluation:
+    """Success and metrics of ``policy`` on the episodes of ``seeds`` (one world each, all at once)."""
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("evaluate needs at least one seed")
+    keys = jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
+    run = lambda k: rollout(env, policy, k, horizon)[0]  # noqa: E731
+    states = (jax.jit(run) if jit else run)(keys)
+    unstable = np.asarray(states.unstable)
+    return Evaluation(
+        task=env.task.name, seeds=seeds, success=np.asarray(states.success) & ~unstable, unstable=unstable,
+        steps=np.asarray(states.t), metrics={k: np.asarray(v) for k, v in states.metrics.items()},
+    )
