@@ -49,6 +49,7 @@ def main(argv=None) -> None:
     parser.add_argument("--task", default="insert_tube", choices=sorted(TASKS))
     parser.add_argument("--batches", type=int, nargs="+", default=None)
     parser.add_argument("--steps", type=int, default=None, help="control steps timed per rollout")
+    parser.add_argument("--share-batches", type=int, nargs="*", default=None, help="batches that also time the scene without sensing (default: all)")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
     batches = args.batches or ([1, 16] if args.quick else [1, 64, 256] if on_cpu else [1, 64, 1024, 4096])
@@ -57,16 +58,22 @@ def main(argv=None) -> None:
     without = make(args.task, SceneConfig(tactile=False))
     substeps = with_touch.config.substeps
     rows, figures = [], {"task": args.task, "substeps": substeps, "control_steps": steps}
+    share_batches = batches if args.share_batches is None else args.share_batches
     for b in batches:
-        t_on = rollout_seconds(with_touch, b, steps, repeats=1 if args.quick else 2)
-        t_off = rollout_seconds(without, b, steps, repeats=1 if args.quick else 2)
+        repeats = 1 if args.quick else 2
+        t_on = rollout_seconds(with_touch, b, steps, repeats)
         physics = b * substeps * steps / t_on
-        share = max(0.0, 1.0 - t_off / t_on)
-        rows.append([b, f"{b * steps / t_on:,.0f}", f"{physics:,.0f}", f"{b * substeps * steps / t_off:,.0f}", f"{share:.0%}"])
         figures[f"physics_steps_per_s_b{b}"] = round(physics, 1)
         figures[f"control_steps_per_s_b{b}"] = round(b * steps / t_on, 1)
-        figures[f"physics_steps_per_s_no_tactile_b{b}"] = round(b * substeps * steps / t_off, 1)
-        figures[f"tactile_share_b{b}"] = round(share, 3)
+        row = [b, f"{b * steps / t_on:,.0f}", f"{physics:,.0f}", "-", "-"]
+        if b in share_batches:
+            t_off = rollout_seconds(without, b, steps, repeats)
+            share = max(0.0, 1.0 - t_off / t_on)
+            row[3:] = [f"{b * substeps * steps / t_off:,.0f}", f"{share:.0%}"]
+            figures[f"physics_steps_per_s_no_tactile_b{b}"] = round(b * substeps * steps / t_off, 1)
+            figures[f"tactile_share_b{b}"] = round(share, 3)
+        rows.append(row)
+        print(*row, flush=True)
     cpu = cpu_mujoco_steps_per_second(with_touch)
     rows.append(["CPU MuJoCo, 1 world", f"{cpu / substeps:,.0f}", f"{cpu:,.0f}", f"{cpu:,.0f}", "no sensing"])
     figures["cpu_mujoco_physics_steps_per_s"] = round(cpu, 1)

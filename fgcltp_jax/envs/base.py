@@ -46,6 +46,10 @@ class SceneConfig:
     profile: str = "dmtac"  # the paper's gripper carries two DM-Tac M sensors
     pad_margin: int = 8  # height-field cells beyond the pad face, so a slide brings in surface, not void
     tactile: bool = True  # False: no sensing, zero tactile observations (vision-only runs, timing)
+    # The pads' tangential solve stops at this tolerance (the dataset's is 3e-4). On warm-started
+    # sliding sequences of the tube and the eraser, 1e-3 left marker errors of at most 1.2 um against
+    # a 1e-6 solve, at the level of the DM-Tac markers' 1 um noise, with 30-35 % fewer iterations.
+    tangential_tol: float = 1e-3
     solver_iterations: int = 4
     line_search_iterations: int = 8
 
@@ -130,9 +134,17 @@ class Task:
         """Model fields this world overrides (beyond friction, mass and mount rest pose)."""
         return {}
 
+    start_height: float = 0.22  # m: the hand starts here, upright, within +-1 cm in x and y
+
     def initial_hand(self, params: dict, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Initial hand position (3,) and rotation matrix (3, 3)."""
-        raise NotImplementedError
+        xy = jax.random.uniform(rng, (2,), minval=-0.01, maxval=0.01)
+        return jnp.concatenate([xy, jnp.array([self.start_height])]), jnp.eye(3)
+
+    def held_point(self, env: "TactileEnv", data, z_local: float) -> jax.Array:
+        """World position of the object-axis point at object-frame height ``z_local`` (the tip: ``held.tip_z``)."""
+        rot = data.xmat[env.held_body].reshape(3, 3)
+        return data.xpos[env.held_body] + rot @ jnp.array([0.0, 0.0, z_local])
 
     def init_progress(self, env: "TactileEnv", params: dict) -> dict:
         return {}
@@ -263,7 +275,7 @@ class TactileEnv:
             return _blank_reading(self.profile)
         deflection = d.qpos[self.mount_qpos] - params["offset"]
         motions = tactile_pads.pad_motions(deflection, grip * self.task.held.grip_depth, centers)
-        return tactile_pads.sense_pads(self.profile, heights, motions, warm)
+        return tactile_pads.sense_pads(self.profile, heights, motions, warm, self.config.tangential_tol)
 
     def _observe(self, m, d, reading, action) -> dict:
         """What a policy may see: tactile clouds and wrenches, the camera, proprioception."""

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fgcltp_jax.envs import rotations
-from fgcltp_jax.envs.base import SURFACE_FRICTION
+from fgcltp_jax.envs.base import SURFACE_FRICTION, Task
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,3 +57,25 @@ class Board:
 
     def to_world(self, params: dict, board_point: jax.Array) -> jax.Array:
         return self.origin(params) + self.rotation(params) @ board_point
+
+
+class BoardTask(Task):
+    """A task played on a ``Board`` (the dataclass field ``board``): its world, randomisation and model
+    fields, and the board's normal force on the held object."""
+
+    board: Board
+
+    def world_xml(self) -> str:
+        return self.board.xml()
+
+    def surface_geoms(self) -> tuple[str, ...]:
+        return ("board",)
+
+    def sample_params(self, rng: jax.Array) -> dict:
+        return self.board.sample(rng)
+
+    def model_fields(self, env, params: dict) -> dict:
+        return self.board.model_fields(env, params)
+
+    def normal_force(self, params: dict, force: jax.Array) -> jax.Array:
+        return jnp.dot(force, self.board.rotation(params)[:, 2])

@@ -14,8 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fgcltp_jax.envs.base import Task
-from fgcltp_jax.envs.board import Board
+from fgcltp_jax.envs.board import Board, BoardTask
 from fgcltp_jax.envs.camera import Camera
 from fgcltp_jax.envs.held_object import HeldObject
 
@@ -33,7 +32,7 @@ def longest_gap(covered: jax.Array) -> jax.Array:
 
 
 @dataclasses.dataclass(frozen=True)
-class Handwriting(Task):
+class Handwriting(BoardTask):
     name: str = "handwriting"
     instruction: str = "draw a circle on the whiteboard"
     horizon: int = 250
@@ -47,37 +46,16 @@ class Handwriting(Task):
     max_gap: float = 0.01  # m of arc
     ink_force: float = 0.8  # N
 
-    def world_xml(self) -> str:
-        return self.board.xml()
-
-    def surface_geoms(self) -> tuple[str, ...]:
-        return ("board",)
-
-    def sample_params(self, rng: jax.Array) -> dict:
-        return self.board.sample(rng)
-
-    def model_fields(self, env, params: dict) -> dict:
-        return self.board.model_fields(env, params)
-
-    def initial_hand(self, params: dict, rng: jax.Array):
-        xy = jax.random.uniform(rng, (2,), minval=-0.01, maxval=0.01)
-        return jnp.concatenate([xy, jnp.array([0.22])]), jnp.eye(3)
-
     def circle(self) -> np.ndarray:
         a = np.arange(self.samples) * 2 * np.pi / self.samples
         return (self.radius * np.stack([np.cos(a), np.sin(a)], axis=-1)).astype(np.float32)
-
-    def tip(self, env, data) -> jax.Array:
-        rot = data.xmat[env.held_body].reshape(3, 3)
-        return data.xpos[env.held_body] + rot @ jnp.array([0.0, 0.0, self.held.tip_z])
 
     def init_progress(self, env, params: dict) -> dict:
         return {"inked": jnp.zeros(self.samples, bool)}
 
     def update(self, env, progress, data, force, params):
-        normal = self.board.rotation(params)[:, 2]
-        f_n = jnp.dot(force, normal)
-        tip = self.board.to_board(params, self.tip(env, data))
+        f_n = self.normal_force(params, force)
+        tip = self.board.to_board(params, self.held_point(env, data, self.held.tip_z))
         near = jnp.linalg.norm(jnp.asarray(self.circle()) - tip[:2], axis=-1) <= self.tolerance
         inked = progress["inked"] | (near & (f_n > self.ink_force))
         gap = longest_gap(inked) * (2 * np.pi * self.radius / self.samples)

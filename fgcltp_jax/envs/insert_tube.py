@@ -73,19 +73,11 @@ class InsertTube(Task):
         pos = jnp.asarray(env.model.body_pos).at[body].set(jnp.concatenate([params["hole_xy"], jnp.zeros(1)]))
         return {"body_pos": pos}
 
-    def initial_hand(self, params: dict, rng: jax.Array):
-        xy = jax.random.uniform(rng, (2,), minval=-0.01, maxval=0.01)
-        return jnp.concatenate([xy, jnp.array([0.22])]), jnp.eye(3)
-
-    def tip(self, env, data) -> jax.Array:
-        rot = data.xmat[env.held_body].reshape(3, 3)
-        return data.xpos[env.held_body] + rot @ jnp.array([0.0, 0.0, self.held.tip_z])
-
     def init_progress(self, env, params: dict) -> dict:
         return {"held_steps": jnp.zeros((), jnp.int32)}
 
     def update(self, env, progress, data, force, params):
-        tip = self.tip(env, data)
+        tip = self.held_point(env, data, self.held.tip_z)
         below_rim = self.rack_height - tip[2]
         radial = jnp.linalg.norm(tip[:2] - params["hole_xy"])
         inside = (below_rim >= self.depth) & (radial <= self.clearance)

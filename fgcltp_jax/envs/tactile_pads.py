@@ -65,8 +65,8 @@ def pad_motions(deflection: jax.Array, depth_mm: jax.Array, centers: jax.Array) 
     )
 
 
-def sense_pads(profile: SensorProfile, heights: jax.Array, motions: Motion, warm: Reading | None) -> Reading:
+def sense_pads(profile: SensorProfile, heights: jax.Array, motions: Motion, warm: Reading | None, tangential_tol: float = 3e-4) -> Reading:
     """``sensor.sense`` on both pads (leading axis 2), warm-started from ``warm`` when given."""
     if warm is None:
-        return jax.vmap(lambda h, m: sense(profile, h, m))(heights, motions)
-    return jax.vmap(lambda h, m, w: sense(profile, h, m, warm=w))(heights, motions, warm)
+        return jax.vmap(lambda h, m: sense(profile, h, m, tangential_tol=tangential_tol))(heights, motions)
+    return jax.vmap(lambda h, m, w: sense(profile, h, m, warm=w, tangential_tol=tangential_tol))(heights, motions, warm)

@@ -15,8 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fgcltp_jax.envs.base import Task
-from fgcltp_jax.envs.board import Board
+from fgcltp_jax.envs.board import Board, BoardTask
 from fgcltp_jax.envs.camera import Camera
 from fgcltp_jax.envs.held_object import HeldObject
 
@@ -29,7 +28,7 @@ ERASER = HeldObject(
 
 
 @dataclasses.dataclass(frozen=True)
-class WipeBoard(Task):
+class WipeBoard(BoardTask):
     name: str = "wipe_board"
     instruction: str = "wipe the dirt off the board with the eraser"
     horizon: int = 300  # 10 s
@@ -37,28 +36,13 @@ class WipeBoard(Task):
     camera: Camera = Camera(position=(0.3, -0.3, 0.45), look_at=(0.0, 0.0, 0.05))
     board: Board = Board(height=(0.03, 0.07), tilt_deg=5.0)
     friction: tuple[float, float] = (0.5, 0.9)  # rubber on a board
+    start_height: float = 0.2
     cells: int = 8  # dirt grid: cells x cells
     cell_size: float = 0.01  # m
     force_band: tuple[float, float] = (3.0, 15.0)  # N
     target_force: float = 8.0
     max_residual_cm2: float = 3.0
     contact_force: float = 0.5  # N: the eraser counts as touching above this
-
-    def world_xml(self) -> str:
-        return self.board.xml()
-
-    def surface_geoms(self) -> tuple[str, ...]:
-        return ("board",)
-
-    def sample_params(self, rng: jax.Array) -> dict:
-        return self.board.sample(rng)
-
-    def model_fields(self, env, params: dict) -> dict:
-        return self.board.model_fields(env, params)
-
-    def initial_hand(self, params: dict, rng: jax.Array):
-        xy = jax.random.uniform(rng, (2,), minval=-0.01, maxval=0.01)
-        return jnp.concatenate([xy, jnp.array([0.2])]), jnp.eye(3)
 
     def cell_centers(self) -> np.ndarray:
         c = (np.arange(self.cells) - (self.cells - 1) / 2) * self.cell_size
@@ -74,8 +58,7 @@ class WipeBoard(Task):
         return {"dirty": jnp.ones(n, bool), "force_sq_err": jnp.zeros(()), "contact_steps": jnp.zeros((), jnp.int32)}
 
     def update(self, env, progress, data, force, params):
-        normal = self.board.rotation(params)[:, 2]
-        f_n = jnp.dot(force, normal)
+        f_n = self.normal_force(params, force)
         rot = data.xmat[env.held_body].reshape(3, 3)
         origin = data.xpos[env.held_body]
         cells = jax.vmap(lambda p: self.board.to_world(params, p))(jnp.asarray(self.cell_centers()))
