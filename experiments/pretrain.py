@@ -35,6 +35,9 @@ PRESETS = {
         optimizer=OptimizerConfig(schedule=ScheduleConfig(peak_lr=5e-4, warmup_steps=500)),
         batch_size=256,
         epochs=10,
+        # One thread built 740-763 samples/s of batches on the H100 machine, a seventh of the step's
+        # speed on synthetic batches: captions and tokenising are Python-bound.
+        loader_workers=-1,
         log_every=50,
         checkpoint_every=1000,
     ),

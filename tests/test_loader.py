@@ -399,3 +399,24 @@ def test_prefetch_stops_on_close_and_on_garbage_collection(dataset, tokenizer):
         for key in x:
             np.testing.assert_array_equal(x[key], y[key], err_msg=key)
     assert _settle(before) == before
+
+
+def test_worker_processes_give_the_same_batches(dataset, tokenizer):
+    """Batches built in worker processes equal those built in-process, byte for byte, from any start."""
+    config = LoaderConfig(batch_size=6, seed=3, augment=AugmentConfig(marker_dropout=0.1, rotation_deg=20.0), prefetch=0)
+    local = TactileLoader(dataset, config, tokenizer=tokenizer)
+    pooled = TactileLoader(dataset, dataclasses.replace(config, workers=2, prefetch=1), tokenizer=tokenizer)
+    try:
+        for epoch, start in ((0, 0), (1, 1)):
+            a = list(local.epoch(epoch, start=start))
+            b = list(pooled.epoch(epoch, start=start))
+            assert len(a) == len(b) > 0
+            for x, y in zip(a, b):
+                assert x.keys() == y.keys()
+                for k in x:
+                    np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+    finally:
+        pooled.close()
+    assert pooled._pool is None
+    with pytest.raises(ValueError, match="workers"):
+        LoaderConfig(workers=-2)

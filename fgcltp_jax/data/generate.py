@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fgcltp_jax.data.host_worker import init_host_worker
 from fgcltp_jax.data import labels as label_rules
 from fgcltp_jax.data import store, vocab
 from fgcltp_jax.data.touches import PRIMITIVES, TouchConfig, plan_touch
@@ -148,12 +149,6 @@ def _simulate_fn(profile: SensorProfile, margin: int, proxy: bool = False):
     return jax.jit(run)
 
 
-def _planner_init() -> None:
-    """Planner processes do host work only: keep them off the accelerator (each would otherwise
-    claim most of its memory; seen on a GPU machine: out of memory)."""
-    jax.config.update("jax_platforms", "cpu")
-
-
 def _plan(config: GeneratorConfig, shard: int, touch: int):
     """Touch ``touch`` of shard ``shard``: (object id, plan, split), from its own seeded generator."""
     objects = load_objects(config)
@@ -251,7 +246,7 @@ def generate(config: GeneratorConfig, root: str | Path, *, progress=None, worker
     profile = get_profile(config.profile)
     # "spawn": forking a process that already runs JAX's threads can deadlock the child.
     spawn = multiprocessing.get_context("spawn")
-    pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=spawn, initializer=_planner_init) if workers > 0 else None
+    pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=spawn, initializer=init_host_worker) if workers > 0 else None
     try:
         return store.write_dataset(
             root,

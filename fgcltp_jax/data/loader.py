@@ -62,10 +62,13 @@ Augmentation (``AugmentConfig``), training-time only:
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import dataclasses
 import functools
 import hashlib
 import math
+import multiprocessing
 import os
 import queue
 import threading
@@ -135,6 +138,9 @@ class LoaderConfig:
     augment: AugmentConfig = AugmentConfig()
     prefetch: int = 2
     """Batches prepared ahead by a background thread (0: prepared in the consumer's thread)."""
+    workers: int = 0
+    """Processes that build batches (captions and tokenising are Python-bound; one thread cannot feed
+    a GPU): 0 builds them in-process, -1 uses all cores but two. The batches are the same either way."""
 
     def __post_init__(self):
         b = self.batch_size
@@ -150,6 +156,8 @@ class LoaderConfig:
             raise ValueError(f"max_text_length must be >= 2, got {self.max_text_length!r}")
         if self.prefetch < 0:
             raise ValueError(f"prefetch must be >= 0, got {self.prefetch!r}")
+        if self.workers < -1:
+            raise ValueError(f"workers must be >= 0, or -1 for all cores but two; got {self.workers!r}")
         if not isinstance(self.augment, AugmentConfig):
             raise ValueError(f"augment must be an AugmentConfig, got {type(self.augment).__name__}")
         if self.drop_last is None:
@@ -366,6 +374,7 @@ class TactileLoader:
 
             tokenizer = TextTokenizer.from_pretrained()
         self.tokenizer = tokenizer
+        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
 
     # -- sizes
 
@@ -409,8 +418,54 @@ class TactileLoader:
     def _batches(self, epoch: int, start: int = 0) -> Iterator[dict[str, np.ndarray]]:
         order = self.order(epoch)
         b = self.config.batch_size
-        for step in range(start, self.steps_per_epoch):
-            yield self._build_batch(order[step * b:(step + 1) * b], epoch)
+        steps = range(start, self.steps_per_epoch)
+        pool = self._worker_pool()
+        if pool is None:
+            for step in steps:
+                yield self._build_batch(order[step * b:(step + 1) * b], epoch)
+            return
+        # Keep two batches a worker in flight and hand them out in order.
+        window: collections.deque = collections.deque()
+        try:
+            for step in steps:
+                window.append(pool.submit(_build_in_worker, order[step * b:(step + 1) * b], epoch))
+                if len(window) >= 2 * self._num_workers:
+                    yield window.popleft().result()
+            while window:
+                yield window.popleft().result()
+        finally:
+            for future in window:
+                future.cancel()
+
+    @property
+    def _num_workers(self) -> int:
+        n = self.config.workers
+        return max((os.cpu_count() or 3) - 2, 1) if n == -1 else n
+
+    def _worker_pool(self) -> concurrent.futures.ProcessPoolExecutor | None:
+        """The batch-building processes, started on first use and kept until ``close``."""
+        if self._num_workers == 0:
+            return None
+        if self._pool is None:
+            config = dataclasses.replace(self.config, workers=0, prefetch=0)
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                self._num_workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_init_worker,
+                initargs=(str(self.dataset.root), config, self.tokenizer),
+            )
+        return self._pool
+
+    def close(self) -> None:
+        """Stop the batch-building processes, if any (a later epoch starts them again)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __del__(self):
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
 
     # -- one batch
 
@@ -539,3 +594,19 @@ class TactileLoader:
 
 
 __all__ = ["AugmentConfig", "LoaderConfig", "PrefetchIterator", "TactileLoader", "caption_hash", "SPLITS"]
+
+
+# ------------------------------------------------------------------------------------- worker processes
+_WORKER_LOADER: TactileLoader | None = None
+
+
+def _init_worker(root: str, config: LoaderConfig, tokenizer) -> None:
+    from fgcltp_jax.data.host_worker import init_host_worker
+
+    init_host_worker()
+    global _WORKER_LOADER
+    _WORKER_LOADER = TactileLoader(root, config, tokenizer=tokenizer)
+
+
+def _build_in_worker(idx: np.ndarray, epoch: int) -> dict[str, np.ndarray]:
+    return _WORKER_LOADER._build_batch(idx, epoch)

@@ -46,10 +46,14 @@ class SceneConfig:
     profile: str = "dmtac"  # the paper's gripper carries two DM-Tac M sensors
     pad_margin: int = 8  # height-field cells beyond the pad face, so a slide brings in surface, not void
     tactile: bool = True  # False: no sensing, zero tactile observations (vision-only runs, timing)
-    # The pads' tangential solve stops at this tolerance (the dataset's is 3e-4). On warm-started
-    # sliding sequences of the tube and the eraser, 1e-3 left marker errors of at most 1.2 um against
-    # a 1e-6 solve, at the level of the DM-Tac markers' 1 um noise, with 30-35 % fewer iterations.
+    # The pads' tangential solve stops at this tolerance or iteration count (the dataset solves to
+    # 3e-4 with up to 300). Each control step starts from the last one's tractions, so a capped solve
+    # carries on converging over the next steps. Against 1e-6 solves over 90-step expert rollouts
+    # (4 worlds), 1e-3 with at most 16 iterations left marker errors of at most 3.3 um (tube) and
+    # 1.6 um (eraser), near the DM-Tac markers' 1 um noise; 8 iterations left 11 um. On one H100
+    # at 4096 worlds the cap took insert_tube from 299k to 354k physics steps/s (docs/results.md).
     tangential_tol: float = 1e-3
+    tangential_max_iter: int = 16
     solver_iterations: int = 4
     line_search_iterations: int = 8
 
@@ -275,7 +279,7 @@ class TactileEnv:
             return _blank_reading(self.profile)
         deflection = d.qpos[self.mount_qpos] - params["offset"]
         motions = tactile_pads.pad_motions(deflection, grip * self.task.held.grip_depth, centers)
-        return tactile_pads.sense_pads(self.profile, heights, motions, warm, self.config.tangential_tol)
+        return tactile_pads.sense_pads(self.profile, heights, motions, warm, self.config.tangential_tol, self.config.tangential_max_iter)
 
     def _observe(self, m, d, reading, action) -> dict:
         """What a policy may see: tactile clouds and wrenches, the camera, proprioception."""

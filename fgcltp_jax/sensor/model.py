@@ -53,21 +53,23 @@ def sense(
     *,
     normal_tol: float = 1e-4,
     tangential_tol: float = 3e-4,
+    tangential_max_iter: int = 300,
 ) -> Reading:
     """One frame. Pure and shape-static; ``profile`` is static under jit. Inputs are not checked here
     (use ``simulate`` or ``check_inputs`` outside jit). ``warm``: a nearby reading (the previous frame
     of a sequence, the last control step of a scene; anything with its ``pressure`` and ``traction``
     fields will do) whose pressure and tractions start the solvers; the answer is the same to within
     the solvers' tolerances. (Measured on press-slide and press-twist sequences: 11 % fewer tangential
-    iterations, so it pays only where frames are close.) ``normal_tol`` / ``tangential_tol``: the
-    solvers' stopping tolerances (``contact.solve_normal`` / ``solve_tangential``); the defaults are
-    the dataset's."""
+    iterations, so it pays only where frames are close.) ``normal_tol`` / ``tangential_tol`` /
+    ``tangential_max_iter``: the solvers' stopping rules (``contact.solve_normal`` /
+    ``solve_tangential``); the defaults are the dataset's."""
     k = contact.kernels_for(profile)
     surface = heightfield.posed(profile, height, motion)
     normal = contact.solve_normal(k, surface - motion.depth, init=None if warm is None else warm.pressure, tol=normal_tol)
     target = rigid_displacement(motion, heightfield.grid_points(profile))
     tangential = contact.solve_tangential(
-        k, normal.pressure, target, profile.friction, init=None if warm is None else warm.traction, tol=tangential_tol
+        k, normal.pressure, target, profile.friction, init=None if warm is None else warm.traction,
+        tol=tangential_tol, max_iter=tangential_max_iter,
     )
     displacement = jnp.concatenate([tangential.displacement, -normal.indentation[..., None]], axis=-1)
     marker_disp = markers.displacement_at_markers(profile, displacement)

@@ -53,6 +53,8 @@ class PretrainConfig:
     """Start the text tower from the MiniLM weights (else random; for tests and benchmarks)."""
     paraphrases: bool = True
     augment: AugmentConfig = AugmentConfig()
+    loader_workers: int = 0
+    """Processes that build training batches (``LoaderConfig.workers``; -1: all cores but two)."""
     """Marker dropout and in-plane rotations (labels rotated to match) of training batches."""
     log_every: int = 10
     checkpoint_every: int = 100
@@ -146,6 +148,7 @@ def loader_for(config: PretrainConfig, split: str = "train", tokenizer=None) -> 
         paraphrases=config.paraphrases and split == "train",
         displacement_channels=config.model.displacement_channels,
         augment=config.augment if split == "train" else AugmentConfig(),
+        workers=config.loader_workers if split == "train" else 0,
     )
     return TactileLoader(config.data, loader_config, tokenizer=tokenizer)
 
@@ -215,6 +218,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                 batches.close()
     finally:
         bar.close()
+        loader.close()
         checkpointer.close()
         writer.close()
     return {**last, "step": int(state.step), "params": state.params}
