@@ -1,6 +1,6 @@
 """Training-batch throughput of the pretraining loader (read, augment, unify, caption, tokenise).
 
-    python -m benchmarks.loader [--quick] [--data DIR] [--batch 256] [--workers 0 2 ...]
+    python -m benchmarks.loader [--quick] [--data DIR] [--batch 256] [--workers 0 2 ...] [--tokenizer FILE]
 
 Without ``--data`` a small dataset is generated into a temporary folder first (not timed). Each row
 builds ``--batches`` training batches (paraphrases and the default augmentation on, as in
@@ -44,11 +44,12 @@ def main(argv=None) -> None:
     parser.add_argument("--batch", type=int, default=None)
     parser.add_argument("--batches", type=int, default=None)
     parser.add_argument("--workers", type=int, nargs="+", default=None)
+    parser.add_argument("--tokenizer", default=None, help="a tokenizer.json (default: the installed MiniLM's)")
     args = parser.parse_args(argv)
     batch = args.batch or (64 if args.quick else 256)
     batches = args.batches or (3 if args.quick else 10)
     workers = args.workers or [0, max((os.cpu_count() or 3) - 2, 1)]
-    tokenizer = TextTokenizer.from_pretrained()
+    tokenizer = TextTokenizer.from_pretrained(args.tokenizer)
     with tempfile.TemporaryDirectory() as tmp:
         root = args.data
         if root is None:

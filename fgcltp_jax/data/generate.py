@@ -162,20 +162,35 @@ def _plan(config: GeneratorConfig, shard: int, touch: int):
     return obj_id, plan, int(is_test)
 
 
+def _shard_size(config: GeneratorConfig, index: int) -> tuple[int, int]:
+    """(frames, touches) of shard ``index`` (the last shard may be short)."""
+    count = min(config.samples_per_shard, config.num_samples - index * config.samples_per_shard)
+    return count, math.ceil(count / config.touch.frames)
+
+
+def _submit_plans(config: GeneratorConfig, index: int, pool: concurrent.futures.Executor | None):
+    """The plans of shard ``index``: computed here without a pool; with one, submitted at once (so
+    the work starts now) and returned as an iterator over the results in touch order."""
+    touches = _shard_size(config, index)[1]
+    if pool is None:
+        return [_plan(config, index, t) for t in range(touches)]
+    return pool.map(functools.partial(_plan, config, index), range(touches), chunksize=8)
+
+
 def make_shard(
-    config: GeneratorConfig, objects: tuple[TactileObject, ...], index: int, pool: concurrent.futures.Executor | None = None
+    config: GeneratorConfig,
+    objects: tuple[TactileObject, ...],
+    index: int,
+    pool: concurrent.futures.Executor | None = None,
+    planned=None,
 ) -> dict[str, np.ndarray]:
     """Shard ``index``: its touches, simulated and labelled, flattened to one row per frame. ``pool``
-    (a process pool) plans the touches in parallel: the result is the same without it."""
+    (a process pool) plans the touches in parallel: the result is the same without it. ``planned``:
+    this shard's plans already submitted (``_submit_plans``), so planning overlaps other work."""
     profile = get_profile(config.profile)
     frames = config.touch.frames
-    first_sample = index * config.samples_per_shard
-    count = min(config.samples_per_shard, config.num_samples - first_sample)
-    touches = math.ceil(count / frames)
-    if pool is None:
-        planned = [_plan(config, index, t) for t in range(touches)]
-    else:
-        planned = list(pool.map(functools.partial(_plan, config, index), range(touches), chunksize=8))
+    count, touches = _shard_size(config, index)
+    planned = list(_submit_plans(config, index, pool) if planned is None else planned)
     object_ids = [p[0] for p in planned]
     plans = [p[1] for p in planned]
     splits = [p[2] for p in planned]
@@ -247,12 +262,22 @@ def generate(config: GeneratorConfig, root: str | Path, *, progress=None, worker
     # "spawn": forking a process that already runs JAX's threads can deadlock the child.
     spawn = multiprocessing.get_context("spawn")
     pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=spawn, initializer=init_host_worker) if workers > 0 else None
+    ahead: dict[int, object] = {}
+
+    def shard(i: int) -> dict[str, np.ndarray]:
+        # With planner processes, the next shard's planning runs while this one simulates and is
+        # written (the two took 2.2 s and 1.5-1.9 s a shard on the H100 machine, one after another).
+        planned = ahead.pop(i, None)
+        if pool is not None and i + 1 < config.num_shards:
+            ahead[i + 1] = _submit_plans(config, i + 1, pool)
+        return make_shard(config, objects, i, pool, planned)
+
     try:
         return store.write_dataset(
             root,
             fields=fields(profile),
             num_shards=config.num_shards,
-            make_shard=lambda i: make_shard(config, objects, i, pool),
+            make_shard=shard,
             metadata=metadata(config, objects),
             progress=progress,
         )
