@@ -52,15 +52,20 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=None, help="control steps timed per rollout")
     parser.add_argument("--share-batches", type=int, nargs="*", default=None, help="batches that also time the scene without sensing (default: all)")
     parser.add_argument("--tangential-max-iter", type=int, default=None, help="cap on the pads' tangential iterations (default: SceneConfig's)")
+    parser.add_argument("--normal-tol", type=float, default=None, help="the pads' normal-solve tolerance (default: SceneConfig's)")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
     batches = args.batches or ([1, 16] if args.quick else [1, 64, 256] if on_cpu else [1, 64, 1024, 4096])
     steps = args.steps or (10 if args.quick else 30)
-    scene = SceneConfig() if args.tangential_max_iter is None else SceneConfig(tangential_max_iter=args.tangential_max_iter)
+    scene = SceneConfig()
+    if args.tangential_max_iter is not None:
+        scene = dataclasses.replace(scene, tangential_max_iter=args.tangential_max_iter)
+    if args.normal_tol is not None:
+        scene = dataclasses.replace(scene, normal_tol=args.normal_tol)
     with_touch = make(args.task, scene)
     without = make(args.task, dataclasses.replace(scene, tactile=False))
     substeps = with_touch.config.substeps
-    rows, figures = [], {"task": args.task, "substeps": substeps, "control_steps": steps, "tangential_max_iter": scene.tangential_max_iter}
+    rows, figures = [], {"task": args.task, "substeps": substeps, "control_steps": steps, "tangential_max_iter": scene.tangential_max_iter, "normal_tol": scene.normal_tol}
     share_batches = batches if args.share_batches is None else args.share_batches
     for b in batches:
         repeats = 1 if args.quick else 2

@@ -54,6 +54,10 @@ class SceneConfig:
     # at 4096 worlds the cap took insert_tube from 299k to 354k physics steps/s (docs/results.md).
     tangential_tol: float = 1e-3
     tangential_max_iter: int = 16
+    # The normal solve's tolerance (the dataset's: 1e-4). Over the same rollouts, 1e-3 left marker z
+    # errors of at most 0.37 um (tube) and 1.1 um (eraser) and normal-force errors of at most 1-2 mN
+    # (of 18-21 N); on the 2-core CPU at 64 worlds it ran insert_tube 31 % and wipe_board 14 % faster.
+    normal_tol: float = 1e-3
     solver_iterations: int = 4
     line_search_iterations: int = 8
 
@@ -279,7 +283,9 @@ class TactileEnv:
             return _blank_reading(self.profile)
         deflection = d.qpos[self.mount_qpos] - params["offset"]
         motions = tactile_pads.pad_motions(deflection, grip * self.task.held.grip_depth, centers)
-        return tactile_pads.sense_pads(self.profile, heights, motions, warm, self.config.tangential_tol, self.config.tangential_max_iter)
+        c = self.config
+        rules = dict(normal_tol=c.normal_tol, tangential_tol=c.tangential_tol, tangential_max_iter=c.tangential_max_iter)
+        return tactile_pads.sense_pads(self.profile, heights, motions, warm, **rules)
 
     def _observe(self, m, d, reading, action) -> dict:
         """What a policy may see: tactile clouds and wrenches, the camera, proprioception."""
