@@ -24,10 +24,11 @@ from fgcltp_jax.train.model import ModelConfig
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 
 
-def synthetic_batch(batch: int, seed: int = 0, length: int = 64) -> dict:
+def synthetic_batch(batch: int, seed: int = 0, length: int = 64, channels: int = 6) -> dict:
+    """``channels``: 6 with the displacement channels (the model default), 3 without."""
     rng = np.random.default_rng(seed)
     return {
-        "points": rng.normal(size=(batch, 529, 3)).astype(np.float32) * 0.5,
+        "points": rng.normal(size=(batch, 529, channels)).astype(np.float32) * 0.5,
         "image": rng.uniform(size=(batch, 128, 128, 3)).astype(np.float32),
         "input_ids": rng.integers(1000, 30000, size=(batch, length)).astype(np.int32),
         "attention_mask": np.ones((batch, length), np.int32),
@@ -58,7 +59,7 @@ def main(argv=None) -> None:
         pretrained_text=False,
     )
     mesh = sharding.make_mesh()
-    batch = synthetic_batch(batch_size)
+    batch = synthetic_batch(batch_size, channels=6 if config.model.displacement_channels else 3)
     model, optimizer, state = loop.build(config, batch)
     state = jax.device_put(state, sharding.replicated(mesh))
     step = loop.make_train_step(model, optimizer, config, mesh)

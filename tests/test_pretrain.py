@@ -145,3 +145,27 @@ def test_sweep_sets_nested_fields():
     assert config.model.variant == "cltp" and config.optimizer.schedule.peak_lr == 3e-4 and config.max_steps == 12
     with pytest.raises(KeyError, match="no field"):
         set_field(config, "model.nope", "1")
+
+
+def test_trainable_grads_match_the_plain_gradient(dataset, tmp_path):
+    """Stopping the gradient at frozen parameters leaves the trainable ones' gradients as they were
+    and makes the frozen ones' exactly zero."""
+    import jax.numpy as jnp
+
+    from fgcltp_jax.train import loop
+    from fgcltp_jax.train.optim import trainable_mask
+
+    config = tiny_config(dataset, tmp_path / "run")
+    batch = next(iter(loop.loader_for(config).epoch(0)))
+    model, _, state = loop.build(config, batch)
+    inputs = jax.tree.map(jnp.asarray, loop._model_batch(batch))
+    plain, _ = jax.jit(lambda p: jax.grad(loop.loss_fn, has_aux=True)(p, inputs, model, config))(state.params)
+    stopped, _ = jax.jit(lambda p: loop.trainable_grads(p, inputs, model, config))(state.params)
+    mask = flat(trainable_mask(state.params, config.optimizer))
+    plain, stopped = flat(plain), flat(stopped)
+    assert any(not m for m in mask.values()) and any(mask.values())
+    for key, trains in mask.items():
+        if trains:
+            np.testing.assert_allclose(stopped[key], plain[key], rtol=1e-4, atol=1e-6, err_msg=key)
+        else:
+            assert not np.any(stopped[key]), key

@@ -26,7 +26,7 @@ from fgcltp_jax.train import losses, sharding
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.metrics import MetricsWriter
 from fgcltp_jax.train.model import FGCLTP, ModelConfig
-from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, make_optimizer
+from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, make_optimizer, trainable_mask
 
 MODEL_INPUTS = ("points", "image", "input_ids", "attention_mask", "caption_id", "targets", "target_valid")
 
@@ -101,11 +101,26 @@ def loss_fn(params, batch, model: FGCLTP, config: PretrainConfig):
     return total, metrics
 
 
+def trainable_grads(params, batch, model: FGCLTP, config: PretrainConfig):
+    """(gradients, metrics) of ``loss_fn``, with frozen parameters behind stop_gradient: their
+    gradients are known zeros, so XLA drops the weight-gradient products of the frozen text tower (the
+    gradient still flows through its activations to the numeric-token rows). The update is the same,
+    since the optimizer zeroes frozen updates anyway; on the 2-core CPU the tiny benchmark step went
+    from 85.8 to 64.0 GFLOP and from 302 to 234 ms."""
+    trainable = trainable_mask(params, config.optimizer)
+
+    def loss_of_trainable(p):
+        p = jax.tree.map(lambda x, t: x if t else jax.lax.stop_gradient(x), p, trainable)
+        return loss_fn(p, batch, model, config)
+
+    return jax.grad(loss_of_trainable, has_aux=True)(params)
+
+
 def make_train_step(model: FGCLTP, optimizer: optax.GradientTransformation, config: PretrainConfig, mesh):
     """The jitted step: state donated, batch split over the mesh, everything else replicated."""
 
     def step(state: TrainState, batch):
-        grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, batch, model, config)
+        grads, metrics = trainable_grads(state.params, batch, model, config)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         params = {**params, "logit_scale": losses.clamp_logit_scale(params["logit_scale"])}
