@@ -19,8 +19,8 @@ written into the model inside ``step`` (vmapped: each world has its own model fi
 
 from __future__ import annotations
 
+import abc
 import dataclasses
-import functools
 from typing import Any
 
 import jax
@@ -111,8 +111,9 @@ class _Blank:
     wrench: jax.Array
 
 
-class Task:
-    """What a scene adds to the hand: override the methods below (see the three tasks)."""
+class Task(abc.ABC):
+    """What a scene adds to the hand: the abstract methods below, and any of the others (see the
+    three tasks)."""
 
     name: str = "task"
     instruction: str = ""
@@ -123,20 +124,21 @@ class Task:
     # geoms' frictions, so the scene's surfaces carry a low one and the held object's value rules.
     friction: tuple[float, float] = (0.5, 1.0)
 
+    @abc.abstractmethod
     def world_xml(self) -> str:
         """MJCF inside <worldbody>, besides the hand (static geoms: rack, board, occluders)."""
-        raise NotImplementedError
 
     def hand_xml(self) -> str:
         """Extra hand geoms (visual only), e.g. a sleeve that hides the grasp from the camera."""
         return ""
 
+    @abc.abstractmethod
     def surface_geoms(self) -> tuple[str, ...]:
         """Geoms whose contact force on the held object the task measures."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def sample_params(self, rng: jax.Array) -> dict:
-        raise NotImplementedError
+        """This world's task randomisation (rack or board pose, ...) from ``rng``."""
 
     def model_fields(self, env: "TactileEnv", params: dict) -> dict:
         """Model fields this world overrides (beyond friction, mass and mount rest pose)."""
@@ -157,9 +159,9 @@ class Task:
     def init_progress(self, env: "TactileEnv", params: dict) -> dict:
         return {}
 
+    @abc.abstractmethod
     def update(self, env: "TactileEnv", progress: dict, data, force: jax.Array, params: dict) -> tuple[dict, dict, jax.Array, jax.Array]:
         """-> (progress, metrics, success now, finished early)."""
-        raise NotImplementedError
 
 
 def _in_hand_offset(rng: jax.Array, along: float, across: float, tilt_deg: float) -> jax.Array:

@@ -9,6 +9,7 @@ force loop by moving the target into the surface (an integral controller on the 
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 
 import jax
@@ -65,21 +66,23 @@ class InsertExpert:
 
 
 @dataclasses.dataclass(frozen=True)
-class _ContactExpert:
+class _ContactExpert(abc.ABC):
     """Shared by the board tasks: a held-object point follows a path on the board under force control."""
 
     gain: float = 4e-5  # m of extra press per N of force error, per control step
     max_press: float = 0.02
 
+    @abc.abstractmethod
     def _point_z(self) -> float:
-        raise NotImplementedError
+        """Object-frame height of the point that touches the board."""
 
+    @abc.abstractmethod
     def _path(self, t):
         """(board-frame point (3,) where the press is 0, pressing?) at control step t."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _target_force(self) -> float:
-        raise NotImplementedError
+        """Normal force (N) the force loop holds."""
 
     def init(self, state: State):
         return {"start": state.obs["proprio"][:3], "press": jnp.zeros(())}
