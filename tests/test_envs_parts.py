@@ -102,3 +102,30 @@ def test_mount_stiffness_matches_the_sensor_model(held):
     k_twist = float(run(jnp.zeros(2), 0.005)[5]) / 0.005 * 1e-3  # N m / rad
     assert held.slide_stiffness == pytest.approx(2 * k_slide, rel=0.3)
     assert held.hinge_stiffness == pytest.approx(2 * k_twist, rel=0.3)
+
+
+def test_pad_readings_show_the_grasp_in_the_label_conventions():
+    """What a policy can feel, read with the dataset's label rules: the tube's in-hand tilt is the
+    contact's principal axis (+theta on pad B, -theta on pad A), a slide of the mount along the tube
+    is a 0-degree slide on both pads, and a hinge rotation twists the pads in opposite senses."""
+    from fgcltp_jax.data import labels
+
+    theta = np.deg2rad(8.0)
+    heights, centers = tactile_pads.rest_heights(DMTAC, TUBE, jnp.array([0.0, 0.0, theta]), margin=8)
+
+    def read(deflection):
+        motions = tactile_pads.pad_motions(jnp.asarray(deflection, jnp.float32), TUBE.grip_depth, centers)
+        r = tactile_pads.sense_pads(DMTAC, heights, motions, None)
+        return [labels.compute(DMTAC, r.marker_displacement[i], r.contact_mask[i], r.wrench[i]) for i in range(2)]
+
+    run = jax.jit(read)
+    still = run([0.0, 0.0, 0.0])
+    assert bool(still[0].axis_valid) and bool(still[1].axis_valid)
+    assert float(still[1].axis_deg) == pytest.approx(8.0, abs=2.0)
+    assert float(still[0].axis_deg) == pytest.approx(172.0, abs=2.0)
+    slid = run([0.0008, 0.0, 0.0])
+    for pad in slid:
+        assert bool(pad.slide_valid)
+        assert min(float(pad.slide_deg), 360.0 - float(pad.slide_deg)) < 10.0
+    turned = run([0.0, 0.0, 0.03])
+    assert int(turned[0].twist_sign) == -int(turned[1].twist_sign) != 0
