@@ -191,7 +191,6 @@ class TactileEnv:
             raise ValueError(f"task {task.name!r} names surface geoms {task.surface_geoms()} not all in its scene")
         mount = [self.mj_model.joint(f"mount_{k}") for k in ("u", "v", "phi")]
         self.mount_qpos = np.array([j.qposadr[0] for j in mount])
-        self.mount_dof = np.array([j.dofadr[0] for j in mount])
         self.instruction = task.instruction
         self.horizon = task.horizon
 
