@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fgcltp_jax.sensor.heightfield import NO_SURFACE
+from fgcltp_jax.sensor.heightfield import NO_SURFACE, grid_points
 from fgcltp_jax.sensor.profiles import SensorProfile
 
 
@@ -43,9 +43,7 @@ def cylinder(profile: SensorProfile, radius: float, angle: float = 0.0, center=(
 
 def capsule(profile: SensorProfile, radius: float, length: float, angle: float = 0.0, center=(0.0, 0.0)) -> np.ndarray:
     """A capsule (a cylinder of ``length`` with hemispherical ends) lying on the face at ``angle``."""
-    x, y = profile.cell_centers()
-    xy = np.stack(np.meshgrid(x, y), axis=-1)
-    return np.asarray(capsule_over(jnp.asarray(xy, jnp.float32), radius, length, angle, jnp.asarray(center, jnp.float32)))
+    return np.asarray(capsule_over(grid_points(profile), radius, length, angle, jnp.asarray(center, jnp.float32)))
 
 
 def capsule_over(xy: jax.Array, radius, length, angle, center) -> jax.Array:

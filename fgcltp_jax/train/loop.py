@@ -53,9 +53,9 @@ class PretrainConfig:
     """Start the text tower from the MiniLM weights (else random; for tests and benchmarks)."""
     paraphrases: bool = True
     augment: AugmentConfig = AugmentConfig()
+    """Marker dropout and in-plane rotations (labels rotated to match) of training batches."""
     loader_workers: int = 0
     """Processes that build training batches (``LoaderConfig.workers``; -1: all cores but two)."""
-    """Marker dropout and in-plane rotations (labels rotated to match) of training batches."""
     log_every: int = 10
     checkpoint_every: int = 100
     keep_checkpoints: int = 3
