@@ -26,13 +26,9 @@ def main(argv=None) -> None:
     parser.add_argument("--samples", type=int, default=None)
     parser.add_argument("--profile", default="gelstereo2")
     parser.add_argument("--touches-per-shard", type=int, default=None)
-    parser.add_argument("--workers", type=int, default=None, help="touch-planning processes (default: 0 on CPU, cores - 2 otherwise)")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
     per_shard = args.touches_per_shard or (64 if on_cpu else 512)
-    import os
-
-    workers = args.workers if args.workers is not None else (0 if on_cpu else max(0, (os.cpu_count() or 2) - 2))
     samples = args.samples or (per_shard * 6 * (2 if args.quick else 6))
     start = time.perf_counter()
     objects = build_library()
@@ -41,7 +37,7 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as root:
         # Warm-up shard (compilation) in its own folder, excluded from the timing.
         warm = dataclasses.replace(config, num_samples=config.samples_per_shard)
-        gen.generate(warm, f"{root}/warm", workers=workers)
+        gen.generate(warm, f"{root}/warm")
         shard_times = []
         start = time.perf_counter()
         last = [start]
@@ -51,16 +47,16 @@ def main(argv=None) -> None:
             shard_times.append(now - last[0])
             last[0] = now
 
-        dataset = gen.generate(config, f"{root}/data", progress=progress, workers=workers)
+        dataset = gen.generate(config, f"{root}/data", progress=progress)
         seconds = time.perf_counter() - start
         dataset.verify()
     rate = len(dataset) / seconds
-    rows = [[len(dataset), per_shard * 6, workers, f"{seconds:.1f}", f"{rate:.1f}", f"{100_000 / rate / 60:.1f}", f"{library_s:.1f}"]]
+    rows = [[len(dataset), per_shard * 6, f"{seconds:.1f}", f"{rate:.1f}", f"{100_000 / rate / 60:.1f}", f"{library_s:.1f}"]]
     report(
         "dataset",
-        ["samples", "samples/shard", "workers", "seconds", "samples/s", "min per 100k", "library build s"],
+        ["samples", "samples/shard", "seconds", "samples/s", "min per 100k", "library build s"],
         rows,
-        {"profile": args.profile, "workers": workers, "samples": len(dataset), "samples_per_s": round(rate, 2), "minutes_per_100k": round(100_000 / rate / 60, 2), "library_build_s": round(library_s, 2)},
+        {"profile": args.profile, "samples": len(dataset), "samples_per_s": round(rate, 2), "minutes_per_100k": round(100_000 / rate / 60, 2), "library_build_s": round(library_s, 2)},
     )
 
 

@@ -32,6 +32,21 @@ def rollout_seconds(env, batch: int, steps: int, repeats: int) -> float:
     return time_call(run, keys, repeats=repeats, min_seconds=1.0)
 
 
+def solver_iterations(env, batch: int, steps: int) -> dict:
+    """Mean and largest iteration counts of the pads' normal and tangential solves over the rollout,
+    and the share of tangential solves stopped by the cap rather than the tolerance."""
+    expert = experts.expert_for(env.task)
+    keys = jax.vmap(jax.random.key)(jnp.arange(batch, dtype=jnp.uint32))
+
+    def stats(k):
+        m = evaluate.rollout(env, expert, k, horizon=steps, record=True)[1]["metrics"]
+        n, t = m["pad_normal_iterations"], m["pad_tangential_iterations"]
+        cap = env.config.tangential_max_iter
+        return {"normal_mean": n.mean(), "normal_max": n.max(), "tangential_mean": t.mean(), "tangential_max": t.max(), "tangential_at_cap": (t >= cap).mean()}
+
+    return {k: float(v) for k, v in jax.jit(stats)(keys).items()}
+
+
 def cpu_mujoco_steps_per_second(env, seconds: float = 1.0) -> float:
     model = env.mj_model
     data = mujoco.MjData(model)
@@ -53,6 +68,7 @@ def main(argv=None) -> None:
     parser.add_argument("--share-batches", type=int, nargs="*", default=None, help="batches that also time the scene without sensing (default: all)")
     parser.add_argument("--tangential-max-iter", type=int, default=None, help="cap on the pads' tangential iterations (default: SceneConfig's)")
     parser.add_argument("--normal-tol", type=float, default=None, help="the pads' normal-solve tolerance (default: SceneConfig's)")
+    parser.add_argument("--iterations-batch", type=int, default=None, help="also report the pads' solver iteration counts over a rollout of this many worlds")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
     batches = args.batches or ([1, 16] if args.quick else [1, 64, 256] if on_cpu else [1, 64, 1024, 4096])
@@ -82,6 +98,10 @@ def main(argv=None) -> None:
             figures[f"tactile_share_b{b}"] = round(share, 3)
         rows.append(row)
         print(*row, flush=True)
+    if args.iterations_batch:
+        its = solver_iterations(with_touch, args.iterations_batch, steps)
+        print(f"pad solver iterations, B = {args.iterations_batch}, {steps} control steps: " + ", ".join(f"{k} {v:.2f}" for k, v in its.items()), flush=True)
+        figures.update({f"iterations_{k}": round(v, 3) for k, v in its.items()})
     cpu = cpu_mujoco_steps_per_second(with_touch)
     rows.append(["CPU MuJoCo, 1 world", f"{cpu / substeps:,.0f}", f"{cpu:,.0f}", f"{cpu:,.0f}", "no sensing"])
     figures["cpu_mujoco_physics_steps_per_s"] = round(cpu, 1)

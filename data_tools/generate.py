@@ -26,8 +26,6 @@ class GenerateArgs:
     profiles: tuple[str, ...] = ("gelstereo2",)
     """Sensor profiles; more than one writes DIR/<profile> for each."""
     config: GeneratorConfig = GeneratorConfig()
-    workers: int = 0
-    """Touch-planning processes (0: in this process). Changes no byte of the output."""
 
 
 PRESETS = {
@@ -48,7 +46,7 @@ def run(args: GenerateArgs) -> list[Path]:
                 samples = min(finished * config.samples_per_shard, config.num_samples)
                 bar.update(samples - bar.n)
 
-            dataset = generate(config, root, progress=progress, workers=args.workers)
+            dataset = generate(config, root, progress=progress)
             bar.update(len(dataset) - bar.n)
         seconds = time.perf_counter() - start
         print(f"{name}: {len(dataset)} samples in {dataset.num_finished_shards} shards at {root} ({seconds:.1f} s)")

@@ -17,11 +17,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from experiments.pretrain import PRESETS as PRETRAIN_PRESETS
@@ -83,13 +81,9 @@ def datasets(config: PaperConfig) -> dict[str, Path]:
         "gelstereo2_proxy": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.seed, real_proxy=True),
         "dmtac": GeneratorConfig(profile="dmtac", num_samples=config.target_samples, touches_per_shard=config.touches_per_shard, seed=config.seed + 1),
     }
-    # Touch planning is host work: off the CPU backend, spread it over the spare cores (as
-    # benchmarks.dataset does; the bytes do not change). Serial, it ran at 291 samples/s on the
-    # H100 machine's CPU, which would make the gpu-full data stage about 13 minutes of planning.
-    workers = 0 if jax.default_backend() == "cpu" else max(0, (os.cpu_count() or 2) - 2)
     for name, spec in specs.items():
         print(f"[data] {name}: {spec.num_samples} samples")
-        generate(spec, root / name, workers=workers)  # resumes; a finished dataset returns at once
+        generate(spec, root / name)  # resumes; a finished dataset returns at once
     return {name: root / name for name in specs}
 
 

@@ -65,12 +65,6 @@ def test_same_seed_same_bytes_and_resume(tiny, tmp_path):
     assert digest(other) == digest(root)
 
 
-def test_planner_processes_change_no_byte(tiny, tmp_path):
-    root, _ = tiny
-    gen.generate(TINY, tmp_path / "pooled", workers=2)
-    assert digest(tmp_path / "pooled") == digest(root)
-
-
 def test_different_seed_differs_and_split_by_object(tmp_path):
     config = dataclasses.replace(TINY, num_samples=24, seed=3, split_by_object=True, test_fraction=0.25)
     ds = gen.generate(config, tmp_path / "by_object")
@@ -112,3 +106,13 @@ def test_real_proxy_dataset_has_the_same_touches_and_labels(tiny, tmp_path):
     lost = np.isnan(markers).any(axis=-1)
     assert 0 < lost.mean() < 0.1  # the tracker loses a few markers
     assert not np.allclose(markers[~lost], clean.field("markers")[~lost])
+
+
+def test_every_short_run_of_touches_holds_out_its_share():
+    config = gen.GeneratorConfig(test_fraction=0.1)
+    held = np.array([gen._touch_in_test(config, t) for t in range(20_000)])
+    assert abs(held.mean() - 0.1) < 1e-3
+    windows = held[: 16 * 1000].reshape(-1, 16).sum(axis=1)
+    assert windows.min() >= 1 and windows.max() <= 3  # never an empty test split, even at 16 touches
+    other = np.array([gen._touch_in_test(gen.GeneratorConfig(seed=1), t) for t in range(200)])
+    assert (other != held[:200]).any()  # the seed moves the sequence

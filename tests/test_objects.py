@@ -6,6 +6,7 @@ import collections
 import json
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 import trimesh
@@ -13,7 +14,9 @@ import trimesh
 from fgcltp_jax.data.vocab import CATEGORIES, SHAPE_CLASSES, TEXTURE_CLASSES
 from fgcltp_jax.objects import library as L
 from fgcltp_jax.objects.mesh_loader import load_mesh, load_mesh_folder
-from fgcltp_jax.objects.textures import Texture, displacement, resolvable_by
+from fgcltp_jax.objects import surface
+from fgcltp_jax.objects.surface import sample_surface
+from fgcltp_jax.objects.textures import Texture, displacement, resolvable_by, texture_params
 
 YCB = Path(__file__).resolve().parents[2] / "shared" / "meshes" / "ycb"
 NON_SMOOTH = ("ribbed", "grooved", "knurled", "dotted", "threaded", "rough")
@@ -80,7 +83,7 @@ def test_meshes_valid(lib):
         np.testing.assert_allclose(lo + hi, 0.0, atol=1e-9, err_msg=o.name)  # centred
         assert 3.0 <= (hi - lo).max() <= 100.0, o.name
         assert o.face_max_edge.max() <= L.MAX_EDGE + 1e-9, o.name
-        np.testing.assert_allclose(np.linalg.norm(o.face_normals, axis=1), 1.0, atol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(o.face_normals, axis=1), 1.0, atol=1e-5)
         m = o.to_trimesh()
         assert m.is_watertight and m.is_winding_consistent, o.name
         assert m.volume > 0, o.name  # outward winding
@@ -113,20 +116,20 @@ def test_ribbed_period():
     t = Texture("ribbed", amp, lam, tuple(d))
     p, n = _plane()
     h = displacement(t, p, n)
-    np.testing.assert_allclose(displacement(t, p + lam * d, n), h, atol=1e-9)
+    np.testing.assert_allclose(displacement(t, p + lam * d, n), h, atol=1e-5)
     perp = np.array([-d[1], d[0], 0.0])
-    np.testing.assert_allclose(displacement(t, p + 3.3 * perp, n), h, atol=1e-9)  # ribs run across d
+    np.testing.assert_allclose(displacement(t, p + 3.3 * perp, n), h, atol=1e-5)  # ribs run across d
     assert not np.allclose(displacement(t, p + 0.5 * lam * d, n), h)
     s = np.array([[0.0, 0, 0], 0.5 * lam * d])
-    np.testing.assert_allclose(displacement(t, s, n[:2]), [amp, 0.0], atol=1e-12)
-    assert h.min() >= 0 and h.max() <= amp + 1e-12
+    np.testing.assert_allclose(displacement(t, s, n[:2]), [amp, 0.0], atol=1e-6)
+    assert h.min() >= 0 and h.max() <= amp + 1e-6
 
 
 def test_grooved_cuts_narrow_grooves():
     t = Texture("grooved", 0.15, 2.0)
     p, n = _plane(20000)
     h = displacement(t, p, n)
-    assert h.max() <= 0.0 and h.min() >= -0.15 - 1e-12
+    assert h.max() <= 0.0 and h.min() >= -0.15 - 1e-6
     assert 0.15 <= np.mean(h < 0) <= 0.3
 
 
@@ -134,7 +137,7 @@ def test_dotted_and_knurled_bounds():
     p, n = _plane(20000)
     for kind in ("dotted", "knurled"):
         h = displacement(Texture(kind, 0.2, 1.5), p, n)
-        assert h.min() >= 0.0 and h.max() <= 0.2 + 1e-12 and h.max() > 0.1, kind
+        assert h.min() >= 0.0 and h.max() <= 0.2 + 1e-6 and h.max() > 0.1, kind
     # knurl on a cylinder: diamond pattern, periodic along z with the wavelength
     r, lam = 4.0, 1.0
     rng = np.random.default_rng(1)
@@ -142,7 +145,7 @@ def test_dotted_and_knurled_bounds():
     p = np.c_[r * np.cos(th), r * np.sin(th), z]
     n = np.c_[np.cos(th), np.sin(th), np.zeros_like(th)]
     t = Texture("knurled", 0.1, lam)
-    np.testing.assert_allclose(displacement(t, p + [0, 0, lam], n), displacement(t, p, n), atol=1e-9)
+    np.testing.assert_allclose(displacement(t, p + [0, 0, lam], n), displacement(t, p, n), atol=1e-5)
 
 
 def test_threaded_is_helical():
@@ -155,9 +158,9 @@ def test_threaded_is_helical():
     for dth in (0.3, 1.7, -2.5):
         th2 = th + dth
         q = np.c_[r * np.cos(th2), r * np.sin(th2), z + lam * dth / (2 * np.pi)]
-        np.testing.assert_allclose(displacement(t, q, n), h, atol=1e-9)
+        np.testing.assert_allclose(displacement(t, q, n), h, atol=1e-5)
     assert not np.allclose(displacement(t, np.c_[r * np.cos(th), r * np.sin(th), z + 0.5 * lam], n), h)
-    assert h.min() >= 0 and h.max() <= 0.2 + 1e-12
+    assert h.min() >= 0 and h.max() <= 0.2 + 1e-6
 
 
 def test_rough_seeded():
@@ -195,35 +198,63 @@ def test_resolvable_by():
 @pytest.mark.parametrize("name", ["sphere_r10", "hex_bolt_M8x34", "ball_rough", "sponge_block", "hex_nut_M6", "can_soda"])
 def test_sample_surface(name):
     o = L.get_object(name)
-    rng = np.random.default_rng(0)
     center = o.vertices[np.argmin(o.vertices[:, 2])]
     radius, n = 6.0, 3000
-    p, nrm = L.sample_surface(o, center, radius, n, rng, facing=(0.0, 0.0, -1.0))
+    p, nrm = sample_surface(o, center, radius, n, jax.random.key(0), facing=(0.0, 0.0, -1.0))
     assert p.shape == (n, 3) and nrm.shape == (n, 3)
     amp = o.texture.amplitude
     # a kept face's centroid is within radius + its longest edge, and its points within one more edge
-    assert np.linalg.norm(p - center, axis=1).max() <= radius + 2 * L.MAX_EDGE + amp + 1e-9
-    assert (nrm @ np.array([0.0, 0.0, -1.0]) > -0.3).all()
-    # on the mesh surface, up to the texture relief
+    assert np.linalg.norm(p - center, axis=1).max() <= radius + 2 * L.MAX_EDGE + amp + 1e-4
+    assert (nrm @ np.array([0.0, 0.0, -1.0]) > surface.FACING_MIN).all()
+    # on the mesh surface, up to the texture relief (float32 coordinates)
     _, dist, _ = trimesh.proximity.closest_point(o.to_trimesh(), p[:500])
-    assert dist.max() <= amp + 1e-6
-    # deterministic for a given generator state
-    p2, _ = L.sample_surface(o, center, radius, n, np.random.default_rng(0), facing=(0.0, 0.0, -1.0))
+    assert dist.max() <= amp + 1e-4
+    # deterministic for a given key, different for another
+    p2, _ = sample_surface(o, center, radius, n, jax.random.key(0), facing=(0.0, 0.0, -1.0))
     np.testing.assert_array_equal(p, p2)
+    assert not np.allclose(p, sample_surface(o, center, radius, n, jax.random.key(1), facing=(0.0, 0.0, -1.0))[0])
 
 
 def test_sample_surface_far_away_raises():
     o = L.get_object("sphere_r4")
     with pytest.raises(ValueError, match="sphere_r4"):
-        L.sample_surface(o, (100.0, 0.0, 0.0), 5.0, 10, np.random.default_rng(0))
+        sample_surface(o, (100.0, 0.0, 0.0), 5.0, 10, jax.random.key(0))
 
 
 def test_sample_surface_area_weighted():
     o = L.get_object("sphere_r10")
-    p, _ = L.sample_surface(o, (0.0, 0.0, 0.0), 20.0, 40000, np.random.default_rng(1))
-    # uniform on a sphere: z is uniform in [-r, r]
+    p, _ = sample_surface(o, (0.0, 0.0, 0.0), 20.0, 40000, jax.random.key(1))
+    # uniform on a sphere: z is uniform in [-r, r] (stratified draws: within a few percent)
     hist, _ = np.histogram(p[:, 2], bins=8, range=(-10, 10))
-    assert hist.min() > 0.9 * hist.mean() and hist.max() < 1.1 * hist.mean()
+    assert hist.min() > 0.95 * hist.mean() and hist.max() < 1.05 * hist.mean()
+
+
+def test_one_table_samples_each_object_as_alone():
+    # Touches of different objects share one table under vmap: each sees only its own faces.
+    names = ["sphere_r10", "hex_nut_M6", "ball_rough"]
+    objects = [L.get_object(k) for k in names]
+    table = surface.build_table(objects)
+    centers = np.stack([o.vertices[np.argmin(o.vertices[:, 2])] for o in objects]).astype(np.float32)
+    facing = np.tile(np.float32([0.0, 0.0, -1.0]), (3, 1))
+    keys = jax.random.split(jax.random.key(3), 3)
+    batched = jax.jit(jax.vmap(lambda i, c, f, k: surface.sample(table, i, c, f, 6.0, 2000, k)))
+    pts, _, area = batched(np.arange(3), centers, facing, keys)
+    for i, o in enumerate(objects):
+        alone, _, area_alone = surface.sample(surface.build_table((o,)), 0, centers[i], facing[i], 6.0, 2000, keys[i])
+        np.testing.assert_allclose(pts[i], alone, atol=1e-5)
+        np.testing.assert_allclose(area[i], area_alone, rtol=1e-5)
+
+
+def test_textures_run_traced_per_object():
+    # The traced path (TextureParams, every kind evaluated, one selected) equals the per-kind one.
+    rng = np.random.default_rng(7)
+    p = rng.uniform(-6, 6, (2000, 3))
+    n = rng.normal(size=(2000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    for kind in NON_SMOOTH + ("smooth",):
+        t = Texture(kind, 0.15, 1.3, (0.0, 0.6, 0.8), seed=2)
+        traced = jax.jit(displacement)(texture_params(t), p, n)
+        np.testing.assert_allclose(traced, displacement(t, p, n), atol=1e-6, err_msg=kind)
 
 
 # --------------------------------------------------------------------------- loader
@@ -258,7 +289,7 @@ def test_loader_open_mesh(tmp_path):
     open_mesh.export(str(tmp_path / "open.stl"))
     o = load_mesh(tmp_path / "open.stl", units="mm")
     assert not o.consistent_normals
-    p, _ = L.sample_surface(o, o.vertices[0], 5.0, 100, np.random.default_rng(0), facing=(0.0, 0.0, 1.0))
+    p, _ = sample_surface(o, o.vertices[0], 5.0, 100, jax.random.key(0), facing=(0.0, 0.0, 1.0))
     assert p.shape == (100, 3)
 
 
@@ -306,5 +337,5 @@ def test_ycb_meshes():
         assert 10.0 <= ext.max() <= 500.0 and ext.min() > 1.0, (o.name, ext)
         assert np.isfinite(o.vertices).all()
         c = o.vertices[np.argmin(o.vertices[:, 2])]
-        p, _ = L.sample_surface(o, c, 10.0, 1000, np.random.default_rng(0), facing=(0.0, 0.0, -1.0))
+        p, _ = sample_surface(o, c, 10.0, 1000, jax.random.key(0), facing=(0.0, 0.0, -1.0))
         assert p.shape == (1000, 3)

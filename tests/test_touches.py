@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from fgcltp_jax import sensor
-from fgcltp_jax.data.touches import TouchConfig, plan_touch
+from fgcltp_jax.data.touches import TouchConfig, plan_touch, touch_points
+from fgcltp_jax.objects import surface
 from fgcltp_jax.objects import analytic
 from fgcltp_jax.objects.library import get_object, object_names
 from fgcltp_jax.sensor import heightfield
@@ -72,7 +73,10 @@ def test_plan_touch_is_deterministic_and_in_the_cone():
     config = TouchConfig(points=4096)
     a = plan_touch(obj, GS2, config, np.random.default_rng(5))
     b = plan_touch(obj, GS2, config, np.random.default_rng(5))
-    np.testing.assert_array_equal(a.points, b.points)
+    table = surface.build_table((obj,))
+    np.testing.assert_array_equal(touch_points(table, 0, a, GS2, config), touch_points(table, 0, b, GS2, config))
+    # the sensor frame: the touched point sits at (offset, 0), the frame is orthonormal
+    np.testing.assert_allclose(a.frame @ a.frame.T, np.eye(3), atol=1e-6)
     assert a.approach_tilt_deg <= config.cone_deg
     assert a.motion.depth.shape == (config.frames,)
     assert float(a.motion.depth[-1]) <= min(config.depth_range[1], GS2.max_depth)
@@ -86,8 +90,12 @@ def test_planned_touches_make_contact():
     names = object_names()
     margin = config.margin_cells(GS2)
     for name in names[:: len(names) // 6][:6]:
-        plan = plan_touch(get_object(name), GS2, config, rng)
-        h = heightfield.splat(GS2, jnp.asarray(plan.points), jnp.ones(len(plan.points), bool), margin)
+        obj = get_object(name)
+        plan = plan_touch(obj, GS2, config, rng)
+        points = touch_points(surface.build_table((obj,)), 0, plan, GS2, config)
+        near = np.linalg.norm(np.asarray(points)[:, :2] - plan.contact_offset, axis=1) < 0.5
+        assert np.abs(np.asarray(points)[near, 2]).min() < 0.1, name  # the touched point is at z = 0
+        h = heightfield.splat(GS2, points, jnp.ones(len(points), bool), margin)
         last = jax.tree.map(lambda x: x[-1], plan.motion)
         r = sensor.simulate(GS2, np.asarray(h), last)
         assert np.asarray(r.contact_mask).any(), name

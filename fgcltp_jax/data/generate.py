@@ -2,32 +2,30 @@
 
 Shard ``i`` is a pure function of (config, i): touch ``t`` of it draws from a numpy generator seeded by
 ``(seed, i, t)`` and the JAX stages are deterministic, so a killed run resumes without losing or
-duplicating samples, and the same seed gives the same bytes, however many planner processes ran. A sample is one frame; the frames of one touch share a touch id and a
-split, so no touch straddles train and test.
+duplicating samples, and the same seed gives the same bytes. A sample is one frame; the frames of one
+touch share a touch id and a split, so no touch straddles train and test.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import functools
 import math
-import multiprocessing
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fgcltp_jax.data.host_worker import init_host_worker
 from fgcltp_jax.data import labels as label_rules
 from fgcltp_jax.data import store, vocab
-from fgcltp_jax.data.touches import PRIMITIVES, TouchConfig, plan_touch
+from fgcltp_jax.data.touches import PRIMITIVES, TouchConfig, plan_touch, surface_in_sensor_frame
+from fgcltp_jax.objects import surface
 from fgcltp_jax.objects.library import TactileObject, build_library
 from fgcltp_jax.sensor import heightfield, model, real_proxy
 from fgcltp_jax.sensor.profiles import SensorProfile, get_profile
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: surface points drawn in JAX (objects.surface), stratified
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,11 +121,22 @@ def fields(profile: SensorProfile) -> list[store.FieldSpec]:
     ]
 
 
-@functools.lru_cache(maxsize=8)
-def _simulate_fn(profile: SensorProfile, margin: int, proxy: bool = False):
-    """Jitted: surface points of B touches + their (B, T) motions -> readings and labels, (B, T, ...)."""
+@functools.lru_cache(maxsize=2)
+def _device_table(mesh_folder: str | None) -> surface.SurfaceTable:
+    """The objects' faces on the default device, once per object set (70 MB for the library)."""
+    objects = build_library() if mesh_folder is None else _load_folder(mesh_folder)
+    return jax.device_put(surface.build_table(objects))
 
-    def one_touch(points, motions):
+
+@functools.lru_cache(maxsize=8)
+def _simulate_fn(profile: SensorProfile, touch: TouchConfig, proxy: bool = False):
+    """Jitted: B planned touches -> their readings and labels, (B, T, ...), in the stored dtypes
+    (converted on the device: the images come back as uint8, a quarter of the float32 bytes)."""
+    margin = touch.margin_cells(profile)
+    radius = touch.sample_radius(profile)
+
+    def one_touch(table, obj, contact, frame, offset, seed, motions):
+        points = surface_in_sensor_frame(table, obj, contact, frame, offset, seed, radius, touch.points)
         height = heightfield.splat(profile, points, jnp.ones(points.shape[0], bool), margin)
         readings = jax.vmap(lambda m: model.sense(profile, height, m))(motions)
         labels = jax.vmap(lambda r: label_rules.compute(profile, r.marker_displacement, r.contact_mask, r.wrench))(readings)
@@ -137,14 +146,23 @@ def _simulate_fn(profile: SensorProfile, margin: int, proxy: bool = False):
         seen = jax.vmap(lambda r, k: real_proxy.perturb(profile, r, k))(readings, keys)
         return readings.replace(markers=seen.markers, image=seen.image, wrench=seen.wrench)
 
-    def run(points, motions, keys=None):
+    def run(table, obj, contact, frame, offset, seed, motions, keys):
         # As many touches per vectorised chunk as the sensor's default chunk has frames.
         chunk = model.default_chunk()
         touches = None if chunk is None else max(1, chunk // motions.depth.shape[1])
-        readings, labels = model.chunked(lambda pm: one_touch(*pm), (points, motions), touches)
+        readings, labels = model.chunked(lambda a: one_touch(table, *a), (obj, contact, frame, offset, seed, motions), touches)
         if proxy:
             readings = jax.vmap(perturbed)(readings, keys)
-        return readings, labels
+        out = {
+            "markers": readings.markers,
+            "image": jnp.clip(jnp.round(readings.image * 255.0), 0.0, 255.0),
+            "depth_map": readings.depth_map,
+            "contact_mask": readings.contact_mask,
+            "wrench": readings.wrench,
+            **{f.name: getattr(labels, f.name) for f in dataclasses.fields(labels) if f.name != "wrench"},
+        }
+        dtypes = {spec.name: spec.dtype for spec in fields(profile)}  # the one schema
+        return {name: x.astype(dtypes[name]) for name, x in out.items()}
 
     return jax.jit(run)
 
@@ -158,8 +176,19 @@ def _plan(config: GeneratorConfig, shard: int, touch: int):
     if config.split_by_object:
         is_test = obj_id in set(test_objects(config, len(objects)).tolist())
     else:
-        is_test = rng.uniform() < config.test_fraction
+        is_test = _touch_in_test(config, shard * config.touches_per_shard + touch)
     return obj_id, plan, int(is_test)
+
+
+_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+
+
+def _touch_in_test(config: GeneratorConfig, touch_id: int) -> bool:
+    """Whether touch ``touch_id`` is held out: a Weyl sequence (golden-ratio steps from a seeded
+    start) rather than a coin per touch, so every run of touches, however short, holds out its
+    share (1 or 2 of any 16 at 0.1) and a small dataset never ends up with an empty test split."""
+    start = np.random.default_rng([config.seed, 2**31 - 2]).uniform()
+    return bool((start + touch_id * _GOLDEN) % 1.0 < config.test_fraction)
 
 
 def _shard_size(config: GeneratorConfig, index: int) -> tuple[int, int]:
@@ -168,38 +197,47 @@ def _shard_size(config: GeneratorConfig, index: int) -> tuple[int, int]:
     return count, math.ceil(count / config.touch.frames)
 
 
-def _submit_plans(config: GeneratorConfig, index: int, pool: concurrent.futures.Executor | None):
-    """The plans of shard ``index``: computed here without a pool; with one, submitted at once (so
-    the work starts now) and returned as an iterator over the results in touch order."""
+@dataclasses.dataclass
+class _Dispatched:
+    """A shard whose simulation has been queued on the device (JAX dispatch is asynchronous)."""
+
+    index: int
+    planned: list
+    motions: object
+    device: dict
+
+
+def _dispatch(config: GeneratorConfig, index: int) -> _Dispatched:
+    """Plan shard ``index`` on the host and queue its simulation; returns before the device is done."""
+    profile = get_profile(config.profile)
     touches = _shard_size(config, index)[1]
-    if pool is None:
-        return [_plan(config, index, t) for t in range(touches)]
-    return pool.map(functools.partial(_plan, config, index), range(touches), chunksize=8)
+    planned = [_plan(config, index, t) for t in range(touches)]
+    plans = [p[1] for p in planned]
+    motions = jax.tree.map(lambda *x: np.stack(x), *[p.motion for p in plans])
+    simulate = _simulate_fn(profile, config.touch, config.real_proxy)
+    # The proxy's noise has its own seed stream, apart from the touches'.
+    frames = config.touch.frames
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(config.seed ^ 0x5EA1), index), touches * frames).reshape(touches, frames)
+    device = simulate(
+        _device_table(config.mesh_folder),
+        np.array([p[0] for p in planned], np.int32),
+        np.stack([p.contact for p in plans]),
+        np.stack([p.frame for p in plans]),
+        np.stack([p.contact_offset for p in plans]),
+        np.array([p.sample_seed for p in plans], np.uint32),
+        motions,
+        keys,
+    )
+    return _Dispatched(index, planned, motions, device)
 
 
-def make_shard(
-    config: GeneratorConfig,
-    objects: tuple[TactileObject, ...],
-    index: int,
-    pool: concurrent.futures.Executor | None = None,
-    planned=None,
-) -> dict[str, np.ndarray]:
-    """Shard ``index``: its touches, simulated and labelled, flattened to one row per frame. ``pool``
-    (a process pool) plans the touches in parallel: the result is the same without it. ``planned``:
-    this shard's plans already submitted (``_submit_plans``), so planning overlaps other work."""
+def _collect(config: GeneratorConfig, objects: tuple[TactileObject, ...], job: _Dispatched) -> dict[str, np.ndarray]:
+    """Wait for a dispatched shard and flatten it to one row per frame, with the per-touch fields."""
     profile = get_profile(config.profile)
     frames = config.touch.frames
-    count, touches = _shard_size(config, index)
-    planned = list(_submit_plans(config, index, pool) if planned is None else planned)
-    object_ids = [p[0] for p in planned]
-    plans = [p[1] for p in planned]
-    splits = [p[2] for p in planned]
-    points = np.stack([p.points for p in plans])
-    motions = jax.tree.map(lambda *x: jnp.stack(x), *[p.motion for p in plans])
-    simulate = _simulate_fn(profile, config.touch.margin_cells(profile), config.real_proxy)
-    # The proxy's noise has its own seed stream, apart from the touches'.
-    keys = jax.random.split(jax.random.fold_in(jax.random.key(config.seed ^ 0x5EA1), index), touches * frames).reshape(touches, frames)
-    readings, labels = simulate(jnp.asarray(points), motions, keys)
+    count, touches = _shard_size(config, job.index)
+    object_ids = [p[0] for p in job.planned]
+    plans = [p[1] for p in job.planned]
 
     def flat(x):
         x = np.asarray(x)
@@ -208,28 +246,27 @@ def make_shard(
     def per_touch(values):
         return np.repeat(np.asarray(values), frames)[:count]
 
-    label_names = [f.name for f in dataclasses.fields(labels) if f.name != "wrench"]
     raw = {
-        "markers": flat(readings.markers),
-        "image": np.round(flat(readings.image) * 255.0),
-        "depth_map": flat(readings.depth_map),
-        "contact_mask": flat(readings.contact_mask),
-        "wrench": flat(readings.wrench),
-        **{name: flat(getattr(labels, name)) for name in label_names},
+        **{name: flat(x) for name, x in job.device.items()},
         "shape": per_touch([vocab.class_index(vocab.SHAPE_CLASSES, objects[i].shape_class) for i in object_ids]),
         "texture": per_touch([vocab.class_index(vocab.TEXTURE_CLASSES, objects[i].texture_class) for i in object_ids]),
         "texture_valid": per_touch([label_rules.texture_resolvable(profile, objects[i].texture) for i in object_ids]),
         "object": per_touch(object_ids),
-        "touch": per_touch(index * config.touches_per_shard + np.arange(touches)),
+        "touch": per_touch(job.index * config.touches_per_shard + np.arange(touches)),
         "frame": np.tile(np.arange(frames), touches)[:count],
         "primitive": per_touch([p.primitive for p in plans]),
-        "split": per_touch(splits),
-        "motion_depth": flat(motions.depth),
-        "motion_slide": flat(motions.slide),
-        "motion_twist": flat(motions.twist),
+        "split": per_touch([p[2] for p in job.planned]),
+        "motion_depth": flat(job.motions.depth),
+        "motion_slide": flat(job.motions.slide),
+        "motion_twist": flat(job.motions.twist),
     }
     # Dtypes come from the one field list (``fields``), so the schema is written once.
     return {spec.name: np.asarray(raw[spec.name]).astype(spec.dtype) for spec in fields(profile)}
+
+
+def make_shard(config: GeneratorConfig, objects: tuple[TactileObject, ...], index: int) -> dict[str, np.ndarray]:
+    """Shard ``index``: its touches, simulated and labelled, flattened to one row per frame."""
+    return _collect(config, objects, _dispatch(config, index))
 
 
 def metadata(config: GeneratorConfig, objects: tuple[TactileObject, ...]) -> dict:
@@ -251,36 +288,27 @@ def metadata(config: GeneratorConfig, objects: tuple[TactileObject, ...]) -> dic
     }
 
 
-def generate(config: GeneratorConfig, root: str | Path, *, progress=None, workers: int = 0) -> store.Dataset:
+def generate(config: GeneratorConfig, root: str | Path, *, progress=None) -> store.Dataset:
     """Write (or resume) the dataset of ``config`` under ``root``.
 
-    ``workers`` > 0 plans touches in that many processes (worth it where spare CPU cores feed an
-    accelerator; on a 2-core CPU run the JAX stages already use both cores). It changes no byte.
+    The next shard is planned and queued on the device before this one is copied back, hashed and
+    written, so the host's work overlaps the device's. The bytes are those of ``make_shard``.
     """
     objects = load_objects(config)
     profile = get_profile(config.profile)
-    # "spawn": forking a process that already runs JAX's threads can deadlock the child.
-    spawn = multiprocessing.get_context("spawn")
-    pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=spawn, initializer=init_host_worker) if workers > 0 else None
-    ahead: dict[int, object] = {}
+    queued: dict[int, _Dispatched] = {}
 
     def shard(i: int) -> dict[str, np.ndarray]:
-        # With planner processes, the next shard's planning runs while this one simulates and is
-        # written (the two took 2.2 s and 1.5-1.9 s a shard on the H100 machine, one after another).
-        planned = ahead.pop(i, None)
-        if pool is not None and i + 1 < config.num_shards:
-            ahead[i + 1] = _submit_plans(config, i + 1, pool)
-        return make_shard(config, objects, i, pool, planned)
+        job = queued.pop(i, None) or _dispatch(config, i)
+        if i + 1 < config.num_shards:
+            queued[i + 1] = _dispatch(config, i + 1)
+        return _collect(config, objects, job)
 
-    try:
-        return store.write_dataset(
-            root,
-            fields=fields(profile),
-            num_shards=config.num_shards,
-            make_shard=shard,
-            metadata=metadata(config, objects),
-            progress=progress,
-        )
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+    return store.write_dataset(
+        root,
+        fields=fields(profile),
+        num_shards=config.num_shards,
+        make_shard=shard,
+        metadata=metadata(config, objects),
+        progress=progress,
+    )

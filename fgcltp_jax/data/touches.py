@@ -8,17 +8,22 @@ spot of the face, and runs one primitive over ``frames`` frames, every one recor
 * slide: press in ``press_frames`` frames, then slide a random distance in a random direction;
 * twist: press, then twist by a random angle of either sign about the contact point.
 
-The host draws the pose and a dense sample of the surface near the contact (numpy); the points are
-turned into a height field by a JAX splat (``sensor.heightfield.splat``), batched over touches.
+The host draws the pose and the motion (numpy, a fraction of a millisecond a touch); the dense
+surface sample near the contact (``objects.surface.sample``), its move into the sensor frame
+(``surface_in_sensor_frame``) and the height field (``sensor.heightfield.splat``) are JAX, batched
+over touches on the accelerator.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from fgcltp_jax.objects.library import TactileObject, sample_surface
+from fgcltp_jax.objects import surface
+from fgcltp_jax.objects.library import TactileObject
 from fgcltp_jax.sensor.motion import Motion
 from fgcltp_jax.sensor.profiles import SensorProfile
 
@@ -35,7 +40,7 @@ class TouchConfig:
     twist_range_deg: tuple[float, float] = (3.0, 15.0)  # magnitude; the sign is random
     cone_deg: float = 15.0
     offset_fraction: float = 0.3  # the contact point lands within +-30 % of the face's half-size
-    points: int = 49152  # surface samples per touch
+    points: int = 49152  # surface samples per touch (about 3.5 a height-field cell for gelstereo2)
 
     def __post_init__(self):
         if not 1 <= self.press_frames < self.frames:
@@ -53,12 +58,18 @@ class TouchConfig:
         reach = self.slide_range[1] + half_diag * np.deg2rad(self.twist_range_deg[1]) * 1.5 + 0.5
         return int(np.ceil(reach / profile.cell_size))
 
+    def sample_radius(self, profile: SensorProfile) -> float:
+        """Radius around the contact whose surface can come under the face (margin included)."""
+        return 0.5 * float(np.hypot(*profile.face)) + self.margin_cells(profile) * profile.cell_size
+
 
 @dataclasses.dataclass(frozen=True)
 class TouchPlan:
     """Host-side description of one touch, ready for the batched JAX stages."""
 
-    points: np.ndarray  # (P, 3) float32 surface samples in the sensor frame at first contact... (pre-shift)
+    contact: np.ndarray  # (3,) float32 the touched surface point, object frame (mm)
+    frame: np.ndarray  # (3, 3) float32 rows: the sensor's x, y and z (approach) axes in the object frame
+    sample_seed: int  # seeds the JAX draw of the surface points
     motion: Motion  # leading shape (frames,)
     primitive: int  # index into PRIMITIVES
     contact_offset: np.ndarray  # (2,) where the chosen surface point sits on the face, mm
@@ -106,10 +117,7 @@ def plan_touch(obj: TactileObject, profile: SensorProfile, config: TouchConfig, 
     ex, ey = _perpendicular_basis(approach, rng)
     half = 0.5 * np.asarray(profile.face)
     offset = rng.uniform(-1.0, 1.0, 2) * config.offset_fraction * half
-    radius = 0.5 * float(np.hypot(*profile.face)) + config.margin_cells(profile) * profile.cell_size
-    pts, _ = sample_surface(obj, point, radius, config.points, rng, facing=-approach)
-    rel = pts - point
-    local = np.stack([rel @ ex + offset[0], rel @ ey + offset[1], rel @ approach], axis=-1).astype(np.float32)
+    sample_seed = int(rng.integers(2**32, dtype=np.uint64))
 
     weights = np.asarray(config.primitive_weights, float)
     primitive = int(rng.choice(3, p=weights / weights.sum()))
@@ -129,5 +137,24 @@ def plan_touch(obj: TactileObject, profile: SensorProfile, config: TouchConfig, 
     else:
         magnitude = np.deg2rad(rng.uniform(*config.twist_range_deg))
         twist_seq[press_frames:] = hold * magnitude * rng.choice([-1.0, 1.0])
-    motion = Motion.make(depth=depth_seq, slide=slide_seq, twist=twist_seq, twist_center=offset)
-    return TouchPlan(points=local, motion=motion, primitive=primitive, contact_offset=offset, approach_tilt_deg=tilt)
+    # numpy fields (what Motion.make would broadcast): planning stays off the JAX dispatch path.
+    f32 = lambda x: np.ascontiguousarray(x, np.float32)  # noqa: E731
+    motion = Motion(depth=f32(depth_seq), slide=f32(slide_seq), twist=f32(twist_seq), twist_center=f32(np.broadcast_to(offset, (frames, 2))))
+    return TouchPlan(
+        contact=point.astype(np.float32), frame=np.stack([ex, ey, approach]).astype(np.float32), sample_seed=sample_seed,
+        motion=motion, primitive=primitive, contact_offset=offset.astype(np.float32), approach_tilt_deg=tilt,
+    )
+
+
+def surface_in_sensor_frame(table: surface.SurfaceTable, obj, contact, frame, offset, sample_seed, radius: float, n_points: int) -> jax.Array:
+    """(n_points, 3) surface samples of the touch in the sensor frame at first contact: the touched
+    point at (offset, 0), z along the approach. Pure JAX; vmap it over the touches of a shard."""
+    key = jax.random.key(sample_seed)
+    points, _, _ = surface.sample(table, obj, contact, -frame[2], radius, n_points, key)
+    rel = points - contact
+    return jnp.stack([rel @ frame[0] + offset[0], rel @ frame[1] + offset[1], rel @ frame[2]], axis=-1)
+
+
+def touch_points(table: surface.SurfaceTable, obj: int, plan: TouchPlan, profile: SensorProfile, config: TouchConfig) -> jax.Array:
+    """The sensor-frame surface samples of one planned touch (a convenience for a single touch)."""
+    return surface_in_sensor_frame(table, obj, plan.contact, plan.frame, plan.contact_offset, np.uint32(plan.sample_seed), config.sample_radius(profile), config.points)

@@ -100,7 +100,14 @@ def _blank_reading(profile: SensorProfile):
     return _Blank(
         pressure=jnp.zeros((2, ny, nx)), traction=jnp.zeros((2, ny, nx, 2)),
         markers=jnp.broadcast_to(rest, (2,) + rest.shape), wrench=jnp.zeros((2, 6)),
+        normal_iterations=jnp.zeros(2, jnp.int32), tangential_iterations=jnp.zeros(2, jnp.int32),
     )
+
+
+def _with_solver_metrics(metrics: dict, reading) -> dict:
+    """The pads' solver iterations this step (2,), next to the task's metrics: where the stopping
+    rules bind, and what sets a batch's pace (vmapped solves run until their slowest world stops)."""
+    return {**metrics, "pad_normal_iterations": reading.normal_iterations, "pad_tangential_iterations": reading.tangential_iterations}
 
 
 @struct.dataclass
@@ -109,6 +116,8 @@ class _Blank:
     traction: jax.Array
     markers: jax.Array
     wrench: jax.Array
+    normal_iterations: jax.Array
+    tangential_iterations: jax.Array
 
 
 class Task(abc.ABC):
@@ -270,6 +279,7 @@ class TactileEnv:
         reading = self._sense(d, heights, centers, params, action[9], None)
         progress = self.task.init_progress(self, params)
         _, metrics, _, _ = self.task.update(self, progress, d, jnp.zeros(3), params)
+        metrics = _with_solver_metrics(metrics, reading)
         false = jnp.zeros((), bool)
         return State(
             data=d, params=params, progress=progress, heights=heights, centers=centers,
@@ -319,6 +329,7 @@ class TactileEnv:
         force = jnp.where(unstable, 0.0, force)
         reading = self._sense(d, state.heights, state.centers, state.params, grip, state.warm)
         progress, metrics, success, finished = self.task.update(self, state.progress, d, force, state.params)
+        metrics = _with_solver_metrics(metrics, reading)
         t = state.t + 1
         done = state.done | unstable | finished | (t >= self.horizon)
         return State(

@@ -41,7 +41,8 @@ def _freeze(done, old, new):
 
 def rollout(env: TactileEnv, policy: Policy, keys: jax.Array, horizon: int | None = None, record: bool = False):
     """Run ``policy`` from ``env.reset(key)`` for each key (B,). Returns the final states and, with
-    ``record``, per-step (T, B, ...) observations before each action, the actions and the done mask."""
+    ``record``, per-step (T, B, ...) observations before each action, the actions, the done mask and
+    the metrics after each step (a jitted caller that keeps only part of the trace pays for no more)."""
     horizon = env.horizon if horizon is None else horizon
     reset_keys, act_keys = jax.vmap(lambda k: jnp.stack(jax.random.split(k)))(keys).transpose(1, 0)
     states = jax.vmap(env.reset)(reset_keys)
@@ -56,7 +57,7 @@ def rollout(env: TactileEnv, policy: Policy, keys: jax.Array, horizon: int | Non
         if record:
             out = {
                 "obs": states.obs, "action": actions, "active": ~states.done,
-                "force": states.metrics["force"], "qpos": states.data.qpos,
+                "force": states.metrics["force"], "qpos": states.data.qpos, "metrics": new.metrics,
             }
         return (_freeze(states.done, states, new), _freeze(states.done, carry, new_carry)), out
 

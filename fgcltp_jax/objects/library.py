@@ -1,7 +1,7 @@
 """The procedural object library: 136 tagged meshes a 26 mm fingertip can touch, built in seconds.
 
 Every object is a watertight, outward-wound triangle mesh in mm, centred at its bounding-box centre,
-with a ``Texture`` that is embossed only where the surface is sampled (``sample_surface``), so the
+with a ``Texture`` that is embossed only where the surface is sampled (``objects.surface``), so the
 meshes stay light. Long edges are bisected down to ``MAX_EDGE`` so that a ball query around the
 contact selects a tight set of faces (a 40 mm box face would otherwise spread the samples over 40 mm).
 
@@ -24,7 +24,7 @@ import shapely.ops
 import trimesh
 
 from fgcltp_jax.data.vocab import CATEGORIES, SHAPE_CLASSES
-from fgcltp_jax.objects.textures import SMOOTH, Texture, displacement
+from fgcltp_jax.objects.textures import SMOOTH, Texture
 
 N_OBJECTS = 136
 MAX_EDGE = 2.5          # mm, longest edge after refinement of procedural meshes
@@ -37,7 +37,7 @@ _QUAD = SECTIONS // 4   # shapely quad_segs for a SECTIONS-gon
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class TactileObject:
-    """A tagged mesh plus the per-face data ``sample_surface`` needs (computed once, read-only)."""
+    """A tagged mesh plus its per-face data (computed once, read-only)."""
 
     name: str
     category: str
@@ -104,49 +104,6 @@ class TactileObject:
             consistent_normals = bool(mesh.is_winding_consistent and mesh.is_watertight)
         return cls.from_arrays(mesh.vertices, mesh.faces, name=name, category=category, shape_class=shape_class,
                                texture=texture, consistent_normals=consistent_normals)
-
-
-# --------------------------------------------------------------------------- sampling
-
-
-def sample_surface(obj: TactileObject, center, radius: float, n_points: int, rng: np.random.Generator,
-                   facing=None) -> tuple[np.ndarray, np.ndarray]:
-    """``n_points`` area-weighted surface points (with texture relief) on the faces that reach the ball.
-
-    A face is kept when its centroid is within ``radius`` + its longest edge of ``center`` (so no face
-    touching the ball is missed); with ``facing`` and consistent winding, faces whose normal points
-    away (normal·facing <= -0.3) are culled, which doubles the useful density. Points are displaced
-    along their face normal by the texture, so every point is within radius + 2 x (longest edge, at most
-    MAX_EDGE for procedural meshes) + amplitude of ``center``; callers crop to their own window.
-    Returns (points (n, 3), normals (n, 3)) in the object frame.
-    """
-    center = np.asarray(center, dtype=np.float64).reshape(3)
-    d = obj.face_centroids - center
-    reach = radius + obj.face_max_edge
-    sel = np.einsum("ij,ij->i", d, d) <= reach * reach
-    if facing is not None and obj.consistent_normals:
-        sel &= obj.face_normals @ np.asarray(facing, dtype=np.float64).reshape(3) > -0.3
-    idx = np.flatnonzero(sel)
-    if len(idx) == 0:
-        raise ValueError(f"{obj.name}: no surface within {radius} mm of {center.tolist()}")
-    cdf = np.cumsum(obj.face_areas[idx])
-    query = rng.random(n_points) * cdf[-1]
-    # Sorted queries search faster (cache- and branch-friendly; with the sort, 1.7-2.1 ms instead of
-    # 3.7-4.6 ms for 49,152 points on the 2-core CPU); the result goes back in the queries' order, so
-    # it is exactly the plain search's (equal queries get equal answers: the sort need not be stable).
-    order = np.argsort(query)
-    found = np.empty(n_points, np.int64)
-    found[order] = np.searchsorted(cdf, query[order], side="right")
-    pick = idx[np.minimum(found, len(idx) - 1)]
-    u, v = rng.random((2, n_points))
-    flip = u + v > 1.0
-    u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
-    f = obj.faces[pick]
-    p0 = obj.vertices[f[:, 0]]
-    pts = p0 + u[:, None] * (obj.vertices[f[:, 1]] - p0) + v[:, None] * (obj.vertices[f[:, 2]] - p0)
-    nrm = obj.face_normals[pick]
-    h = displacement(obj.texture, pts, nrm)
-    return pts + h[:, None] * nrm, nrm
 
 
 # --------------------------------------------------------------------------- geometry helpers

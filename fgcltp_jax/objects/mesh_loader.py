@@ -5,7 +5,7 @@ extent is < 2.0 (YCB and most scan datasets ship metres; no touchable object is 
 and > 2 m in a metre file) and scales by 1000; otherwise it assumes mm.
 
 Scanned meshes are often open or badly wound, so watertightness is never required; such a mesh gets
-``consistent_normals = False`` and ``sample_surface`` then keeps back faces too. The texture of a loaded
+``consistent_normals = False`` and the surface sampler (``objects.surface``) then keeps back faces too. The texture of a loaded
 mesh is a tag only (amplitude 0): whatever relief it has is already in the geometry.
 
 Tags come from an optional ``tags.json`` next to the meshes, ``{"file stem": {"shape": ...,

@@ -1,9 +1,11 @@
 """Surface textures embossed on an object's geometry as a normal displacement field.
 
 A texture is not baked into the mesh: the mesh stays coarse (and watertight), and the relief is added
-where the sensor samples the surface (``library.sample_surface``), so a 0.1 mm rib costs nothing until it
-is touched. ``displacement`` gives the offset along the outward normal (mm, + out of the material) at
-object-frame surface points; it is pure numpy, vectorised and deterministic (``rough`` is seeded).
+where the sensor samples the surface (``objects.surface``), so a 0.1 mm rib costs nothing until it is
+touched. ``displacement`` gives the offset along the outward normal (mm, + out of the material) at
+object-frame surface points. It is JAX (float32), pure and deterministic (``rough`` is seeded), so the
+surface sampler runs it on the accelerator, vmapped over touches of different objects: a texture
+enters as ``TextureParams``, arrays rather than Python branches.
 
 Axis conventions: ``threaded`` and ``knurled`` are helical about the object z axis (through the
 bounding-box centre), so parts that carry them are built with their axis along z.
@@ -12,8 +14,12 @@ bounding-box centre), so parts that carry them are built with their axis along z
 from __future__ import annotations
 
 import dataclasses
+import functools
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from fgcltp_jax.data.vocab import TEXTURE_CLASSES
 
@@ -55,104 +61,139 @@ class Texture:
 SMOOTH = Texture("smooth")
 
 
-def _tri(u: np.ndarray) -> np.ndarray:
+@struct.dataclass
+class TextureParams:
+    """A ``Texture`` as arrays (stack them to give every touch of a batch its own texture)."""
+
+    kind: jax.Array        # () int32, index into TEXTURE_CLASSES
+    amplitude: jax.Array   # () mm; 0 for kinds that displace nothing
+    wavelength: jax.Array  # () mm
+    direction: jax.Array   # (3,) unit
+    rough_k: jax.Array     # (_ROUGH_TERMS, 3) wave vectors of ``rough`` (zeros for other kinds)
+    rough_phase: jax.Array  # (_ROUGH_TERMS,)
+    rough_gain: jax.Array  # () scale that makes the rough sum's peak-to-peak ≈ 2 · amplitude
+
+
+def _tri(u):
     """Unit triangle wave of period 1: 0 at integers, 1 at half-integers."""
-    return 1.0 - 2.0 * np.abs(u - np.floor(u) - 0.5)
+    return 1.0 - 2.0 * jnp.abs(u - jnp.floor(u) - 0.5)
 
 
-def _ribbed(t: Texture, p, n):
-    s = p @ np.asarray(t.direction)
-    return t.amplitude * 0.5 * (1.0 + np.cos(_TWO_PI * s / t.wavelength))
+def _ribbed(t: TextureParams, p, n):
+    s = p @ t.direction
+    return t.amplitude * 0.5 * (1.0 + jnp.cos(_TWO_PI * s / t.wavelength))
 
 
-def _grooved(t: Texture, p, n):
+def _grooved(t: TextureParams, p, n):
     # Distance (in periods) to the nearest groove centre; a raised-cosine dip keeps the edges smooth
     # (a sharp step would make the sampled surface normal-discontinuous for no physical reason).
-    s = p @ np.asarray(t.direction) / t.wavelength
-    d = np.abs(s - np.round(s))
+    s = p @ t.direction / t.wavelength
+    d = jnp.abs(s - jnp.round(s))
     half = 0.5 * _GROOVE_WIDTH
-    return np.where(d < half, -t.amplitude * 0.5 * (1.0 + np.cos(np.pi * d / half)), 0.0)
+    return jnp.where(d < half, -t.amplitude * 0.5 * (1.0 + jnp.cos(np.pi * d / half)), 0.0)
 
 
-def _knurled(t: Texture, p, n):
+def _knurled(t: TextureParams, p, n):
     # Diamond knurl = min of two crossed triangular ridge families (raised pyramids). Around the z axis
     # the families are helices of opposite hand with an integer number of starts (seamless at θ = ±π,
     # ~45° lead); on surfaces that do not face away from the axis (end caps, flat faces) they are two
     # straight families in the plane of the two coordinates other than the normal's dominant one.
     lam = t.wavelength
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    r = np.hypot(x, y)
-    theta = np.arctan2(y, x)
-    radial = np.abs(n[:, 0] * x + n[:, 1] * y) / np.maximum(r, 1e-12)
+    r = jnp.hypot(x, y)
+    theta = jnp.arctan2(y, x)
+    radial = jnp.abs(n[:, 0] * x + n[:, 1] * y) / jnp.maximum(r, 1e-12)
     helical = (radial >= 0.5) & (r >= lam)
-    starts = np.maximum(1.0, np.round(_TWO_PI * r / lam))
+    starts = jnp.maximum(1.0, jnp.round(_TWO_PI * r / lam))
     h1 = z / lam + starts * theta / _TWO_PI
     h2 = z / lam - starts * theta / _TWO_PI
-    axis = np.argmax(np.abs(n), axis=1)
-    c1 = np.take_along_axis(p, ((axis + 1) % 3)[:, None], axis=1)[:, 0]
-    c2 = np.take_along_axis(p, ((axis + 2) % 3)[:, None], axis=1)[:, 0]
+    axis = jnp.argmax(jnp.abs(n), axis=1)
+    c1 = jnp.take_along_axis(p, ((axis + 1) % 3)[:, None], axis=1)[:, 0]
+    c2 = jnp.take_along_axis(p, ((axis + 2) % 3)[:, None], axis=1)[:, 0]
     q1 = (c1 + c2) / (np.sqrt(2.0) * lam)
     q2 = (c1 - c2) / (np.sqrt(2.0) * lam)
-    u1 = np.where(helical, h1, q1)
-    u2 = np.where(helical, h2, q2)
-    return t.amplitude * np.minimum(_tri(u1), _tri(u2))
+    u1 = jnp.where(helical, h1, q1)
+    u2 = jnp.where(helical, h2, q2)
+    return t.amplitude * jnp.minimum(_tri(u1), _tri(u2))
 
 
-def _dotted(t: Texture, p, n):
+def _dotted(t: TextureParams, p, n):
     lam = t.wavelength
-    d = np.linalg.norm(p - lam * np.round(p / lam), axis=1)
+    d = jnp.linalg.norm(p - lam * jnp.round(p / lam), axis=1)
     rb = _DOT_RADIUS * lam
-    return np.where(d < rb, t.amplitude * 0.5 * (1.0 + np.cos(np.pi * d / rb)), 0.0)
+    return jnp.where(d < rb, t.amplitude * 0.5 * (1.0 + jnp.cos(np.pi * d / rb)), 0.0)
 
 
-def _threaded(t: Texture, p, n):
-    theta = np.arctan2(p[:, 1], p[:, 0])
+def _threaded(t: TextureParams, p, n):
+    theta = jnp.arctan2(p[:, 1], p[:, 0])
     return t.amplitude * _tri(p[:, 2] / t.wavelength - theta / _TWO_PI)
 
 
-def _rough_terms(t: Texture):
-    """The seeded sinusoids and the gain that makes their peak-to-peak ≈ 2·amplitude."""
-    rng = np.random.default_rng(t.seed)
-    dirs = rng.normal(size=(_ROUGH_TERMS, 3))
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    wl = rng.uniform(0.5 * t.wavelength, 2.0 * t.wavelength, size=_ROUGH_TERMS)
-    k = dirs * (_TWO_PI / wl)[:, None]
-    phase = rng.uniform(0.0, _TWO_PI, size=_ROUGH_TERMS)
-    # The peak-to-peak of a random-phase sum is measured, not bounded (the bound Σ|a| = 16 is never
-    # reached), on a fixed seeded probe cloud spanning many wavelengths.
-    probe = np.random.default_rng(0x5EED).uniform(-8.0 * t.wavelength, 8.0 * t.wavelength, size=(8192, 3))
-    f = _cos_sum(probe, k, phase)
-    gain = 2.0 * t.amplitude / max(float(f.max() - f.min()), 1e-12)
-    return k, phase, gain
-
-
 def _cos_sum(p, k, phase):
-    # float32 on purpose: numpy's float32 cos is SIMD-vectorised (~40x faster than float64) and a
-    # (P, 3) @ (3, 16) float32 product avoids a slow float64 BLAS path (~200x); the phase error at
-    # |arg| ~ 1e3 rad is ~1e-4 rad, i.e. ~1e-4 of the amplitude.
-    arg = p.astype(np.float32) @ k.T.astype(np.float32) + phase.astype(np.float32)
-    return np.cos(arg).sum(axis=1, dtype=np.float64)
+    return jnp.cos(p @ k.T + phase).sum(axis=1)
 
 
-def _rough(t: Texture, p, n):
-    k, phase, gain = _rough_terms(t)
-    return gain * _cos_sum(p, k, phase)
+def _rough(t: TextureParams, p, n):
+    return t.rough_gain * _cos_sum(p, t.rough_k, t.rough_phase)
 
 
-_KINDS = {
+# In TEXTURE_CLASSES order; smooth and unknown displace nothing.
+_BRANCHES = {
     "ribbed": _ribbed, "grooved": _grooved, "knurled": _knurled, "dotted": _dotted,
     "threaded": _threaded, "rough": _rough,
 }
 
 
-def displacement(texture: Texture, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """(P,) mm offset along the outward normal at object-frame surface ``points`` (P, 3)."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-    fn = _KINDS.get(texture.kind)
-    if fn is None or texture.amplitude == 0.0 or len(points) == 0:
-        return np.zeros(len(points))
-    return fn(texture, points, normals)
+@functools.lru_cache(maxsize=None)
+def _rough_terms(wavelength: float, amplitude: float, seed: int):
+    """The seeded sinusoids and the gain that makes their peak-to-peak ≈ 2·amplitude."""
+    rng = np.random.default_rng(seed)
+    dirs = rng.normal(size=(_ROUGH_TERMS, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    wl = rng.uniform(0.5 * wavelength, 2.0 * wavelength, size=_ROUGH_TERMS)
+    k = (dirs * (_TWO_PI / wl)[:, None]).astype(np.float32)
+    phase = rng.uniform(0.0, _TWO_PI, size=_ROUGH_TERMS).astype(np.float32)
+    # The peak-to-peak of a random-phase sum is measured, not bounded (the bound Σ|a| = 16 is never
+    # reached), on a fixed seeded probe cloud spanning many wavelengths.
+    probe = np.random.default_rng(0x5EED).uniform(-8.0 * wavelength, 8.0 * wavelength, size=(8192, 3))
+    f = np.asarray(_cos_sum(jnp.asarray(probe, jnp.float32), jnp.asarray(k), jnp.asarray(phase)))
+    gain = 2.0 * amplitude / max(float(f.max() - f.min()), 1e-12)
+    return k, phase, np.float32(gain)
+
+
+def texture_params(texture: Texture) -> TextureParams:
+    """The arrays of ``texture`` (numpy, ready to stack or to pass into a jitted function)."""
+    displaces = texture.kind in _BRANCHES and texture.amplitude > 0.0
+    k = np.zeros((_ROUGH_TERMS, 3), np.float32)
+    phase = np.zeros(_ROUGH_TERMS, np.float32)
+    gain = np.float32(0.0)
+    if displaces and texture.kind == "rough":
+        k, phase, gain = _rough_terms(texture.wavelength, texture.amplitude, texture.seed)
+    return TextureParams(
+        kind=np.int32(TEXTURE_CLASSES.index(texture.kind)),
+        amplitude=np.float32(texture.amplitude if displaces else 0.0),
+        wavelength=np.float32(texture.wavelength),
+        direction=np.asarray(texture.direction, np.float32),
+        rough_k=k, rough_phase=phase, rough_gain=gain,
+    )
+
+
+def displacement(texture: Texture | TextureParams, points, normals) -> jax.Array:
+    """(P,) mm offset along the outward normal at object-frame surface ``points`` (P, 3), float32.
+
+    Traceable in ``TextureParams`` (every kind is evaluated and the object's own selected, which
+    is what a vmap over touches of different objects does anyway)."""
+    t = texture_params(texture) if isinstance(texture, Texture) else texture
+    t = jax.tree.map(lambda x: jnp.asarray(x), t)
+    p = jnp.asarray(points, jnp.float32).reshape(-1, 3)
+    n = jnp.asarray(normals, jnp.float32).reshape(-1, 3)
+    if isinstance(texture, Texture):
+        fn = _BRANCHES.get(texture.kind)  # one known kind: evaluate only its own branch
+        return fn(t, p, n) if fn is not None and texture.amplitude > 0.0 else jnp.zeros(len(p), jnp.float32)
+    out = jnp.zeros(len(p), jnp.float32)
+    for kind, fn in _BRANCHES.items():
+        out = jnp.where(t.kind == TEXTURE_CLASSES.index(kind), fn(t, p, n), out)
+    return out
 
 
 # Spatial period that must be resolved to see each kind, as a fraction of its ``wavelength``:
