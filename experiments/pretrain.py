@@ -36,7 +36,8 @@ PRESETS = {
         batch_size=256,
         epochs=10,
         # One thread built 740-763 samples/s of batches on the H100 machine, a seventh of the step's
-        # speed on synthetic batches: captions and tokenising are Python-bound.
+        # speed on synthetic batches: captions and tokenising are Python-bound (the clouds and
+        # images are then finished on the GPU).
         loader_workers=-1,
         log_every=50,
         checkpoint_every=1000,

@@ -139,8 +139,9 @@ class LoaderConfig:
     prefetch: int = 2
     """Batches prepared ahead by a background thread (0: prepared in the consumer's thread)."""
     workers: int = 0
-    """Processes that build batches (captions and tokenising are Python-bound; one thread cannot feed
-    a GPU): 0 builds them in-process, -1 uses all cores but two. The batches are the same either way."""
+    """Processes that build the host half of each batch (reads, captions, tokens: Python-bound, one
+    thread cannot feed a GPU): 0 builds them in-process, -1 uses all cores but two. The array half
+    (clouds and images) runs on the default device in this process. The batches are the same either way."""
 
     def __post_init__(self):
         b = self.batch_size
@@ -428,11 +429,11 @@ class TactileLoader:
         window: collections.deque = collections.deque()
         try:
             for step in steps:
-                window.append(pool.submit(_build_in_worker, order[step * b:(step + 1) * b], epoch))
+                window.append(pool.submit(_host_batch_in_worker, order[step * b:(step + 1) * b], epoch))
                 if len(window) >= 2 * self._num_workers:
-                    yield window.popleft().result()
+                    yield self._finish_batch(window.popleft().result())
             while window:
-                yield window.popleft().result()
+                yield self._finish_batch(window.popleft().result())
         finally:
             for future in window:
                 future.cancel()
@@ -551,27 +552,17 @@ class TactileLoader:
                 texts.append(language.describe(record, cfg.caption_style, self.image_size))
         return texts
 
-    def _build_batch(self, idx: np.ndarray, epoch: int) -> dict[str, np.ndarray]:
-        cfg, aug = self.config, self.config.augment
+    def _host_batch(self, idx: np.ndarray, epoch: int) -> dict[str, np.ndarray]:
+        """The host half of a batch (reads, randomness, labels, captions, tokens: numpy and Python,
+        what worker processes do); the stored markers and image ride along for ``_finish_batch``."""
+        cfg = self.config
         raw = self._read(idx)
         para, angle, keep = self._sample_randomness(idx, epoch)
         angle = self._rotate_labels(raw, angle)
-
-        points = _points_fn(bool(cfg.displacement_channels))(
-            self.rest, raw["markers"], keep, angle.astype(np.float32), self._anchors, self._box_lo, self._box_hi
-        )
-        if aug.rotates and aug.rotate_image and np.any(angle != 0.0):
-            image = np.asarray(_image_fn(self.image_size, self.face)(raw["image"], angle.astype(np.float32)))
-        else:
-            image = raw["image"].astype(np.float32) * np.float32(1.0 / 255.0)
-
         texts = self._captions(raw, idx, para)
         tokens = self.tokenizer.encode_batch(texts, max_length=cfg.max_text_length)
         tgt, valid = target_rules.targets_from_labels(raw, self.image_size)
-
         batch: dict[str, np.ndarray] = {
-            "points": np.asarray(points, np.float32),
-            "image": image,
             "input_ids": np.asarray(tokens["input_ids"], np.int32),
             "attention_mask": np.asarray(tokens["attention_mask"], np.int32),
             "caption_id": np.array([caption_hash(t) for t in texts], np.int64),
@@ -582,7 +573,26 @@ class TactileLoader:
             batch[key] = np.ascontiguousarray(raw[key])
         batch["index"] = idx.astype(np.int64)
         batch["rotation_deg"] = np.rad2deg(angle).astype(np.float32)
+        batch.update(_markers=raw["markers"], _keep=keep, _angle=angle.astype(np.float32), _image=raw["image"])
         return batch
+
+    def _finish_batch(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The array half: rotate, drop and unify the marker clouds, rotate the images. JAX on the
+        default device, in the process that trains: on an accelerator this is a few milliseconds a
+        batch, where on CPU cores it was most of a batch's cost (the cloud's k-nearest search: 365
+        ms for 256 samples on the 2-core CPU, against 52 ms for the captions)."""
+        cfg, aug = self.config, self.config.augment
+        batch = dict(batch)
+        markers, keep, angle, image_u8 = (batch.pop(k) for k in ("_markers", "_keep", "_angle", "_image"))
+        points = _points_fn(bool(cfg.displacement_channels))(self.rest, markers, keep, angle, self._anchors, self._box_lo, self._box_hi)
+        if aug.rotates and aug.rotate_image and np.any(angle != 0.0):
+            image = np.asarray(_image_fn(self.image_size, self.face)(image_u8, angle))
+        else:
+            image = image_u8.astype(np.float32) * np.float32(1.0 / 255.0)
+        return {"points": np.asarray(points, np.float32), "image": image, **batch}
+
+    def _build_batch(self, idx: np.ndarray, epoch: int) -> dict[str, np.ndarray]:
+        return self._finish_batch(self._host_batch(idx, epoch))
 
     def captions(self, indices, epoch: int = 0) -> list[str]:
         """The caption texts of global sample ``indices`` as ``epoch`` would give them (for inspection)."""
@@ -608,5 +618,5 @@ def _init_worker(root: str, config: LoaderConfig, tokenizer) -> None:
     _WORKER_LOADER = TactileLoader(root, config, tokenizer=tokenizer)
 
 
-def _build_in_worker(idx: np.ndarray, epoch: int) -> dict[str, np.ndarray]:
-    return _WORKER_LOADER._build_batch(idx, epoch)
+def _host_batch_in_worker(idx: np.ndarray, epoch: int) -> dict[str, np.ndarray]:
+    return _WORKER_LOADER._host_batch(idx, epoch)
