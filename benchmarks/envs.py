@@ -68,6 +68,7 @@ def main(argv=None) -> None:
     parser.add_argument("--share-batches", type=int, nargs="*", default=None, help="batches that also time the scene without sensing (default: all)")
     parser.add_argument("--tangential-max-iter", type=int, default=None, help="cap on the pads' tangential iterations (default: SceneConfig's)")
     parser.add_argument("--normal-tol", type=float, default=None, help="the pads' normal-solve tolerance (default: SceneConfig's)")
+    parser.add_argument("--compaction", type=float, nargs="*", default=None, help="the pads' tangential compaction: FIRST SHARE, or nothing for plain vmapped solves (default: SceneConfig's)")
     parser.add_argument("--iterations-batch", type=int, default=None, help="also report the pads' solver iteration counts over a rollout of this many worlds")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
@@ -78,10 +79,14 @@ def main(argv=None) -> None:
         scene = dataclasses.replace(scene, tangential_max_iter=args.tangential_max_iter)
     if args.normal_tol is not None:
         scene = dataclasses.replace(scene, normal_tol=args.normal_tol)
+    if args.compaction is not None:
+        if len(args.compaction) not in (0, 2):
+            parser.error("--compaction takes FIRST SHARE, or nothing")
+        scene = dataclasses.replace(scene, tangential_compaction=(int(args.compaction[0]), float(args.compaction[1])) if args.compaction else None)
     with_touch = make(args.task, scene)
     without = make(args.task, dataclasses.replace(scene, tactile=False))
     substeps = with_touch.config.substeps
-    rows, figures = [], {"task": args.task, "substeps": substeps, "control_steps": steps, "tangential_max_iter": scene.tangential_max_iter, "normal_tol": scene.normal_tol}
+    rows, figures = [], {"task": args.task, "substeps": substeps, "control_steps": steps, "tangential_max_iter": scene.tangential_max_iter, "normal_tol": scene.normal_tol, "tangential_compaction": scene.tangential_compaction}
     share_batches = batches if args.share_batches is None else args.share_batches
     for b in batches:
         repeats = 1 if args.quick else 2

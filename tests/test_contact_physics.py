@@ -1,5 +1,6 @@
 """Physics of the normal and tangential solves, with the tolerances written into each test."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -129,3 +130,41 @@ def test_normal_load_bulges_a_thin_layer_outwards():
     u_thick = np.asarray(sensor.simulate(thick, analytic.sphere(thick, 8.0), sensor.Motion.make(depth=1.0)).displacement)
     assert u_thin[row, col, 0] > 0.01 and u_thin[row, col, 2] > 0
     assert u_thick[row, col, 0] < -0.01
+
+
+def test_pooled_tangential_solves_give_the_plain_answers():
+    # Compaction changes how a vmapped batch iterates, not what each solve ends at: with the pool
+    # too small for the unfinished solves (fallback), large enough, and nested vmaps (pads in worlds).
+    from fgcltp_jax.sensor import contact
+
+    profile = sensor.get_profile("dmtac")
+    k = contact.kernels_for(profile)
+    ny, nx = profile.grid
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[:ny, :nx]
+    batch = 8
+    pressure = np.stack([np.maximum(0.0, 0.3 - ((xx - nx / 2 - rng.integers(-5, 5)) ** 2 + (yy - ny / 2) ** 2) / rng.uniform(40, 200)) for _ in range(batch)]).astype(np.float32)
+    target = (rng.normal(size=(batch, 1, 1, 2)) * rng.uniform(0.001, 0.3, (batch, 1, 1, 1)) * np.ones((1, ny, nx, 1))).astype(np.float32)
+
+    def solve(compaction, p=pressure, t=target, nest=False):
+        f = lambda p, t: contact.solve_tangential(k, p, t, 1.0, tol=1e-3, max_iter=60, compaction=compaction)  # noqa: E731
+        f = jax.vmap(jax.vmap(f)) if nest else jax.vmap(f)
+        return jax.jit(f)(p, t)
+
+    plain = solve(None)
+    assert np.asarray(plain.iterations).min() > 4  # every solve outlasts the first pass
+    for compaction in ((4, 1.0), (4, 0.25), (2, 0.5)):
+        pooled = solve(compaction)
+        np.testing.assert_array_equal(pooled.iterations, plain.iterations)
+        np.testing.assert_allclose(pooled.traction, plain.traction, atol=1e-6)
+    # Only one slow solve: it is pooled, the others stop where they converged.
+    easy = target.copy()
+    easy[1:] *= 1e-4
+    plain_easy, pooled_easy = solve(None, t=easy), solve((4, 0.125), t=easy)
+    np.testing.assert_array_equal(pooled_easy.iterations, plain_easy.iterations)
+    nested = solve((4, 0.25), pressure.reshape(4, 2, ny, nx), target.reshape(4, 2, ny, nx, 2), nest=True)
+    np.testing.assert_array_equal(np.asarray(nested.iterations).ravel(), plain.iterations)
+    single = contact.solve_tangential(k, pressure[0], target[0], 1.0, tol=1e-3, max_iter=60, compaction=(4, 0.25))
+    assert int(single.iterations) == int(plain.iterations[0])
+    with pytest.raises(ValueError, match="compaction"):
+        contact.solve_tangential(k, pressure[0], target[0], 1.0, compaction=(0, 0.5))

@@ -54,6 +54,12 @@ class SceneConfig:
     # at 4096 worlds the cap took insert_tube from 299k to 354k physics steps/s (docs/results.md).
     tangential_tol: float = 1e-3
     tangential_max_iter: int = 16
+    # Vmapped solves iterate until the batch's slowest stops, and few solves are slow (expert rollouts:
+    # a mean of 1.8 iterations a solve against a maximum of 16). So every solve of a batch takes at
+    # most ``first`` iterations, then only the unfinished ones carry on, alone, in a pool of ``share``
+    # of the batch, up to ``tangential_max_iter`` (all of them when more are unfinished than the pool
+    # holds). The answers are the plain solves' (``contact.solve_tangential``); None: plain.
+    tangential_compaction: tuple[int, float] | None = (4, 0.25)
     # The normal solve's tolerance (the dataset's: 1e-4). Over the same rollouts, 1e-3 left marker z
     # errors of at most 0.37 um (tube) and 1.1 um (eraser) and normal-force errors of at most 1-2 mN
     # (of 18-21 N); on the 2-core CPU at 64 worlds it ran insert_tube 31 % and wipe_board 14 % faster.
@@ -295,7 +301,7 @@ class TactileEnv:
         deflection = d.qpos[self.mount_qpos] - params["offset"]
         motions = tactile_pads.pad_motions(deflection, grip * self.task.held.grip_depth, centers)
         c = self.config
-        rules = dict(normal_tol=c.normal_tol, tangential_tol=c.tangential_tol, tangential_max_iter=c.tangential_max_iter)
+        rules = dict(normal_tol=c.normal_tol, tangential_tol=c.tangential_tol, tangential_max_iter=c.tangential_max_iter, tangential_compaction=c.tangential_compaction)
         return tactile_pads.sense_pads(self.profile, heights, motions, warm, **rules)
 
     def _observe(self, m, d, reading, action) -> dict:

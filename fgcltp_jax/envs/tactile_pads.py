@@ -67,7 +67,8 @@ def pad_motions(deflection: jax.Array, depth_mm: jax.Array, centers: jax.Array) 
 
 def sense_pads(profile: SensorProfile, heights: jax.Array, motions: Motion, warm: Reading | None, **rules) -> Reading:
     """``sensor.sense`` on both pads (leading axis 2), warm-started from ``warm`` when given;
-    ``rules``: the solvers' stopping rules (``normal_tol``, ``tangential_tol``, ``tangential_max_iter``)."""
+    ``rules``: the solvers' stopping rules (``normal_tol``, ``tangential_tol``, ``tangential_max_iter``,
+    ``tangential_compaction``)."""
     if warm is None:
         return jax.vmap(lambda h, m: sense(profile, h, m, **rules))(heights, motions)
     return jax.vmap(lambda h, m, w: sense(profile, h, m, warm=w, **rules))(heights, motions, warm)

@@ -17,6 +17,8 @@ zero-padded FFT convolutions. All functions are pure and shape-static: jit and v
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -136,30 +138,12 @@ def _project(tau: jax.Array, limit: jax.Array) -> jax.Array:
     return tau * (jnp.minimum(norm, limit) / norm)[..., None]
 
 
-def solve_tangential(
-    k: Kernels,
-    pressure: jax.Array,
-    target: jax.Array,
-    friction: float,
-    *,
-    init: jax.Array | None = None,
-    tol: float = 3e-4,
-    max_iter: int = 300,
-) -> TangentialSolution:
-    """Coulomb tractions for a rigid in-plane motion ``target`` (ny, nx, 2) mm of the object surface.
-
-    ``tol`` bounds the last step's traction change relative to the largest Coulomb limit. Against a
-    solve to 1e-6, the default leaves surface-displacement errors of 1 um (median) and 7 um (worst) on
-    the benchmark's mix of touches: at the level of real marker-tracking noise. ``init`` is a starting
-    traction (the previous frame's, projected onto the new Coulomb discs); by default zero, which beat a
-    full-slip or a local start in iteration count on that mix.
-    """
-    limit = friction * pressure
-    contact = pressure > 0
-    bulge = tangential_displacement(k, jnp.zeros_like(target), pressure)
-    rhs = jnp.where(contact[..., None], target - bulge, 0.0)
+def _fista(k: Kernels, tol: float, problem, state, max_iter: int):
+    """FISTA iterations on one tangential problem ``(limit, rhs)`` from ``state`` = (tau, y, momentum,
+    iterations so far, last change), until ``tol`` or ``max_iter`` iterations in all."""
+    limit, rhs = problem
     step = 1.0 / k.lipschitz_t
-    shape = pressure.shape
+    shape = limit.shape
 
     def apply_tt(tau):
         sx, sy = _spectrum(tau[..., 0]), _spectrum(tau[..., 1])
@@ -182,9 +166,108 @@ def solve_tangential(
         *_, it, change = state
         return (it < max_iter) & (change > tol)
 
+    return jax.lax.while_loop(cond, body, state)
+
+
+def _compacting_iterate(run, compaction: tuple[int, float], max_iter: int, tol: float):
+    """``run`` (problem, state, max_iter) -> state, as a function that runs a vmapped batch in two
+    passes: every solve up to ``first`` iterations, then only the unfinished ones (gathered into a
+    pool of ``share`` of the batch, iterated up to ``max_iter``, scattered back). When more are
+    unfinished than the pool holds, all of them carry on instead. Either way each solve ends as the
+    plain solve would (to float rounding); what changes is that a batch whose slow solves are few no
+    longer iterates all of its solves until the slowest stops.
+
+    Written with ``custom_vmap``: unbatched it is ``run``; under one vmap the rule flattens the batch
+    and compacts it; under nested vmaps (pads inside worlds) the rule's own call is batched again
+    and flattens the outer axis into the same pool.
+    """
+    first, share = compaction
+    if not (first >= 1 and 0.0 < share <= 1.0):
+        raise ValueError(f"compaction needs first >= 1 and 0 < share <= 1, got {compaction}")
+
+    def compact(problem, state):  # leading axis: the pooled solves
+        n = jax.tree.leaves(state)[0].shape[0]
+        state = jax.vmap(lambda p, s: run(p, s, min(first, max_iter)))(problem, state)
+        capacity = min(n, max(1, math.ceil(share * n)))
+        _, _, _, it, change = state
+        unfinished = (it < max_iter) & (change > tol)
+
+        def pool(state):
+            _, pick = jax.lax.top_k(jnp.where(unfinished, change, -jnp.inf), capacity)
+            sub_problem, sub_state = jax.tree.map(lambda x: x[pick], (problem, state))
+            sub_state = jax.vmap(lambda p, s: run(p, s, max_iter))(sub_problem, sub_state)
+            # Picked solves that had already stopped leave their loop at once and come back unchanged.
+            return jax.tree.map(lambda x, y: x.at[pick].set(y), state, sub_state)
+
+        def everyone(state):
+            return jax.vmap(lambda p, s: run(p, s, max_iter))(problem, state)
+
+        # More unfinished solves than the pool holds (the batch moving in step, e.g. every world's
+        # first grasp): all carry on, as plain vmapped solves would. So the answers are the plain
+        # solves' whatever the batch does; only the time differs.
+        return jax.lax.cond(jnp.sum(unfinished) > capacity, everyone, pool, state)
+
+    pooled = jax.custom_batching.custom_vmap(compact)
+
+    @pooled.def_vmap
+    def _pool_rule(axis_size, in_batched, problem, state):
+        problem, state = _broadcast_batched(axis_size, tuple(in_batched), (problem, state))
+        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), (problem, state))
+        out = pooled(*flat)
+        return jax.tree.map(lambda x: x.reshape((axis_size, -1) + x.shape[1:]), out), jax.tree.map(lambda _: True, out)
+
+    single = jax.custom_batching.custom_vmap(lambda problem, state: run(problem, state, max_iter))
+
+    @single.def_vmap
+    def _single_rule(axis_size, in_batched, problem, state):
+        problem, state = _broadcast_batched(axis_size, tuple(in_batched), (problem, state))
+        out = pooled(problem, state)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return single
+
+
+def _broadcast_batched(axis_size: int, in_batched, tree):
+    """Give every leaf of ``tree`` a leading axis of ``axis_size`` (custom_vmap passes unbatched leaves bare)."""
+    return jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), tree, in_batched)
+
+
+def solve_tangential(
+    k: Kernels,
+    pressure: jax.Array,
+    target: jax.Array,
+    friction: float,
+    *,
+    init: jax.Array | None = None,
+    tol: float = 3e-4,
+    max_iter: int = 300,
+    compaction: tuple[int, float] | None = None,
+) -> TangentialSolution:
+    """Coulomb tractions for a rigid in-plane motion ``target`` (ny, nx, 2) mm of the object surface.
+
+    ``tol`` bounds the last step's traction change relative to the largest Coulomb limit. Against a
+    solve to 1e-6, the default leaves surface-displacement errors of 1 um (median) and 7 um (worst) on
+    the benchmark's mix of touches: at the level of real marker-tracking noise. ``init`` is a starting
+    traction (the previous frame's, projected onto the new Coulomb discs); by default zero, which beat a
+    full-slip or a local start in iteration count on that mix.
+
+    ``compaction = (first, share)`` changes only how a *vmapped* batch of solves is run (see
+    ``_compacting_iterate``), not its answers: all solves take at most ``first`` iterations
+    together, then the unfinished ones carry on alone (in a pool of ``share`` of the batch) up to
+    ``max_iter``. A vmapped while-loop otherwise iterates every solve until the slowest stops.
+    """
+    limit = friction * pressure
+    contact = pressure > 0
+    bulge = tangential_displacement(k, jnp.zeros_like(target), pressure)
+    rhs = jnp.where(contact[..., None], target - bulge, 0.0)
     start = jnp.zeros_like(target) if init is None else _project(init, limit)
     state = (start, start, jnp.asarray(1.0, pressure.dtype), jnp.asarray(0), jnp.asarray(jnp.inf, pressure.dtype))
-    tau, _, _, iterations, _ = jax.lax.while_loop(cond, body, state)
+    run = functools.partial(_fista, k, tol)
+    if compaction is None:
+        state = run((limit, rhs), state, max_iter)
+    else:
+        state = _compacting_iterate(run, compaction, max_iter, tol)((limit, rhs), state)
+    tau, _, _, iterations, _ = state
     displacement = tangential_displacement(k, tau, pressure)
     stick = contact & (jnp.linalg.norm(tau, axis=-1) < 0.999 * limit)
     return TangentialSolution(traction=tau, displacement=displacement, stick=stick, iterations=iterations)

@@ -54,6 +54,7 @@ def sense(
     normal_tol: float = 1e-4,
     tangential_tol: float = 3e-4,
     tangential_max_iter: int = 300,
+    tangential_compaction: tuple[int, float] | None = None,
 ) -> Reading:
     """One frame. Pure and shape-static; ``profile`` is static under jit. Inputs are not checked here
     (use ``simulate`` or ``check_inputs`` outside jit). ``warm``: a nearby reading (the previous frame
@@ -62,14 +63,15 @@ def sense(
     the solvers' tolerances. (Measured on press-slide and press-twist sequences: 11 % fewer tangential
     iterations, so it pays only where frames are close.) ``normal_tol`` / ``tangential_tol`` /
     ``tangential_max_iter``: the solvers' stopping rules (``contact.solve_normal`` /
-    ``solve_tangential``); the defaults are the dataset's."""
+    ``solve_tangential``); the defaults are the dataset's. ``tangential_compaction``: how a vmapped
+    batch of tangential solves is pooled (``contact.solve_tangential``; None: plain)."""
     k = contact.kernels_for(profile)
     surface = heightfield.posed(profile, height, motion)
     normal = contact.solve_normal(k, surface - motion.depth, init=None if warm is None else warm.pressure, tol=normal_tol)
     target = rigid_displacement(motion, heightfield.grid_points(profile))
     tangential = contact.solve_tangential(
         k, normal.pressure, target, profile.friction, init=None if warm is None else warm.traction,
-        tol=tangential_tol, max_iter=tangential_max_iter,
+        tol=tangential_tol, max_iter=tangential_max_iter, compaction=tangential_compaction,
     )
     displacement = jnp.concatenate([tangential.displacement, -normal.indentation[..., None]], axis=-1)
     marker_disp = markers.displacement_at_markers(profile, displacement)
