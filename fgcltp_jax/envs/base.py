@@ -58,7 +58,8 @@ class SceneConfig:
     # a mean of 1.8 iterations a solve against a maximum of 16). So every solve of a batch takes at
     # most ``first`` iterations, then only the unfinished ones carry on, alone, in a pool of ``share``
     # of the batch, up to ``tangential_max_iter`` (all of them when more are unfinished than the pool
-    # holds). The answers are the plain solves' (``contact.solve_tangential``); None: plain.
+    # holds). The answers are the plain solves' (``contact.solve_tangential``); None: plain. On one
+    # H100 at 4096 worlds: insert_tube 403k -> 552k physics steps/s (docs/results.md).
     tangential_compaction: tuple[int, float] | None = (4, 0.25)
     # The normal solve's tolerance (the dataset's: 1e-4). Over the same rollouts, 1e-3 left marker z
     # errors of at most 0.37 um (tube) and 1.1 um (eraser) and normal-force errors of at most 1-2 mN
