@@ -1,11 +1,14 @@
 """Train-step speed of FG-CLTP pretraining: samples/s and model FLOPs utilisation.
 
-    python -m benchmarks.pretrain [--quick] [--preset tiny|base] [--batch N] [--bf16]
+    python -m benchmarks.pretrain [--quick] [--preset tiny|base] [--batch N] [--bf16] [--breakdown]
 
 Synthetic batches of the real shapes (529-point clouds, 128 x 128 images, 64-token captions); the
-text tower has MiniLM's real size with random weights. FLOPs per step come from XLA's cost analysis
-of the compiled step; MFU divides the achieved FLOP/s by the device's peak (bf16 dense: H100 SXM
-989 TFLOP/s, H200 the same; unknown devices, the CPU among them, report FLOP/s only).
+text tower has MiniLM's real size with random weights. FLOPs per step are the step's matrix-multiply
+FLOPs counted from its jaxpr (``benchmarks.flops``; XLA's cost analysis, also printed, misses the
+products handed to cuBLAS on GPU); MFU divides the achieved FLOP/s by the device's peak (bf16 dense:
+H100 SXM 989 TFLOP/s, H200 the same; unknown devices, the CPU among them, report FLOP/s only).
+``--breakdown`` also times each tower alone on the same batch (the point and image towers forward
+and backward, the frozen text tower forward), with XLA's FLOPs for each: where a step's time goes.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import jax
 import numpy as np
 
 from benchmarks.common import report, time_call
+from benchmarks.flops import matmul_flops
 from fgcltp_jax.data.targets import NUM_TARGETS
 from fgcltp_jax.train import loop, sharding
 from fgcltp_jax.train.model import ModelConfig
@@ -38,6 +42,28 @@ def synthetic_batch(batch: int, seed: int = 0, length: int = 64, channels: int =
     }
 
 
+def _timed(fn, arg, quick: bool) -> tuple[float, float]:
+    """(seconds a call, matrix-multiply FLOPs a call) of jitted ``fn`` on ``arg``."""
+    compiled = jax.jit(fn).lower(arg).compile()
+    seconds = time_call(compiled, arg, repeats=2 if quick else 10, min_seconds=0.5 if quick else 2.0)
+    return seconds, float(matmul_flops(fn, arg))
+
+
+def tower_breakdown(model, params, batch, quick: bool) -> list[tuple[str, float, float]]:
+    """(part, seconds, FLOPs) of each tower alone, in the step's dtype."""
+    import jax.numpy as jnp
+
+    def tower(method, inputs):
+        return lambda p: jnp.sum(model.apply({"params": p}, *inputs, method=method).astype(jnp.float32))
+
+    parts = []
+    if "tactile" in model.config.modalities:
+        parts.append(("point tower, forward + backward", jax.grad(tower(lambda m, x: m.point(x), (batch["points"],)))))
+    parts.append(("image tower, forward + backward", jax.grad(tower(lambda m, x: m.image(x), (batch["image"],)))))
+    parts.append(("text tower, forward", tower(lambda m, i, a: m.text(i, a), (batch["input_ids"], batch["attention_mask"]))))
+    return [(name, *_timed(fn, params, quick)) for name, fn in parts]
+
+
 def peak_flops() -> float | None:
     kind = getattr(jax.devices()[0], "device_kind", "")
     return next((v * jax.device_count() for k, v in PEAK_BF16.items() if k in kind), None)
@@ -49,6 +75,7 @@ def main(argv=None) -> None:
     parser.add_argument("--preset", default=None, help="tower preset: tiny or base (default: tiny on CPU, base elsewhere)")
     parser.add_argument("--batch", type=int, default=None)
     parser.add_argument("--bf16", action="store_true")
+    parser.add_argument("--breakdown", action="store_true", help="also time each tower alone")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
     preset = args.preset or ("tiny" if on_cpu else "base")
@@ -67,7 +94,8 @@ def main(argv=None) -> None:
     compiled = step.lower(state, device_batch).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", 0.0)) if cost else 0.0
+    xla_flops = float(cost.get("flops", 0.0)) if cost else 0.0
+    flops = float(matmul_flops(step, state, device_batch))
 
     holder = {"state": state}
 
@@ -80,15 +108,24 @@ def main(argv=None) -> None:
     achieved = flops / seconds
     peak = peak_flops()
     mfu = achieved / peak if peak else None
-    params = sum(x.size for x in jax.tree.leaves(state.params))
+    figures = {}
+    if args.breakdown:
+        for name, t, f in tower_breakdown(model, holder["state"].params, jax.device_put(batch), args.quick):
+            share = t / seconds
+            mfu_part = f / t / peak if peak else None
+            print(f"{name}: {t * 1e3:.1f} ms ({share:.0%} of a step), {f / 1e12:.3f} TFLOP, {f / t / 1e12:.2f} TFLOP/s" + ("" if mfu_part is None else f", MFU {100 * mfu_part:.1f} %"), flush=True)
+            key = name.split(",")[0].replace(" ", "_")
+            figures[f"{key}_ms"] = round(t * 1e3, 2)
+            figures[f"{key}_tflop"] = round(f / 1e12, 4)
+    params = sum(x.size for x in jax.tree.leaves(holder["state"].params))
     rows = [[preset, batch_size, "bf16" if args.bf16 else "f32", f"{params / 1e6:.1f}M", f"{seconds * 1e3:.1f}", f"{rate:.1f}",
              f"{achieved / 1e12:.3f}", "n/a" if mfu is None else f"{100 * mfu:.1f} %"]]
     report(
         "pretrain",
         ["preset", "batch", "dtype", "params", "ms/step", "samples/s", "TFLOP/s", "MFU"],
         rows,
-        {"preset": preset, "batch": batch_size, "bf16": args.bf16, "params": int(params), "flops_per_step": flops,
-         "samples_per_s": round(rate, 2), "tflops": round(achieved / 1e12, 4), "mfu": None if mfu is None else round(mfu, 4)},
+        {"preset": preset, "batch": batch_size, "bf16": args.bf16, "params": int(params), "flops_per_step": flops, "xla_flops_per_step": xla_flops,
+         "samples_per_s": round(rate, 2), "tflops": round(achieved / 1e12, 4), "mfu": None if mfu is None else round(mfu, 4), **figures},
     )
 
 
