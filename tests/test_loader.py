@@ -420,3 +420,14 @@ def test_worker_processes_give_the_same_batches(dataset, tokenizer):
     assert pooled._pool is None
     with pytest.raises(ValueError, match="workers"):
         LoaderConfig(workers=-2)
+
+
+def test_a_loader_without_captions_builds_the_same_arrays(dataset, tokenizer):
+    config = LoaderConfig(batch_size=8, shuffle=False, split="all", augment=AugmentConfig(), prefetch=0)
+    with_text = next(iter(TactileLoader(dataset, config, tokenizer=tokenizer)))
+    bare_loader = TactileLoader(dataset, dataclasses.replace(config, captions=False))
+    assert bare_loader._tokenizer is None  # none needed, none loaded (until asked for)
+    bare = next(iter(bare_loader))
+    assert "input_ids" in with_text and not {"input_ids", "attention_mask", "caption_id"} & set(bare)
+    for key in bare:
+        np.testing.assert_array_equal(bare[key], with_text[key], err_msg=key)

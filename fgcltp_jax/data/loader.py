@@ -11,7 +11,7 @@ key                 shape          dtype    meaning
 ``image``           (B, H, W, 3)   float32  tactile image in [0, 1]
 ``input_ids``       (B, L)         int32    tokenised caption ([CLS] ... [SEP] [PAD]...)
 ``attention_mask``  (B, L)         int32    1 on real tokens
-``caption_id``      (B,)           int64    blake2b-8 hash of the caption text (duplicate-text mask)
+``caption_id``      (B,)           int64    blake2b-8 hash of the caption text (duplicate-text mask); these three only with ``captions``
 ``targets``         (B, K)         float32  ``targets.targets_from_labels`` (after augmentation)
 ``target_valid``    (B, K)         bool     its validity mask
 ``depth``, ``area`` (B,)           float32  labels (mm, fraction of the face)
@@ -132,6 +132,9 @@ class LoaderConfig:
     """A random paraphrase per sample per epoch (seeded by (seed, epoch, index)); False: the base description."""
     num_paraphrases: int = 10
     """Size of each sample's paraphrase pool (the paper made ten per description)."""
+    captions: bool = True
+    """False: no captions, tokens or caption ids in the batches (feature extraction needs none, and
+    they are most of a batch's host work)."""
     max_text_length: int = 64
     displacement_channels: bool = False
     """Points get 6 channels: unified xyz and displacement / 10 mm."""
@@ -370,14 +373,21 @@ class TactileLoader:
             )
         self.indices = selected
         self._read_lock = threading.Lock()  # the store's shard cache is not thread-safe
-        if tokenizer is None:
-            from fgcltp_jax.models.tokenizer import TextTokenizer
-
-            tokenizer = TextTokenizer.from_pretrained()
-        self.tokenizer = tokenizer
+        self._tokenizer = tokenizer
+        if config.captions:
+            self.tokenizer  # noqa: B018  (load it now: a missing tokenizer fails here, not mid-epoch)
         self._pool: concurrent.futures.ProcessPoolExecutor | None = None
 
     # -- sizes
+
+    @property
+    def tokenizer(self):
+        """The caption tokenizer (the installed MiniLM's unless one was given), loaded on first use."""
+        if self._tokenizer is None:
+            from fgcltp_jax.models.tokenizer import TextTokenizer
+
+            self._tokenizer = TextTokenizer.from_pretrained()
+        return self._tokenizer
 
     @property
     def num_samples(self) -> int:
@@ -453,7 +463,7 @@ class TactileLoader:
                 self._num_workers,
                 mp_context=multiprocessing.get_context("spawn"),
                 initializer=_init_worker,
-                initargs=(str(self.dataset.root), config, self.tokenizer),
+                initargs=(str(self.dataset.root), config, self._tokenizer if not config.captions else self.tokenizer),
             )
         return self._pool
 
@@ -559,16 +569,16 @@ class TactileLoader:
         raw = self._read(idx)
         para, angle, keep = self._sample_randomness(idx, epoch)
         angle = self._rotate_labels(raw, angle)
-        texts = self._captions(raw, idx, para)
-        tokens = self.tokenizer.encode_batch(texts, max_length=cfg.max_text_length)
         tgt, valid = target_rules.targets_from_labels(raw, self.image_size)
-        batch: dict[str, np.ndarray] = {
-            "input_ids": np.asarray(tokens["input_ids"], np.int32),
-            "attention_mask": np.asarray(tokens["attention_mask"], np.int32),
-            "caption_id": np.array([caption_hash(t) for t in texts], np.int64),
-            "targets": tgt,
-            "target_valid": valid,
-        }
+        batch: dict[str, np.ndarray] = {"targets": tgt, "target_valid": valid}
+        if cfg.captions:
+            texts = self._captions(raw, idx, para)
+            tokens = self.tokenizer.encode_batch(texts, max_length=cfg.max_text_length)
+            batch.update(
+                input_ids=np.asarray(tokens["input_ids"], np.int32),
+                attention_mask=np.asarray(tokens["attention_mask"], np.int32),
+                caption_id=np.array([caption_hash(t) for t in texts], np.int64),
+            )
         for key in _LABEL_FIELDS:
             batch[key] = np.ascontiguousarray(raw[key])
         batch["index"] = idx.astype(np.int64)

@@ -41,10 +41,11 @@ def trained(config: loop.PretrainConfig, data: str | None = None):
 
 
 def eval_loader(config: loop.PretrainConfig, data: str, split: str, batch_size: int = 64, **changes) -> TactileLoader:
-    """A deterministic, unshuffled, unaugmented loader of ``split`` with the run's caption style."""
+    """A deterministic, unshuffled, unaugmented loader of ``split`` with the run's caption style and
+    no captions (features need none; ``captions=True`` in ``changes`` brings them back)."""
     loader_config = LoaderConfig(
         batch_size=batch_size, split=split, seed=config.seed, shuffle=False, drop_last=False,
-        caption_style=config.model.caption_style, paraphrases=False,
+        caption_style=config.model.caption_style, paraphrases=False, captions=False,
         displacement_channels=config.model.displacement_channels, augment=AugmentConfig(),
     )
     return TactileLoader(data, dataclasses.replace(loader_config, **changes))
