@@ -1,4 +1,4 @@
-"""Set-up for processes that do host-side data work (touch planning, batch building)."""
+"""Set-up for processes that do host-side data work (the host half of training batches)."""
 
 from __future__ import annotations
 

@@ -255,6 +255,8 @@ def solve_tangential(
     ``_compacting_iterate``), not its answers: all solves take at most ``first`` iterations
     together, then the unfinished ones carry on alone (in a pool of ``share`` of the batch) up to
     ``max_iter``. A vmapped while-loop otherwise iterates every solve until the slowest stops.
+    Forward only: the pooled path has no derivative rule (the scenes use it; nothing differentiates
+    them).
     """
     limit = friction * pressure
     contact = pressure > 0
