@@ -123,7 +123,7 @@ def fields(profile: SensorProfile) -> list[store.FieldSpec]:
 
 @functools.lru_cache(maxsize=2)
 def _device_table(mesh_folder: str | None) -> surface.SurfaceTable:
-    """The objects' faces on the default device, once per object set (70 MB for the library)."""
+    """The objects' faces on the default device, once per object set (72 MB for the library)."""
     objects = build_library() if mesh_folder is None else _load_folder(mesh_folder)
     return jax.device_put(surface.build_table(objects))
 
@@ -187,8 +187,12 @@ def _touch_in_test(config: GeneratorConfig, touch_id: int) -> bool:
     """Whether touch ``touch_id`` is held out: a Weyl sequence (golden-ratio steps from a seeded
     start) rather than a coin per touch, so every run of touches, however short, holds out its
     share (1 or 2 of any 16 at 0.1) and a small dataset never ends up with an empty test split."""
-    start = np.random.default_rng([config.seed, 2**31 - 2]).uniform()
-    return bool((start + touch_id * _GOLDEN) % 1.0 < config.test_fraction)
+    return bool((_weyl_start(config.seed) + touch_id * _GOLDEN) % 1.0 < config.test_fraction)
+
+
+@functools.lru_cache(maxsize=16)
+def _weyl_start(seed: int) -> float:
+    return float(np.random.default_rng([seed, 2**31 - 2]).uniform())
 
 
 def _shard_size(config: GeneratorConfig, index: int) -> tuple[int, int]:

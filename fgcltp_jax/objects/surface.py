@@ -117,7 +117,10 @@ def sample_surface(obj, center, radius: float, n_points: int, key, facing=None):
     if facing is None:  # no cull: every face faces
         table = table.replace(cull_back=np.zeros(1, bool))
         facing = (0.0, 0.0, 1.0)
-    pts, nrm, total = jax.jit(sample, static_argnums=(4, 5))(table, 0, np.asarray(center, np.float32), np.asarray(facing, np.float32), float(radius), int(n_points), key)
+    pts, nrm, total = _sample_jit(table, 0, np.asarray(center, np.float32), np.asarray(facing, np.float32), float(radius), int(n_points), key)
     if not float(total) > 0.0:
         raise ValueError(f"{obj.name}: no surface within {radius} mm of {np.asarray(center).tolist()}")
     return np.asarray(pts), np.asarray(nrm)
+
+
+_sample_jit = jax.jit(sample, static_argnums=(4, 5))
