@@ -1,6 +1,7 @@
 """Train-step speed of FG-CLTP pretraining: samples/s and model FLOPs utilisation.
 
     python -m benchmarks.pretrain [--quick] [--preset tiny|base] [--batch N] [--bf16] [--breakdown]
+        [--gelu erf|tanh] [--profile]
 
 Synthetic batches of the real shapes (529-point clouds, 128 x 128 images, 64-token captions); the
 text tower has MiniLM's real size with random weights. FLOPs per step are the step's matrix-multiply
@@ -8,7 +9,10 @@ FLOPs counted from its jaxpr (``benchmarks.flops``; XLA's cost analysis, also pr
 products handed to cuBLAS on GPU); MFU divides the achieved FLOP/s by the device's peak (bf16 dense:
 H100 SXM 989 TFLOP/s, H200 the same; unknown devices, the CPU among them, report FLOP/s only).
 ``--breakdown`` also times each tower alone on the same batch (the point and image towers forward
-and backward, the frozen text tower forward), with XLA's FLOPs for each: where a step's time goes.
+and backward, the frozen text tower forward), with their matrix-multiply FLOPs: where a step's time
+goes. ``--profile`` traces a few steps and sums the GPU kernels by kind (``benchmarks.kernels``):
+matrix products, the rest (XLA's fused elementwise and reduction kernels), and the device's idle
+time between kernels.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import dataclasses
 import jax
 import numpy as np
 
+from benchmarks import kernels
 from benchmarks.common import report, time_call
 from benchmarks.flops import matmul_flops
 from fgcltp_jax.data.targets import NUM_TARGETS
@@ -76,12 +81,14 @@ def main(argv=None) -> None:
     parser.add_argument("--batch", type=int, default=None)
     parser.add_argument("--bf16", action="store_true")
     parser.add_argument("--breakdown", action="store_true", help="also time each tower alone")
+    parser.add_argument("--gelu", default="erf", help="the towers' GELU: erf or tanh")
+    parser.add_argument("--profile", action="store_true", help="also sum a few traced steps' GPU kernels by kind")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
     preset = args.preset or ("tiny" if on_cpu else "base")
     batch_size = args.batch or (16 if on_cpu else 256)
     config = loop.PretrainConfig(
-        model=ModelConfig(point_preset=preset, image_preset=preset, embed_dim=256 if preset == "tiny" else 512, bf16=args.bf16),
+        model=ModelConfig(point_preset=preset, image_preset=preset, embed_dim=256 if preset == "tiny" else 512, bf16=args.bf16, gelu=args.gelu),
         batch_size=batch_size,
         pretrained_text=False,
     )
@@ -117,6 +124,12 @@ def main(argv=None) -> None:
             key = name.split(",")[0].replace(" ", "_")
             figures[f"{key}_ms"] = round(t * 1e3, 2)
             figures[f"{key}_tflop"] = round(f / 1e12, 4)
+    if args.profile:
+        summary = kernels.profile(run, device_batch, steps=3 if args.quick else 5)
+        kernels.print_summary(summary, flops, peak)
+        if summary.get("device_plane"):
+            figures.update({"profile_busy_ms": round(summary["busy_ms"], 2), "profile_wall_ms": round(summary["wall_ms"], 2),
+                            "profile_kernels": round(summary["kernels"]), **{f"profile_{k}_ms": round(v, 2) for k, v in summary["by_kind_ms"].items()}})
     params = sum(x.size for x in jax.tree.leaves(holder["state"].params))
     rows = [[preset, batch_size, "bf16" if args.bf16 else "f32", f"{params / 1e6:.1f}M", f"{seconds * 1e3:.1f}", f"{rate:.1f}",
              f"{achieved / 1e12:.3f}", "n/a" if mfu is None else f"{100 * mfu:.1f} %"]]
@@ -124,7 +137,7 @@ def main(argv=None) -> None:
         "pretrain",
         ["preset", "batch", "dtype", "params", "ms/step", "samples/s", "TFLOP/s", "MFU"],
         rows,
-        {"preset": preset, "batch": batch_size, "bf16": args.bf16, "params": int(params), "flops_per_step": flops, "xla_flops_per_step": xla_flops,
+        {"preset": preset, "batch": batch_size, "bf16": args.bf16, "gelu": args.gelu, "params": int(params), "flops_per_step": flops, "xla_flops_per_step": xla_flops,
          "samples_per_s": round(rate, 2), "tflops": round(achieved / 1e12, 4), "mfu": None if mfu is None else round(mfu, 4), **figures},
     )
 

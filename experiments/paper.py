@@ -7,8 +7,9 @@ Stages, each written to OUT and reused when run again (delete a stage's output t
    observations) and a dmtac dataset (another sensor, never seen in training);
 2. pretraining of fgcltp, fgcltp_notoken, cltp and image2d on the source;
 3. per variant: linear probes (Fig. 5), MLP regression (Table II), zero-shot classification;
-4. cross-sensor transfer of the fgcltp encoder (Table III): probes fitted on the source and applied
-   unchanged to the real-proxy and dmtac test sets, probes fitted on each target for reference;
+4. cross-sensor transfer of the fgcltp encoder (Table III), right after fgcltp's evaluation and with
+   its source features: probes fitted on the source and applied unchanged to the real-proxy and
+   dmtac test sets, probes fitted on each target for reference;
 5. the report: markdown and CSV tables, PNG plots, ``results.json`` with every number; it ends by
    printing the tables and describing one touch.
 """
@@ -27,6 +28,7 @@ from fgcltp_jax.cli import parse_with_presets
 from fgcltp_jax.data.generate import GeneratorConfig, generate
 from fgcltp_jax.eval import features as feats
 from fgcltp_jax.eval import report
+from fgcltp_jax.train import compilation_cache
 from fgcltp_jax.train.loop import PretrainConfig, train
 from fgcltp_jax.train.model import VARIANTS
 
@@ -47,6 +49,9 @@ class PaperConfig:
     """The pretraining of every variant (its data and workdir are set per run)."""
     eval_batch: int = 64
     seed: int = 0
+    compilation_cache: bool = True
+    """Keep compiled programs in ``OUT/jax_cache`` (``train.compilation_cache``): the two regression
+    variants share a train step, and a resumed stage compiles nothing it compiled before."""
 
 
 PRESETS = {
@@ -92,18 +97,31 @@ def run_config(config: PaperConfig, variant: str, data: Path) -> PretrainConfig:
     return dataclasses.replace(config.pretrain, data=str(data), workdir=str(config.out / "runs" / variant), model=model, seed=config.seed)
 
 
-def _features(config: PaperConfig, run: PretrainConfig, model, params, data: Path, split: str):
-    return feats.extract(model, params, feats.eval_loader(run, str(data), split, batch_size=config.eval_batch))
+class FeatureCache:
+    """Features of one trained variant, computed once per (dataset, split) in this process: the
+    transfer stage reuses the source features of fgcltp's own evaluation."""
+
+    def __init__(self, config: PaperConfig, variant: str, data: dict[str, Path]):
+        self.config, self.data = config, data
+        self.run = run_config(config, variant, data["gelstereo2"])
+        self.model, self.params = feats.trained(self.run)
+        self._done: dict[tuple[str, str], dict] = {}
+
+    def __call__(self, dataset: str, split: str) -> dict:
+        if (dataset, split) not in self._done:
+            loader = feats.eval_loader(self.run, str(self.data[dataset]), split, batch_size=self.config.eval_batch)
+            self._done[dataset, split] = feats.extract(self.model, self.params, loader)
+        return self._done[dataset, split]
 
 
-def evaluate_variant(config: PaperConfig, variant: str, data: dict[str, Path]) -> dict:
+def evaluate_variant(config: PaperConfig, variant: str, data: dict[str, Path], features: FeatureCache | None = None) -> dict:
     from fgcltp_jax.eval import probes, regression, zero_shot
     from fgcltp_jax.models.tokenizer import TextTokenizer
 
-    run = run_config(config, variant, data["gelstereo2"])
-    model, params = feats.trained(run)
-    train_f = _features(config, run, model, params, data["gelstereo2"], "train")
-    test_f = _features(config, run, model, params, data["gelstereo2"], "test")
+    features = features or FeatureCache(config, variant, data)
+    run, model, params = features.run, features.model, features.params
+    train_f = features("gelstereo2", "train")
+    test_f = features("gelstereo2", "test")
     probe = probes.probe_all(train_f, test_f, tasks=PROBE_TASKS)
     probe.pop("_probes", None)
     reg = regression.evaluate_regression(regression.fit_regressor(train_f, seed=config.seed), test_f)
@@ -112,18 +130,15 @@ def evaluate_variant(config: PaperConfig, variant: str, data: dict[str, Path]) -
     return {"probes": probe, "regression": reg, "zero_shot": zs}
 
 
-def evaluate_transfer(config: PaperConfig, data: dict[str, Path]) -> dict:
+def evaluate_transfer(config: PaperConfig, data: dict[str, Path], features: FeatureCache | None = None) -> dict:
     from fgcltp_jax.eval import probes
 
-    run = run_config(config, "fgcltp", data["gelstereo2"])
-    model, params = feats.trained(run)
-    source_train = _features(config, run, model, params, data["gelstereo2"], "train")
-    source_test = _features(config, run, model, params, data["gelstereo2"], "test")
-    fitted = probes.fit_probes(source_train, tasks=PROBE_TASKS)
-    out = {"gelstereo2": {"transfer": probes.evaluate_probes(fitted, source_test)}}
+    features = features or FeatureCache(config, "fgcltp", data)
+    fitted = probes.fit_probes(features("gelstereo2", "train"), tasks=PROBE_TASKS)
+    out = {"gelstereo2": {"transfer": probes.evaluate_probes(fitted, features("gelstereo2", "test"))}}
     for target in ("gelstereo2_proxy", "dmtac"):
-        t_train = _features(config, run, model, params, data[target], "train")
-        t_test = _features(config, run, model, params, data[target], "test")
+        t_train = features(target, "train")
+        t_test = features(target, "test")
         out[target] = {
             "transfer": probes.evaluate_probes(fitted, t_test),
             "target_fitted": probes.evaluate_probes(probes.fit_probes(t_train, tasks=PROBE_TASKS), t_test),
@@ -189,7 +204,7 @@ def describe_one(config: PaperConfig, data: dict[str, Path]) -> str:
 
     run = run_config(config, "fgcltp", data["gelstereo2"])
     model, params = feats.trained(run)
-    loader = feats.eval_loader(run, str(data["gelstereo2"]), "test", batch_size=8)
+    loader = feats.eval_loader(run, str(data["gelstereo2"]), "test", batch_size=8, workers=0)
     batch = next(iter(loader.epoch(0)))
     sentence, _ = describe_touch(model, params, TextTokenizer.from_pretrained(), {k: v[:1] for k, v in batch.items()})
     dataset = store.open_dataset(data["gelstereo2"])
@@ -199,16 +214,27 @@ def describe_one(config: PaperConfig, data: dict[str, Path]) -> str:
 
 def run(config: PaperConfig) -> dict:
     config.out.mkdir(parents=True, exist_ok=True)
+    if config.compilation_cache:
+        compilation_cache.enable(config.out / "jax_cache")
     data = datasets(config)
     results: dict = {"variants": {}}
     for variant in config.variants:
         print(f"[pretrain] {variant}")
         train(run_config(config, variant, data["gelstereo2"]))
         print(f"[evaluate] {variant}")
-        results["variants"][variant] = _stage(config.out / "eval" / f"{variant}.json", lambda v=variant: evaluate_variant(config, v, data))
-    if "fgcltp" in config.variants:
-        print("[transfer] fgcltp")
-        results["transfer"] = _stage(config.out / "eval" / "transfer.json", lambda: evaluate_transfer(config, data))
+        cache: list[FeatureCache] = []  # built only if a stage below runs
+
+        def features(v=variant):
+            if not cache:
+                cache.append(FeatureCache(config, v, data))
+            return cache[0]
+
+        results["variants"][variant] = _stage(config.out / "eval" / f"{variant}.json", lambda v=variant: evaluate_variant(config, v, data, features(v)))
+        if variant == "fgcltp":
+            # Table III right after its encoder: it needs only fgcltp, and shares its source features.
+            print("[transfer] fgcltp")
+            results["transfer"] = _stage(config.out / "eval" / "transfer.json", lambda: evaluate_transfer(config, data, features("fgcltp")))
+        del cache[:]
     tables = write_report(config, results)
     print(tables)
     if "fgcltp" in config.variants:

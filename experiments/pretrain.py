@@ -4,7 +4,9 @@
 
 PRESET: ``cpu-small`` (tiny towers, a few minutes on a 2-core CPU; generates its small dataset when
 the folder is missing) or ``gpu-full`` (the 100k dataset, base towers, bf16: paper scale). Every field
-of ``PretrainConfig`` is a flag. Rerunning the same command resumes from the last checkpoint.
+of ``PretrainConfig`` is a flag. Rerunning the same command resumes from the last checkpoint; Ctrl-C
+saves one first. ``JAX_COMPILATION_CACHE_DIR=outputs/jax_cache`` (JAX's own setting) keeps the compiled
+step for the next run.
 """
 
 from __future__ import annotations

@@ -212,3 +212,75 @@ def test_heads():
     reg = RegressionHead(5)
     y = np.asarray(reg.apply(reg.init(jax.random.key(0), x), x))
     assert y.shape == (4, 5) and (y >= 0).all() and (y <= 1).all()
+
+
+# --- transformer block options ----------------------------------------------------------------------
+
+
+def test_attention_matches_references_and_bad_options_fail():
+    from fgcltp_jax.models.transformer import attention, check_gelu
+
+    r = np.random.default_rng(0)
+    q, k, v = (jnp.asarray(r.normal(size=(3, 65, 6, 64)), jnp.float32) for _ in range(3))
+    ours = np.asarray(attention(q, k, v))
+    np.testing.assert_allclose(ours, np.asarray(jax.nn.dot_product_attention(q, k, v)), atol=1e-4)
+    # and a float64 numpy reference of softmax(q k^T / sqrt(d)) v
+    qn, kn, vn = (np.asarray(t, np.float64) for t in (q, k, v))
+    logits = np.einsum("bqhd,bkhd->bhqk", qn, kn) / 8.0
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    w /= w.sum(-1, keepdims=True)
+    np.testing.assert_allclose(ours, np.einsum("bhqk,bkhd->bqhd", w, vn), atol=1e-4)
+    with pytest.raises(ValueError, match="gelu"):
+        check_gelu("relu")
+    with pytest.raises(ValueError, match="gelu"):
+        PointEncoderConfig(gelu="relu")
+    with pytest.raises(ValueError, match="gelu"):
+        ImageEncoderConfig(gelu="swish")
+
+
+def test_block_qkv_layout_and_gelu_forms():
+    from fgcltp_jax.models.transformer import TransformerBlock
+
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(2, 9, 32)), jnp.float32)
+    block = TransformerBlock(32, 4)
+    params = block.init(jax.random.key(0), x)
+    attn = params["params"]["attn"]
+    assert set(attn) == {"qkv", "out"} and attn["qkv"]["kernel"].shape == (32, 96)
+    # the fused projection is q | k | v along the output axis, heads inside each, as timm's qkv Linear
+    p = params["params"]
+    h = np.asarray(nn_layer_norm(x, p["ln1"]))
+    qkv = h @ np.asarray(attn["qkv"]["kernel"]) + np.asarray(attn["qkv"]["bias"])
+    q, k, v = (qkv[..., i * 32:(i + 1) * 32].reshape(2, 9, 4, 8) for i in range(3))
+    logits = np.einsum("bqhd,bkhd->bhqk", q, k) / np.sqrt(8)
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    w /= w.sum(-1, keepdims=True)
+    a = np.einsum("bhqk,bkhd->bqhd", w, v).reshape(2, 9, 32) @ np.asarray(attn["out"]["kernel"]) + np.asarray(attn["out"]["bias"])
+    y = np.asarray(x) + a
+    hidden = np.asarray(nn_layer_norm(jnp.asarray(y), p["ln2"])) @ np.asarray(p["mlp"]["fc1"]["kernel"]) + np.asarray(p["mlp"]["fc1"]["bias"])
+    from scipy.special import erf
+
+    gelu = 0.5 * hidden * (1 + erf(hidden / np.sqrt(2)))
+    expected = y + gelu @ np.asarray(p["mlp"]["fc2"]["kernel"]) + np.asarray(p["mlp"]["fc2"]["bias"])
+    np.testing.assert_allclose(np.asarray(block.apply(params, x)), expected, atol=1e-4)
+    tanh = np.asarray(TransformerBlock(32, 4, gelu="tanh").apply(params, x))
+    assert 0 < np.abs(tanh - expected).max() < 1e-2  # a different, close function; same parameters
+
+
+def nn_layer_norm(x, p, eps=1e-6):
+    x = np.asarray(x, np.float64)
+    mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+    return (x - mu) / np.sqrt(var + eps) * np.asarray(p["scale"]) + np.asarray(p["bias"])
+
+
+def test_tokenizer_split_product_equals_concatenation():
+    from fgcltp_jax.models.point_encoder import ConcatDense
+
+    r = np.random.default_rng(2)
+    a, b = jnp.asarray(r.normal(size=(4, 5, 1, 6)), jnp.float32), jnp.asarray(r.normal(size=(4, 5, 7, 10)), jnp.float32)
+    layer = ConcatDense(12)
+    params = layer.init(jax.random.key(0), a, b)
+    p = params["params"]
+    assert p["kernel"].shape == (16, 12) and p["bias"].shape == (12,)
+    p = {"kernel": p["kernel"], "bias": p["bias"] + 0.3}
+    cat = np.concatenate([np.broadcast_to(np.asarray(a), (4, 5, 7, 6)), np.asarray(b)], -1)
+    np.testing.assert_allclose(np.asarray(layer.apply({"params": p}, a, b)), cat @ np.asarray(p["kernel"]) + np.asarray(p["bias"]), atol=1e-5)

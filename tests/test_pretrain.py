@@ -169,3 +169,47 @@ def test_trainable_grads_match_the_plain_gradient(dataset, tmp_path):
             np.testing.assert_allclose(stopped[key], plain[key], rtol=1e-4, atol=1e-6, err_msg=key)
         else:
             assert not np.any(stopped[key]), key
+
+
+INTERRUPTED = textwrap.dedent(
+    """
+    import sys
+    sys.path.insert(0, {repo!r})
+    from tests.test_pretrain import tiny_config
+    from fgcltp_jax.train.loop import train
+
+    if __name__ == "__main__":
+        train(tiny_config({data!r}, {work!r}, epochs=500, checkpoint_every=100_000, loader_workers=2))
+    """
+)
+
+
+def test_ctrl_c_with_loader_workers_exits_and_keeps_its_steps(dataset, tmp_path):
+    """Ctrl-C (SIGINT to the process group, workers included) ends the run promptly with a checkpoint
+    at the step reached; before, an interrupted worker could leave the main process hanging."""
+    import signal
+    import time
+
+    work = tmp_path / "interrupted"
+    script = tmp_path / "run.py"
+    script.write_text(INTERRUPTED.format(repo=str(REPO), data=str(dataset), work=str(work)))
+    proc = subprocess.Popen([sys.executable, str(script)], cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (work / "metrics.jsonl").exists() and len((work / "metrics.jsonl").read_text().splitlines()) >= 3:
+                break
+            time.sleep(0.5)
+        assert proc.poll() is None, proc.communicate()[0][-3000:]
+        os.killpg(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:  # never let a hang outlive the test
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode != 0 and "KeyboardInterrupt" in out, out[-3000:]
+    from fgcltp_jax.train.checkpoints import Checkpointer
+
+    steps = Checkpointer(work / "checkpoints").all_steps()
+    logged = max(m["step"] for m in read_metrics(work))
+    assert "interrupted" in out and steps and max(steps) >= 3 and max(steps) >= logged, (steps, logged, out[-2000:])

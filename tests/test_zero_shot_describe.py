@@ -152,3 +152,17 @@ def test_describe_cli(run):
         proc = subprocess.run(base + ["--cloud", str(TAC3D)], capture_output=True, text=True, cwd=REPO, timeout=300)
         assert proc.returncode == 0, proc.stderr[-3000:]
         assert "described:" in proc.stdout and "400 markers" in proc.stdout
+
+
+def test_features_from_worker_processes_equal_in_process(run):
+    """Eval loaders build batches in the run's loader workers: the same features and labels, in order,
+    the last partial batch included (48 samples in batches of 20)."""
+    import dataclasses
+
+    from fgcltp_jax.eval.features import extract
+
+    config, model, params, _ = run
+    got = [extract(model, params, eval_loader(dataclasses.replace(config, loader_workers=w), config.data, "all", batch_size=20)) for w in (0, 2)]
+    assert got[0].keys() == got[1].keys() and len(got[0]["features"]) == 48
+    for key in got[0]:
+        np.testing.assert_array_equal(got[0][key], got[1][key], err_msg=key)

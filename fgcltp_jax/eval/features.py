@@ -28,7 +28,8 @@ LABEL_FIELDS = (
 
 def trained(config: loop.PretrainConfig, data: str | None = None):
     """(model, params) of the run in ``config.workdir`` (its latest checkpoint)."""
-    loader = loop.loader_for(dataclasses.replace(config, data=data or config.data))
+    # One small in-process batch gives the shapes (no worker processes, whatever the run used).
+    loader = loop.loader_for(dataclasses.replace(config, data=data or config.data, loader_workers=0, batch_size=2))
     first = next(iter(loader.epoch(0)))
     model, _, state = loop.build(dataclasses.replace(config, pretrained_text=False), first)
     checkpointer = Checkpointer(f"{config.workdir}/checkpoints")
@@ -42,11 +43,13 @@ def trained(config: loop.PretrainConfig, data: str | None = None):
 
 def eval_loader(config: loop.PretrainConfig, data: str, split: str, batch_size: int = 64, **changes) -> TactileLoader:
     """A deterministic, unshuffled, unaugmented loader of ``split`` with the run's caption style and
-    no captions (features need none; ``captions=True`` in ``changes`` brings them back)."""
+    no captions (features need none; ``captions=True`` in ``changes`` brings them back). It builds
+    batches in the run's ``loader_workers`` processes (the same batches, sooner)."""
     loader_config = LoaderConfig(
         batch_size=batch_size, split=split, seed=config.seed, shuffle=False, drop_last=False,
         caption_style=config.model.caption_style, paraphrases=False, captions=False,
         displacement_channels=config.model.displacement_channels, augment=AugmentConfig(),
+        workers=config.loader_workers,
     )
     return TactileLoader(data, dataclasses.replace(loader_config, **changes))
 
@@ -60,10 +63,14 @@ def extract(model: FGCLTP, params, loader: TactileLoader) -> dict[str, np.ndarra
     """Features (N, D) of the frozen tactile tower over one pass of ``loader``, plus label fields."""
     encode = _encode_fn(model)
     chunks: dict[str, list] = {"features": []}
-    for batch in loader.epoch(0):
-        inputs = {k: jnp.asarray(batch[k]) for k in ("points", "image") if k in batch}
-        chunks["features"].append(np.asarray(encode(params, inputs)))
-        for name in LABEL_FIELDS:
-            if name in batch:
-                chunks.setdefault(name, []).append(np.asarray(batch[name]))
+    try:
+        for batch in loader.epoch(0):
+            inputs = {k: jnp.asarray(batch[k]) for k in ("points", "image") if k in batch}
+            chunks["features"].append(encode(params, inputs))  # fetched at the end: the device runs ahead
+            for name in LABEL_FIELDS:
+                if name in batch:
+                    chunks.setdefault(name, []).append(np.asarray(batch[name]))
+    finally:
+        loader.close()
+    chunks["features"] = [np.asarray(f) for f in chunks["features"]]
     return {k: np.concatenate(v) for k, v in chunks.items()}

@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from fgcltp_jax.models.transformer import TransformerBlock, gelu
+from fgcltp_jax.models.transformer import TransformerBlock, check_gelu, gelu
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,8 +64,11 @@ class PointEncoderConfig:
     heads: int = 6
     in_channels: int = 3  # 3 = xyz; 6 = xyz + displacement (mm)
     dtype: Any = jnp.float32
+    gelu: str = "erf"
+    """``erf`` (exact, PointBERT) or ``tanh`` (its tanh approximation)."""
 
     def __post_init__(self):
+        check_gelu(self.gelu)
         if self.width % self.heads:
             raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
         if self.in_channels < 3:
@@ -131,8 +134,33 @@ def group_points(points: jax.Array, num_groups: int, group_size: int) -> tuple[j
     return groups.at[..., :3].add(-centers[:, None, :].astype(groups.dtype)), centers
 
 
+class ConcatDense(nn.Module):
+    """``Dense(concat([broadcast(a), b], -1))`` without the concatenation: ``a @ W[:A] + b @ W[A:] + bias``.
+
+    ``a`` (..., 1, A) is shared by every row of ``b`` (..., k, B). Parameters as ``nn.Dense`` on A + B
+    inputs (``kernel`` (A + B, features), ``bias``), so the tree is the concatenating layer's.
+    """
+
+    features: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, a: jax.Array, b: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (a.shape[-1] + b.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
+        split = a.shape[-1]
+        return (a.astype(self.dtype) @ kernel[:split] + bias) + b.astype(self.dtype) @ kernel[split:]
+
+
 class GroupTokenizer(nn.Module):
-    """PointBERT's mini-PointNet: (..., k, C) group -> (..., width) token (LayerNorm for BatchNorm)."""
+    """PointBERT's mini-PointNet: (..., k, C) group -> (..., width) token (LayerNorm for BatchNorm).
+
+    ``conv3`` reads ``concat(pooled, f)`` (512 channels, the pooled half repeated over the group's k
+    points). Its product is computed as ``pooled @ W[:256]`` once per group plus ``f @ W[256:]`` per
+    point, the same function with neither the (..., k, 512) concatenation nor half of its product
+    built: at batch 256 that tensor is 0.5 GB of bfloat16.
+    """
 
     width: int
     dtype: Any = jnp.float32
@@ -142,9 +170,9 @@ class GroupTokenizer(nn.Module):
         dense = lambda n, name: nn.Dense(n, dtype=self.dtype, name=name)  # noqa: E731
         ln = lambda name: nn.LayerNorm(dtype=self.dtype, name=name)  # noqa: E731
         f = dense(256, "conv2")(nn.relu(ln("ln1")(dense(128, "conv1")(groups))))  # (..., k, 256)
-        pooled = jnp.broadcast_to(f.max(axis=-2, keepdims=True), f.shape)
-        f = jnp.concatenate([pooled, f], axis=-1)  # (..., k, 512), global first as PointBERT
-        f = dense(self.width, "conv4")(nn.relu(ln("ln2")(dense(512, "conv3")(f))))
+        pooled = f.max(axis=-2, keepdims=True)  # (..., 1, 256), global first as PointBERT
+        f = ConcatDense(512, self.dtype, name="conv3")(pooled, f)
+        f = dense(self.width, "conv4")(nn.relu(ln("ln2")(f)))
         return f.max(axis=-2)
 
 
@@ -153,10 +181,11 @@ class PositionalEmbedding(nn.Module):
 
     width: int
     dtype: Any = jnp.float32
+    gelu: str = "erf"
 
     @nn.compact
     def __call__(self, xyz: jax.Array) -> jax.Array:
-        h = gelu(nn.Dense(128, dtype=self.dtype, name="fc1")(xyz))
+        h = gelu(nn.Dense(128, dtype=self.dtype, name="fc1")(xyz), self.gelu)
         return nn.Dense(self.width, dtype=self.dtype, name="fc2")(h)
 
 
@@ -176,7 +205,7 @@ class PointEncoder(nn.Module):
             raise ValueError(f"{c.num_groups} groups of {c.group_size} need at least that many points, got {n}")
         groups, centers = jax.vmap(lambda p: group_points(p, c.num_groups, c.group_size))(points)
         tokens = GroupTokenizer(c.width, c.dtype, name="tokenizer")(groups.astype(c.dtype))  # (B, G, w)
-        pos = PositionalEmbedding(c.width, c.dtype, name="pos_embed")(centers.astype(c.dtype))
+        pos = PositionalEmbedding(c.width, c.dtype, c.gelu, name="pos_embed")(centers.astype(c.dtype))
         init = nn.initializers.normal(0.02)
         cls = self.param("cls_token", init, (1, 1, c.width), jnp.float32)
         cls_pos = self.param("cls_pos", init, (1, 1, c.width), jnp.float32)
@@ -184,6 +213,6 @@ class PointEncoder(nn.Module):
         x = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, c.width)).astype(tokens.dtype), tokens], axis=1)
         x = x + jnp.concatenate([jnp.broadcast_to(cls_pos, (b, 1, c.width)).astype(pos.dtype), pos], axis=1)
         for i in range(c.depth):
-            x = TransformerBlock(c.width, c.heads, dtype=c.dtype, name=f"block_{i}")(x)
+            x = TransformerBlock(c.width, c.heads, dtype=c.dtype, gelu=c.gelu, name=f"block_{i}")(x)
         x = nn.LayerNorm(dtype=c.dtype, name="final_ln")(x).astype(jnp.float32)
         return jnp.concatenate([x[:, 0], x[:, 1:].max(axis=1)], axis=-1)

@@ -139,7 +139,10 @@ def _model_batch(batch: dict) -> dict:
 def build(config: PretrainConfig, sample_batch: dict):
     """(model, optimizer, initial state) for ``config``; the text tower from MiniLM if asked."""
     model = FGCLTP(config.model)
-    params = model.init(jax.random.key(config.seed), jax.tree.map(jnp.asarray, _model_batch(sample_batch)))["params"]
+    # Parameters depend on the shapes, not the batch size: initialise on one sample, jitted (XLA drops
+    # the unused forward pass; eagerly the base towers' init ran op by op, 10 s on the CPU).
+    one = jax.tree.map(lambda x: jnp.asarray(x)[:1], _model_batch(sample_batch))
+    params = jax.jit(model.init)(jax.random.key(config.seed), one)["params"]
     params = jax.tree.map(lambda x: x, params)  # plain dict
     if config.pretrained_text:
         from fgcltp_jax.models.text_minilm import load_minilm
@@ -170,6 +173,20 @@ def loader_for(config: PretrainConfig, split: str = "train", tokenizer=None) -> 
 
 def _record(config: PretrainConfig) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+
+
+def _save_on_interrupt(checkpointer: Checkpointer, state: TrainState, config: PretrainConfig, start: int, last: dict) -> None:
+    """Ctrl-C keeps the work done so far: a checkpoint at the current step, so the next run resumes
+    there. If the interrupt came inside a step, the state passed in was donated to it and is gone;
+    the run then resumes from the last regular checkpoint."""
+    try:
+        step = int(state.step)
+        if step > start and checkpointer.latest_step() != step:
+            print(f"interrupted: saving a checkpoint at step {step}", flush=True)
+            metrics = {"loss": last["loss"]} if "loss" in last else None
+            checkpointer.save(step, state, {"config": _record(config), "step": step}, metrics)
+    except RuntimeError as err:  # a donated (deleted) buffer
+        print(f"interrupted inside a step ({err}); resume from checkpoint {checkpointer.latest_step()}", flush=True)
 
 
 def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
@@ -204,6 +221,8 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     last: dict = {}
     bar = tqdm(total=total_steps, initial=start, unit="step", disable=not config.progress, dynamic_ncols=True)
     clock, seen = time.perf_counter(), 0
+    await_each = mesh.devices.size > 1 and jax.default_backend() == "cpu"
+    in_flight = None
     try:
         step = start
         for epoch in itertools.count(start // steps_per_epoch):
@@ -214,12 +233,15 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                 if step >= total_steps or (stop_after is not None and step - start >= stop_after):
                     break
                 state, metrics = step_fn(state, sharding.shard_batch(_model_batch(batch), mesh))
-                # Await each step: back-to-back sharded steps on many host devices can stall a
-                # collective's rendezvous; the wait costs little next to a step.
-                metrics = jax.device_get(jax.block_until_ready(metrics))
+                # Back-to-back sharded steps on many host CPU devices can stall a collective's
+                # rendezvous, so there each step is awaited. Elsewhere the previous step is: one
+                # step queues behind the running one, and the device never waits for the host.
+                jax.block_until_ready(metrics if await_each else in_flight)
+                in_flight = metrics
                 step += 1
                 seen += config.batch_size
                 if step % config.log_every == 0 or step == total_steps:
+                    metrics = jax.device_get(metrics)
                     rate = seen / max(time.perf_counter() - clock, 1e-9)
                     last = {**{k: float(v) for k, v in metrics.items()}, "samples_per_s": rate, "epoch": epoch}
                     writer.write(step, last)
@@ -231,6 +253,9 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                 bar.update(1)
             if hasattr(batches, "close"):
                 batches.close()
+    except KeyboardInterrupt:
+        _save_on_interrupt(checkpointer, state, config, start, last)
+        raise
     finally:
         bar.close()
         loader.close()

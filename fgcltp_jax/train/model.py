@@ -28,6 +28,7 @@ from fgcltp_jax.models.heads import ProjectionHead, RegressionHead
 from fgcltp_jax.models.image_encoder import IMAGE_PRESETS, ImageEncoder
 from fgcltp_jax.models.point_encoder import POINT_PRESETS, PointEncoder
 from fgcltp_jax.models.text_minilm import MiniLMConfig, MiniLMEncoder
+from fgcltp_jax.models.transformer import check_gelu
 from fgcltp_jax.train.losses import LOGIT_SCALE_INIT
 
 VARIANTS = ("fgcltp", "fgcltp_notoken", "cltp", "image2d")
@@ -48,12 +49,15 @@ class ModelConfig:
     text: MiniLMConfig = MiniLMConfig()
     bf16: bool = False
     """Compute the towers in bfloat16 (parameters, losses and the optimizer stay float32)."""
+    gelu: str = "erf"
+    """The point and image towers' GELU: ``erf`` (exact, as PointBERT and ViT) or ``tanh``."""
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; choose from {VARIANTS}")
         if self.point_preset not in POINT_PRESETS:
             raise ValueError(f"unknown point preset {self.point_preset!r}; choose from {sorted(POINT_PRESETS)}")
+        check_gelu(self.gelu)
         if self.image_preset not in IMAGE_PRESETS:
             raise ValueError(f"unknown image preset {self.image_preset!r}; choose from {sorted(IMAGE_PRESETS)}")
 
@@ -77,10 +81,10 @@ class FGCLTP(nn.Module):
         c = self.config
         dtype = jnp.bfloat16 if c.bf16 else jnp.float32
         if "tactile" in c.modalities:
-            point = dataclasses.replace(POINT_PRESETS[c.point_preset], in_channels=6 if c.displacement_channels else 3, dtype=dtype)
+            point = dataclasses.replace(POINT_PRESETS[c.point_preset], in_channels=6 if c.displacement_channels else 3, dtype=dtype, gelu=c.gelu)
             self.point = PointEncoder(point)
             self.proj_tactile = ProjectionHead(c.embed_dim)
-        image = dataclasses.replace(IMAGE_PRESETS[c.image_preset], image_size=tuple(c.image_size), dtype=dtype)
+        image = dataclasses.replace(IMAGE_PRESETS[c.image_preset], image_size=tuple(c.image_size), dtype=dtype, gelu=c.gelu)
         self.image = ImageEncoder(image)
         self.proj_image = ProjectionHead(c.embed_dim)
         self.text = MiniLMEncoder(c.text, normalize=False, dtype=dtype)

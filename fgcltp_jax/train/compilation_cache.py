@@ -1,0 +1,27 @@
+"""JAX's persistent compilation cache, switched on by the experiment scripts (not by the library).
+
+A train step of the base towers takes about a minute to compile on an H100. ``experiments.paper``
+compiles the same step for ``fgcltp`` and ``fgcltp_notoken`` (the same shapes), and every resumed
+run of a time-sliced job compiles it again; with the cache on, those compiles are read from disk.
+The cache is process-wide JAX configuration, so it is set where a process starts (the scripts'
+``main``), never inside ``train``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+
+
+def enable(directory: str | Path | None) -> Path | None:
+    """Cache compiled programs under ``directory`` (None or "" leaves the cache off)."""
+    if not directory:
+        return None
+    path = Path(directory).expanduser().absolute()
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    # Keep every program that took a second or more to compile, whatever its size.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
