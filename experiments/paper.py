@@ -99,13 +99,28 @@ def run_config(config: PaperConfig, variant: str, data: Path) -> PretrainConfig:
 
 class FeatureCache:
     """Features of one trained variant, computed once per (dataset, split) in this process: the
-    transfer stage reuses the source features of fgcltp's own evaluation."""
+    transfer stage reuses the source features of fgcltp's own evaluation. The trained parameters are
+    read on first use, so a run whose evaluation stages are all done reads nothing."""
 
     def __init__(self, config: PaperConfig, variant: str, data: dict[str, Path]):
         self.config, self.data = config, data
         self.run = run_config(config, variant, data["gelstereo2"])
-        self.model, self.params = feats.trained(self.run)
+        self._trained = None
         self._done: dict[tuple[str, str], dict] = {}
+
+    @property
+    def model(self):
+        return self.trained[0]
+
+    @property
+    def params(self):
+        return self.trained[1]
+
+    @property
+    def trained(self):
+        if self._trained is None:
+            self._trained = feats.trained(self.run)
+        return self._trained
 
     def __call__(self, dataset: str, split: str) -> dict:
         if (dataset, split) not in self._done:
@@ -222,19 +237,13 @@ def run(config: PaperConfig) -> dict:
         print(f"[pretrain] {variant}")
         train(run_config(config, variant, data["gelstereo2"]))
         print(f"[evaluate] {variant}")
-        cache: list[FeatureCache] = []  # built only if a stage below runs
-
-        def features(v=variant):
-            if not cache:
-                cache.append(FeatureCache(config, v, data))
-            return cache[0]
-
-        results["variants"][variant] = _stage(config.out / "eval" / f"{variant}.json", lambda v=variant: evaluate_variant(config, v, data, features(v)))
+        features = FeatureCache(config, variant, data)
+        results["variants"][variant] = _stage(config.out / "eval" / f"{variant}.json", lambda: evaluate_variant(config, variant, data, features))
         if variant == "fgcltp":
             # Table III right after its encoder: it needs only fgcltp, and shares its source features.
             print("[transfer] fgcltp")
-            results["transfer"] = _stage(config.out / "eval" / "transfer.json", lambda: evaluate_transfer(config, data, features("fgcltp")))
-        del cache[:]
+            results["transfer"] = _stage(config.out / "eval" / "transfer.json", lambda: evaluate_transfer(config, data, features))
+        del features  # a variant's features are not kept past its stages
     tables = write_report(config, results)
     print(tables)
     if "fgcltp" in config.variants:
