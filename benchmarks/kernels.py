@@ -66,26 +66,18 @@ def summarise(events: list[tuple[str, int, int]], wall_ns: int, steps: int) -> d
 
 
 def _device_events(path: Path) -> tuple[list[tuple[str, int, int]], int] | None:
+    """(kernel events, ns from the first kernel's start to the last one's end); None: no GPU plane."""
     from jax.profiler import ProfileData
 
-    data = ProfileData.from_file(str(path))
-    events, span = [], [None, None]
-    found = False
-    for plane in data.planes:
-        if not plane.name.startswith("/device:GPU"):
-            continue
-        found = True
-        for line in plane.lines:
-            # Kernel lines are the streams; "XLA Modules" / "XLA Ops" repeat the same time as spans.
-            if not line.name.lower().startswith("stream"):
-                continue
-            for e in line.events:
-                events.append((e.name, int(e.start_ns), int(e.duration_ns)))
-    if not found:
+    planes = [p for p in ProfileData.from_file(str(path)).planes if p.name.startswith("/device:GPU")]
+    if not planes:
         return None
-    if events:
-        span = [min(s for _, s, _ in events), max(s + d for _, s, d in events)]
-    return events, (span[1] - span[0]) if events else 0
+    # Kernel lines are the streams; "XLA Modules" / "XLA Ops" repeat the same time as spans.
+    events = [(e.name, int(e.start_ns), int(e.duration_ns))
+              for plane in planes for line in plane.lines if line.name.lower().startswith("stream") for e in line.events]
+    if not events:
+        return events, 0
+    return events, max(s + d for _, s, d in events) - min(s for _, s, _ in events)
 
 
 def profile(fn, arg, steps: int = 5) -> dict:

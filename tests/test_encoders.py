@@ -224,12 +224,7 @@ def test_attention_matches_references_and_bad_options_fail():
     q, k, v = (jnp.asarray(r.normal(size=(3, 65, 6, 64)), jnp.float32) for _ in range(3))
     ours = np.asarray(attention(q, k, v))
     np.testing.assert_allclose(ours, np.asarray(jax.nn.dot_product_attention(q, k, v)), atol=1e-4)
-    # and a float64 numpy reference of softmax(q k^T / sqrt(d)) v
-    qn, kn, vn = (np.asarray(t, np.float64) for t in (q, k, v))
-    logits = np.einsum("bqhd,bkhd->bhqk", qn, kn) / 8.0
-    w = np.exp(logits - logits.max(-1, keepdims=True))
-    w /= w.sum(-1, keepdims=True)
-    np.testing.assert_allclose(ours, np.einsum("bhqk,bkhd->bqhd", w, vn), atol=1e-4)
+    np.testing.assert_allclose(ours, np_attention(q, k, v), atol=1e-4)
     with pytest.raises(ValueError, match="gelu"):
         check_gelu("relu")
     with pytest.raises(ValueError, match="gelu"):
@@ -251,10 +246,7 @@ def test_block_qkv_layout_and_gelu_forms():
     h = np.asarray(nn_layer_norm(x, p["ln1"]))
     qkv = h @ np.asarray(attn["qkv"]["kernel"]) + np.asarray(attn["qkv"]["bias"])
     q, k, v = (qkv[..., i * 32:(i + 1) * 32].reshape(2, 9, 4, 8) for i in range(3))
-    logits = np.einsum("bqhd,bkhd->bhqk", q, k) / np.sqrt(8)
-    w = np.exp(logits - logits.max(-1, keepdims=True))
-    w /= w.sum(-1, keepdims=True)
-    a = np.einsum("bhqk,bkhd->bqhd", w, v).reshape(2, 9, 32) @ np.asarray(attn["out"]["kernel"]) + np.asarray(attn["out"]["bias"])
+    a = np_attention(q, k, v).reshape(2, 9, 32) @ np.asarray(attn["out"]["kernel"]) + np.asarray(attn["out"]["bias"])
     y = np.asarray(x) + a
     hidden = np.asarray(nn_layer_norm(jnp.asarray(y), p["ln2"])) @ np.asarray(p["mlp"]["fc1"]["kernel"]) + np.asarray(p["mlp"]["fc1"]["bias"])
     from scipy.special import erf
@@ -264,6 +256,15 @@ def test_block_qkv_layout_and_gelu_forms():
     np.testing.assert_allclose(np.asarray(block.apply(params, x)), expected, atol=1e-4)
     tanh = np.asarray(TransformerBlock(32, 4, gelu="tanh").apply(params, x))
     assert 0 < np.abs(tanh - expected).max() < 1e-2  # a different, close function; same parameters
+
+
+def np_attention(q, k, v):
+    """float64 softmax(q k^T / sqrt(d)) v over (B, L, heads, head) arrays."""
+    q, k, v = (np.asarray(t, np.float64) for t in (q, k, v))
+    logits = np.einsum("bqhd,bkhd->bhqk", q, k) / np.sqrt(q.shape[-1])
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    w /= w.sum(-1, keepdims=True)
+    return np.einsum("bhqk,bkhd->bqhd", w, v)
 
 
 def nn_layer_norm(x, p, eps=1e-6):
