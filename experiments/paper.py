@@ -2,7 +2,9 @@
 
     python -m experiments.paper [cpu-small | gpu-full] [--out DIR] [--pretrain.batch-size 64] ...
 
-Stages, each written to OUT and reused when run again (delete a stage's output to redo it):
+Stages, each written to OUT and reused when run again (delete a stage's output to redo it; a variant
+whose evaluation JSON files are in ``OUT/eval`` is not trained again, so a run can move machines with
+the data stage and that folder alone):
 1. data: a gelstereo2 dataset (the source), its real-proxy twin (the same touches, perturbed
    observations) and a dmtac dataset (another sensor, never seen in training);
 2. pretraining of fgcltp, fgcltp_notoken, cltp and image2d on the source;
@@ -12,6 +14,13 @@ Stages, each written to OUT and reused when run again (delete a stage's output t
    dmtac test sets, probes fitted on each target for reference;
 5. the report: markdown and CSV tables, PNG plots, ``results.json`` with every number; it ends by
    printing the tables and describing one touch.
+
+The variants are independent stages, so on one large GPU they can share it once the data stage is
+done: two processes with disjoint ``--variants`` (``XLA_PYTHON_CLIENT_MEM_FRACTION=0.45`` each and
+half the loader workers each, ``--pretrain.loader-workers 7`` on 16 cores), then one run with every
+variant, which reuses all their stages and writes the whole report. While one process compiles,
+starts its loader or fits probes on the CPU, the other keeps the GPU busy. (Run the data stage
+alone first: two processes generating one dataset would write the same shards.)
 """
 
 from __future__ import annotations
@@ -29,7 +38,7 @@ from fgcltp_jax.data.generate import GeneratorConfig, generate
 from fgcltp_jax.eval import features as feats
 from fgcltp_jax.eval import report
 from fgcltp_jax.train import compilation_cache
-from fgcltp_jax.train.loop import PretrainConfig, train
+from fgcltp_jax.train.loop import PretrainConfig, finished, train
 from fgcltp_jax.train.model import VARIANTS
 
 PROBE_TASKS = ("shape", "texture", "depth", "area", "position", "slide", "twist")
@@ -79,13 +88,18 @@ def _stage(path: Path, fn):
     return json.loads(path.read_text())
 
 
-def datasets(config: PaperConfig) -> dict[str, Path]:
-    root = config.out / "data"
-    specs = {
+def dataset_specs(config: PaperConfig) -> dict[str, GeneratorConfig]:
+    """The three datasets of the data stage, by name (their folders are ``OUT/data/<name>``)."""
+    return {
         "gelstereo2": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.seed),
         "gelstereo2_proxy": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.seed, real_proxy=True),
         "dmtac": GeneratorConfig(profile="dmtac", num_samples=config.target_samples, touches_per_shard=config.touches_per_shard, seed=config.seed + 1),
     }
+
+
+def datasets(config: PaperConfig) -> dict[str, Path]:
+    root = config.out / "data"
+    specs = dataset_specs(config)
     for name, spec in specs.items():
         print(f"[data] {name}: {spec.num_samples} samples")
         generate(spec, root / name)  # resumes; a finished dataset returns at once
@@ -227,6 +241,16 @@ def describe_one(config: PaperConfig, data: dict[str, Path]) -> str:
     return f"touch {int(batch['index'][0])}:\n  decoded: {sentence}\n  truth:   {truth}"
 
 
+def _evaluations(variant: str) -> tuple[str, ...]:
+    return (variant, "transfer") if variant == "fgcltp" else (variant,)
+
+
+def _needs_model(config: PaperConfig, variant: str) -> bool:
+    """Whether a stage still needs the variant's trained encoder. Once its evaluations are written the
+    checkpoints can go: a run resumed elsewhere from the ``eval/`` JSON files alone trains nothing again."""
+    return not all((config.out / "eval" / f"{name}.json").exists() for name in _evaluations(variant))
+
+
 def run(config: PaperConfig) -> dict:
     config.out.mkdir(parents=True, exist_ok=True)
     if config.compilation_cache:
@@ -235,7 +259,13 @@ def run(config: PaperConfig) -> dict:
     results: dict = {"variants": {}}
     for variant in config.variants:
         print(f"[pretrain] {variant}")
-        train(run_config(config, variant, data["gelstereo2"]))
+        run_cfg = run_config(config, variant, data["gelstereo2"])
+        if not _needs_model(config, variant):
+            print(f"  not needed: {variant}'s evaluation stages are done")
+        elif finished(run_cfg):
+            print(f"  reusing {run_cfg.workdir}")
+        else:
+            train(run_cfg)
         print(f"[evaluate] {variant}")
         features = FeatureCache(config, variant, data)
         results["variants"][variant] = _stage(config.out / "eval" / f"{variant}.json", lambda: evaluate_variant(config, variant, data, features))
@@ -247,7 +277,10 @@ def run(config: PaperConfig) -> dict:
     tables = write_report(config, results)
     print(tables)
     if "fgcltp" in config.variants:
-        print(describe_one(config, data))
+        if finished(run_config(config, "fgcltp", data["gelstereo2"])):
+            print(describe_one(config, data))
+        else:
+            print(f"no trained fgcltp in {config.out / 'runs' / 'fgcltp'} (its evaluations were reused without it): no touch to describe")
     print(f"report: {config.out / 'report'}")
     return results
 

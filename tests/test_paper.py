@@ -3,13 +3,16 @@ second run reuses the finished stages."""
 
 import dataclasses
 import json
+import shutil
+
+import pytest
 
 from experiments import paper
 from tests.test_pretrain import TINY_TEXT
 from fgcltp_jax.train.model import ModelConfig
 
 
-def test_paper_pipeline_tiny(tmp_path, capsys):
+def test_paper_pipeline_tiny(tmp_path, capsys, monkeypatch):
     base = paper.PRESETS["cpu-small"]
     pretrain = dataclasses.replace(
         base.pretrain,
@@ -32,5 +35,14 @@ def test_paper_pipeline_tiny(tmp_path, capsys):
     assert 0.0 <= results["variants"]["fgcltp"]["probes"]["depth"]["accuracy"] <= 1.0
     out = capsys.readouterr().out
     assert "Table III" in out and "decoded:" in out
+    # A rerun reuses every stage: a finished variant is not even rebuilt to take no step.
+    monkeypatch.setattr(paper, "train", lambda *a, **k: pytest.fail("a finished variant was trained again"))
     paper.run(config)
     assert "reusing" in capsys.readouterr().out
+    # The evaluations alone carry a run: without its checkpoints nothing trains, the report is whole.
+    shutil.rmtree(tmp_path / "paper" / "runs")
+    (report / "results.json").unlink()
+    paper.run(config)
+    out = capsys.readouterr().out
+    assert "no touch to describe" in out and "Table III" in out
+    assert set(json.loads((report / "results.json").read_text())["variants"]) == {"fgcltp", "image2d"}

@@ -15,7 +15,7 @@ import pytest
 from fgcltp_jax.data import generate as gen
 from fgcltp_jax.data.touches import TouchConfig
 from fgcltp_jax.models.text_minilm import MiniLMConfig
-from fgcltp_jax.train.loop import PretrainConfig, train
+from fgcltp_jax.train.loop import PretrainConfig, finished, train
 from fgcltp_jax.train.metrics import read_metrics
 from fgcltp_jax.train.model import ModelConfig
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig
@@ -81,7 +81,11 @@ def test_resume_gives_the_same_parameters(dataset, tmp_path):
     whole = train(tiny_config(dataset, tmp_path / "whole", max_steps=10))
     # Killed after 7 steps (mid-epoch, three steps past its last checkpoint), then run again.
     train(tiny_config(dataset, tmp_path / "split", max_steps=10), stop_after=7)
+    assert not finished(tiny_config(dataset, tmp_path / "split", max_steps=10))  # stopped at step 7
     resumed = train(tiny_config(dataset, tmp_path / "split", max_steps=10))
+    assert finished(tiny_config(dataset, tmp_path / "split", max_steps=10))
+    assert not finished(tiny_config(dataset, tmp_path / "split", max_steps=12))
+    assert not finished(tiny_config(dataset, tmp_path / "never-run", max_steps=10))
     assert resumed["step"] == whole["step"] == 10
     a, b = flat(whole["params"]), flat(resumed["params"])
     for k in a:

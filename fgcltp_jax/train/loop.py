@@ -189,6 +189,28 @@ def _save_on_interrupt(checkpointer: Checkpointer, state: TrainState, config: Pr
         print(f"interrupted inside a step ({err}); resume from checkpoint {checkpointer.latest_step()}", flush=True)
 
 
+def _total_steps(config: PretrainConfig, steps_per_epoch: int) -> int:
+    total = steps_per_epoch * config.epochs
+    return total if config.max_steps is None else min(total, config.max_steps)
+
+
+def finished(config: PretrainConfig) -> bool:
+    """Whether the run in ``config.workdir`` has its final checkpoint. Cheap: no loader workers, model or
+    compilation, so a script can skip a finished stage (``train`` on it would build all three to
+    take no step)."""
+    directory = Path(config.workdir) / "checkpoints"
+    if not directory.is_dir():
+        return False
+    loader = loader_for(dataclasses.replace(config, loader_workers=0))
+    total = _total_steps(config, len(loader))
+    loader.close()
+    checkpointer = Checkpointer(directory, keep=config.keep_checkpoints)
+    try:
+        return checkpointer.latest_step() == total
+    finally:
+        checkpointer.close()
+
+
 def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     """Train (or resume) and return the last logged metrics; checkpoints and metrics in the workdir.
 
@@ -201,9 +223,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     workdir = Path(config.workdir)
     loader = loader_for(config)
     steps_per_epoch = len(loader)
-    total_steps = steps_per_epoch * config.epochs
-    if config.max_steps is not None:
-        total_steps = min(total_steps, config.max_steps)
+    total_steps = _total_steps(config, steps_per_epoch)
     warmup = min(config.optimizer.schedule.warmup_steps, max(total_steps - 1, 0))
     schedule = dataclasses.replace(config.optimizer.schedule, warmup_steps=warmup, total_steps=max(total_steps, warmup + 1))
     config = dataclasses.replace(config, optimizer=dataclasses.replace(config.optimizer, schedule=schedule))
