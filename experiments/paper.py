@@ -76,7 +76,7 @@ PRESETS = {
 }
 
 
-def _stage(path: Path, fn):
+def stage(path: Path, fn):
     """Run ``fn`` unless ``path`` (its JSON result) exists; return the result."""
     if path.exists():
         print(f"  reusing {path}")
@@ -178,7 +178,7 @@ def evaluate_transfer(config: PaperConfig, data: dict[str, Path], features: Feat
     return out
 
 
-def _avg(result: dict):
+def average_accuracy(result: dict):
     avg = result.get("average")
     return avg.get("accuracy") if isinstance(avg, dict) else avg
 
@@ -188,7 +188,7 @@ def write_report(config: PaperConfig, results: dict) -> str:
     variants = [v for v in config.variants if v in results["variants"]]
     texts = []
     # Fig. 5: probe accuracy per task and method.
-    rows = [[v, *[results["variants"][v]["probes"].get(t, {}).get("accuracy") for t in PROBE_TASKS], _avg(results["variants"][v]["probes"])] for v in variants]
+    rows = [[v, *[results["variants"][v]["probes"].get(t, {}).get("accuracy") for t in PROBE_TASKS], average_accuracy(results["variants"][v]["probes"])] for v in variants]
     texts.append(report.write_table(rows, ["method", *PROBE_TASKS, "average"], out / "fig5_classification", "Contact-state classification, linear-probe accuracy (Fig. 5)"))
     report.plot_bars({v: {t: results["variants"][v]["probes"].get(t, {}).get("accuracy", np.nan) for t in PROBE_TASKS} for v in variants}, out / "fig5_classification.png", "Linear-probe accuracy", "accuracy")
     # Table II: regression.
@@ -200,7 +200,7 @@ def write_report(config: PaperConfig, results: dict) -> str:
                      r.get("macro", {}).get("mae"), r.get("macro", {}).get("rmse"), r.get("macro", {}).get("r2")])
     texts.append(report.write_table(rows, header, out / "table2_regression", "Contact-state regression on normalised targets (Table II)"))
     # Zero-shot.
-    rows = [[v, *[results["variants"][v]["zero_shot"].get(t, {}).get("accuracy") for t in PROBE_TASKS], _avg(results["variants"][v]["zero_shot"])] for v in variants]
+    rows = [[v, *[results["variants"][v]["zero_shot"].get(t, {}).get("accuracy") for t in PROBE_TASKS], average_accuracy(results["variants"][v]["zero_shot"])] for v in variants]
     texts.append(report.write_table(rows, ["method", *PROBE_TASKS, "average"], out / "zero_shot", "Zero-shot classification from text prompts"))
     # Table III: transfer.
     if "transfer" in results:
@@ -210,7 +210,7 @@ def write_report(config: PaperConfig, results: dict) -> str:
             for kind in ("transfer", "target_fitted"):
                 if kind in tr.get(domain, {}):
                     res = tr[domain][kind]
-                    rows.append([label, "source probes" if kind == "transfer" else "target probes", *[res.get(t, {}).get("accuracy") for t in PROBE_TASKS], _avg(res)])
+                    rows.append([label, "source probes" if kind == "transfer" else "target probes", *[res.get(t, {}).get("accuracy") for t in PROBE_TASKS], average_accuracy(res)])
         texts.append(report.write_table(rows, ["domain", "probes", *PROBE_TASKS, "average"], out / "table3_transfer", "Cross-sensor transfer of the fgcltp encoder (Table III)"))
         report.plot_bars({d: {t: tr[d]["transfer"].get(t, {}).get("accuracy", np.nan) for t in PROBE_TASKS} for d in ("gelstereo2", "gelstereo2_proxy", "dmtac")}, out / "table3_transfer.png", "Source-fitted probes across domains", "accuracy")
     for v in variants:
@@ -268,11 +268,11 @@ def run(config: PaperConfig) -> dict:
             train(run_cfg)
         print(f"[evaluate] {variant}")
         features = FeatureCache(config, variant, data)
-        results["variants"][variant] = _stage(config.out / "eval" / f"{variant}.json", lambda: evaluate_variant(config, variant, data, features))
+        results["variants"][variant] = stage(config.out / "eval" / f"{variant}.json", lambda: evaluate_variant(config, variant, data, features))
         if variant == "fgcltp":
             # Table III right after its encoder: it needs only fgcltp, and shares its source features.
             print("[transfer] fgcltp")
-            results["transfer"] = _stage(config.out / "eval" / "transfer.json", lambda: evaluate_transfer(config, data, features))
+            results["transfer"] = stage(config.out / "eval" / "transfer.json", lambda: evaluate_transfer(config, data, features))
         del features  # a variant's features are not kept past its stages
     tables = write_report(config, results)
     print(tables)

@@ -7,7 +7,8 @@ import shutil
 
 import pytest
 
-from experiments import paper
+from experiments import paper, proxy_ablation
+from fgcltp_jax.eval.proxy_ablation import EFFECTS
 from tests.test_pretrain import TINY_TEXT
 from fgcltp_jax.train.model import ModelConfig
 
@@ -26,6 +27,12 @@ def test_paper_pipeline_tiny(tmp_path, capsys, monkeypatch):
     config = dataclasses.replace(base, out=tmp_path / "paper", source_samples=96, target_samples=192, touches_per_shard=8,
                                  variants=("fgcltp", "image2d"), pretrain=pretrain, eval_batch=32)
     paper.run(config)
+    # The real-proxy ablation on the same run: a row per effect, the clean row equal to Table III's source row.
+    ablation = proxy_ablation.run(proxy_ablation.AblationConfig(), config)
+    assert set(ablation["rows"]) == {"clean", "all effects", *[f"without {e}" for e in EFFECTS]}
+    transfer = json.loads((tmp_path / "paper" / "eval" / "transfer.json").read_text())
+    assert ablation["rows"]["clean"]["average"]["accuracy"] == pytest.approx(transfer["gelstereo2"]["transfer"]["average"]["accuracy"], abs=1e-6)
+    assert (tmp_path / "paper" / "proxy_ablation" / "proxy_ablation.md").exists()
     report = tmp_path / "paper" / "report"
     for name in ("fig5_classification.md", "fig5_classification.csv", "table2_regression.md", "table3_transfer.md",
                  "zero_shot.md", "fig5_classification.png", "table3_transfer.png", "results.json"):

@@ -56,12 +56,20 @@ class ProxyReading:
 
 def perturb(profile: SensorProfile, reading: Reading, rng: jax.Array, config: RealProxyConfig = RealProxyConfig()) -> ProxyReading:
     """One frame of the proxy. Pure in (reading, rng); its own seed, independent of the simulation's."""
-    keys = jax.random.split(rng, 10)
-    n = reading.markers.shape[0]
-    rest = reading.markers - reading.marker_displacement
-    depth = jnp.maximum(jnp.max(reading.depth_map), 0.0) / profile.thickness
+    return perturb_arrays(profile, reading.markers, reading.marker_displacement, reading.depth_map, reading.wrench, reading.image, rng, config)
 
-    disp = reading.marker_displacement
+
+def perturb_arrays(profile: SensorProfile, markers: jax.Array, marker_displacement: jax.Array, depth_map: jax.Array,
+                   wrench: jax.Array, image: jax.Array, rng: jax.Array, config: RealProxyConfig = RealProxyConfig()) -> ProxyReading:
+    """:func:`perturb` on the arrays it reads, so a stored clean frame can be perturbed again
+    (``eval.proxy_ablation``): markers and displacement (N, 3) mm, depth map (ny, nx) mm, wrench (6,),
+    image (H, W, 3) in [0, 1]."""
+    keys = jax.random.split(rng, 10)
+    n = markers.shape[0]
+    rest = markers - marker_displacement
+    depth = jnp.maximum(jnp.max(depth_map), 0.0) / profile.thickness
+
+    disp = marker_displacement
     disp = disp.at[:, :2].divide(1.0 + config.stiffening * depth)
     disp = disp + jax.random.normal(keys[0], disp.shape) * jnp.asarray(config.marker_std, jnp.float32)
     outlier = jax.random.uniform(keys[1], (n,)) < config.outlier_rate
@@ -75,9 +83,8 @@ def perturb(profile: SensorProfile, reading: Reading, rng: jax.Array, config: Re
 
     force_scale = (1.0 + config.force_scale_std * jax.random.normal(keys[5], ())) * (1.0 + config.stiffening * depth**2)
     force_noise = jnp.concatenate([jnp.asarray(config.force_noise_std, jnp.float32), jnp.zeros(3)])
-    wrench = reading.wrench * force_scale + force_noise * jax.random.normal(keys[6], (6,))
+    wrench = wrench * force_scale + force_noise * jax.random.normal(keys[6], (6,))
 
-    image = reading.image
     h, w = image.shape[:2]
     yy, xx = jnp.meshgrid(jnp.linspace(-1.0, 1.0, h), jnp.linspace(-1.0, 1.0, w), indexing="ij")
     vignette = 1.0 - config.vignetting * 0.5 * (xx**2 + yy**2)

@@ -1,0 +1,84 @@
+"""Which effect of the real-proxy perturbation makes the sim-to-real gap (after ``experiments.paper``).
+
+    python -m experiments.proxy_ablation [cpu-small | gpu-full] [--paper-out DIR] [--variant fgcltp]
+
+Uses the paper run's source dataset and trained encoder (``--paper-out`` if the run was written
+elsewhere). The probes are fitted on the clean source training features once; the table gives their
+accuracy on the clean test split, on it perturbed with every real-proxy effect, and with every effect
+but one (``fgcltp_jax.eval.proxy_ablation``). Writes ``OUT/proxy_ablation.{md,csv,json}``; the perturbed
+copies stay in ``OUT/data`` and a rerun reuses the table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from pathlib import Path
+
+from experiments import paper
+from fgcltp_jax.cli import parse_with_presets
+
+
+@dataclasses.dataclass(frozen=True)
+class AblationConfig:
+    paper_preset: str = "cpu-small"
+    """The ``experiments.paper`` preset whose source data and trained variant are used."""
+    paper_out: Path | None = None
+    """That run's folder, if not the preset's own."""
+    out: Path | None = None
+    """Where the table and the perturbed copies go (default: PAPER_OUT/proxy_ablation)."""
+    variant: str = "fgcltp"
+    seed: int = 0
+    """Of the perturbations' random keys (the same for every row)."""
+
+
+PRESETS = {"cpu-small": AblationConfig(), "gpu-full": AblationConfig(paper_preset="gpu-full")}
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
+
+
+def paper_run(config: AblationConfig) -> paper.PaperConfig:
+    if config.paper_preset not in paper.PRESETS:
+        raise ValueError(f"unknown paper preset {config.paper_preset!r}: one of {sorted(paper.PRESETS)}")
+    run = paper.PRESETS[config.paper_preset]
+    return run if config.paper_out is None else dataclasses.replace(run, out=Path(config.paper_out))
+
+
+def ablation_table(config: AblationConfig, run: paper.PaperConfig, out: Path) -> dict:
+    from fgcltp_jax.eval import probes
+    from fgcltp_jax.eval.proxy_ablation import ablation_configs, perturbed_test_copy
+
+    data = {name: run.out / "data" / name for name in paper.dataset_specs(run)}
+    if not (data["gelstereo2"] / "manifest.json").exists():
+        raise FileNotFoundError(f"no source dataset in {data['gelstereo2']}: run `python -m experiments.paper {config.paper_preset}` first")
+    features = paper.FeatureCache(run, config.variant, data)
+    fitted = probes.fit_probes(features("gelstereo2", "train"), tasks=paper.PROBE_TASKS)
+    rows = {"clean": probes.evaluate_probes(fitted, features("gelstereo2", "test"))}
+    for name, proxy in ablation_configs().items():
+        print(f"[proxy ablation] {name}")
+        features.data[name] = perturbed_test_copy(data["gelstereo2"], out / "data" / _slug(name), proxy, config.seed).root
+        rows[name] = probes.evaluate_probes(fitted, features(name, "test"))
+    return {"variant": config.variant, "rows": rows}
+
+
+def run(config: AblationConfig, paper_config: paper.PaperConfig | None = None) -> dict:
+    """``paper_config``: the paper run itself, where it is no preset (tests); else from ``config``."""
+    from fgcltp_jax.eval import report
+
+    run_cfg = paper_config or paper_run(config)
+    out = Path(config.out) if config.out is not None else run_cfg.out / "proxy_ablation"
+    result = paper.stage(out / "proxy_ablation.json", lambda: ablation_table(config, run_cfg, out))
+    rows = [[name, *[res.get(t, {}).get("accuracy") for t in paper.PROBE_TASKS], paper.average_accuracy(res)] for name, res in result["rows"].items()]
+    print(report.write_table(rows, ["test frames", *paper.PROBE_TASKS, "average"], out / "proxy_ablation",
+                             f"Source-fitted probes of {result['variant']} under the real-proxy effects"))
+    return result
+
+
+def main(argv: list[str] | None = None) -> None:
+    run(parse_with_presets(AblationConfig, PRESETS, "cpu-small", argv, __doc__))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,88 @@
+"""Which effect of the real-proxy perturbation makes the sim-to-real gap of Table III.
+
+The clean test split of the source dataset is perturbed again (``sensor.real_proxy.perturb_arrays``,
+the one rule the generator uses) with every effect on, and then with one effect switched off at a
+time; the source-fitted probes of a frozen encoder are applied to each copy. The rise in accuracy
+when an effect is off is its share of the gap. All copies use the same random keys, so two rows
+differ only in the effect switched off. The labels stay those of the clean frames, as in the
+generator's real-proxy datasets.
+
+* :data:`EFFECTS` — effect name -> the ``RealProxyConfig`` fields that switch it off;
+* :func:`perturbed_test_copy` ``(source, out, config, seed)`` — a dataset of the perturbed test split;
+* :func:`ablation_configs` ``()`` — the rows: ``all effects`` and ``without <effect>``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fgcltp_jax.data import store
+from fgcltp_jax.data.loader import SPLITS
+from fgcltp_jax.sensor.profiles import SensorProfile, get_profile
+from fgcltp_jax.sensor.real_proxy import RealProxyConfig, perturb_arrays
+
+EFFECTS: dict[str, dict] = {
+    "tracking noise": {"marker_std": (0.0, 0.0, 0.0)},
+    "lost markers": {"missing_rate": 0.0},
+    "outliers": {"outlier_rate": 0.0},
+    "stiffening": {"stiffening": 0.0},
+    "geometry scale": {"geometry_scale_std": 0.0},
+    "force calibration": {"force_scale_std": 0.0, "force_noise_std": (0.0, 0.0, 0.0)},
+    "lighting": {"image_gain_std": 0.0, "image_offset_std": 0.0, "image_color_std": 0.0, "vignetting": 0.0, "image_noise_std": 0.0},
+}
+
+
+def ablation_configs(base: RealProxyConfig = RealProxyConfig()) -> dict[str, RealProxyConfig]:
+    rows = {"all effects": base}
+    for name, off in EFFECTS.items():
+        rows[f"without {name}"] = dataclasses.replace(base, **off)
+    return rows
+
+
+@functools.lru_cache(maxsize=16)
+def _perturb_fn(profile: SensorProfile, config: RealProxyConfig):
+    def one(markers, rest, depth_map, wrench, image, key):
+        seen = perturb_arrays(profile, markers, markers - rest, depth_map, wrench, image, key, config)
+        return seen.markers, seen.image, seen.wrench
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None, 0, 0, 0, 0)))
+
+
+def perturbed_test_copy(source: str | Path, out: str | Path, config: RealProxyConfig, seed: int = 0) -> store.Dataset:
+    """The test split of the clean dataset ``source`` perturbed by ``config``, written to ``out`` (one
+    shard per source shard that has test frames; resumes like every dataset). Frame ``i`` of source
+    shard ``s`` draws from ``fold_in(fold_in(key(seed), s), i)`` whatever ``config`` is."""
+    src = store.open_dataset(source)
+    md = src.metadata
+    if md.get("config", {}).get("real_proxy"):
+        raise ValueError(f"{source} is already a real-proxy dataset: perturb the clean one")
+    profile = get_profile(md["config"]["profile"])
+    rest = jnp.asarray(np.asarray(md["marker_rest"], np.float32))
+    test_code = SPLITS["test"]
+    shards = [s for s in range(src.num_finished_shards) if np.any(np.asarray(src.shard(s)["split"]) == test_code)]
+    if not shards:
+        raise ValueError(f"{source}: no test frames to perturb")
+    fn = _perturb_fn(profile, config)
+
+    def make_shard(i: int) -> dict[str, np.ndarray]:
+        s = shards[i]
+        rows = src.shard(s)
+        keep = np.flatnonzero(np.asarray(rows["split"]) == test_code)
+        arrays = {k: np.asarray(v)[keep] for k, v in rows.items()}
+        keys = jax.vmap(lambda j: jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), s), j))(jnp.asarray(keep))
+        image = jnp.asarray(arrays["image"], jnp.float32) / 255.0
+        markers, image, wrench = fn(jnp.asarray(arrays["markers"]), rest, jnp.asarray(arrays["depth_map"], jnp.float32),
+                                    jnp.asarray(arrays["wrench"]), image, keys)
+        arrays["markers"] = np.asarray(markers, np.float32)
+        arrays["image"] = np.asarray(jnp.clip(jnp.round(image * 255.0), 0.0, 255.0), np.uint8)
+        arrays["wrench"] = np.asarray(wrench, np.float32)
+        return arrays
+
+    metadata = {**md, "proxy_ablation": {"source": str(source), "seed": seed, "config": dataclasses.asdict(config)}}
+    return store.write_dataset(out, fields=src.fields, num_shards=len(shards), make_shard=make_shard, metadata=metadata)
