@@ -18,9 +18,9 @@ the data stage and that folder alone):
 The variants are independent stages, so on one large GPU they can share it once the data stage is
 done: two processes with disjoint ``--variants`` (``XLA_PYTHON_CLIENT_MEM_FRACTION=0.45`` each and
 half the loader workers each, ``--pretrain.loader-workers 7`` on 16 cores), then one run with every
-variant, which reuses all their stages and writes the whole report. While one process compiles,
-starts its loader or fits probes on the CPU, the other keeps the GPU busy. (Run the data stage
-alone first: two processes generating one dataset would write the same shards.)
+variant, which reuses all their stages and writes the whole report. The aim: one process trains
+while the other compiles, starts its loader or fits probes (not yet timed on a GPU). Run the data
+stage alone first: two processes generating one dataset would write the same shards.
 """
 
 from __future__ import annotations
