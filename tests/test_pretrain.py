@@ -177,8 +177,11 @@ def test_trainable_grads_match_the_plain_gradient(dataset, tmp_path):
 
 INTERRUPTED = textwrap.dedent(
     """
+    import faulthandler
+    import signal
     import sys
     sys.path.insert(0, {repo!r})
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test asks for the stacks of a hang
     from tests.test_pretrain import tiny_config
     from fgcltp_jax.train.loop import train
 
@@ -206,7 +209,13 @@ def test_ctrl_c_with_loader_workers_exits_and_keeps_its_steps(dataset, tmp_path)
             time.sleep(0.5)
         assert proc.poll() is None, proc.communicate()[0][-3000:]
         os.killpg(proc.pid, signal.SIGINT)
-        out, _ = proc.communicate(timeout=120)
+        try:
+            out, _ = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGUSR1)  # every thread's stack, then fail with them
+            time.sleep(3)
+            os.killpg(proc.pid, signal.SIGKILL)
+            pytest.fail("no exit within 120 s of Ctrl-C; the process's threads:\n" + proc.communicate()[0][-12000:])
     finally:
         if proc.poll() is None:  # never let a hang outlive the test
             os.killpg(proc.pid, signal.SIGKILL)

@@ -243,6 +243,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     clock, seen = time.perf_counter(), 0
     await_each = mesh.devices.size > 1 and jax.default_backend() == "cpu"
     in_flight = None
+    batches = None
     try:
         step = start
         for epoch in itertools.count(start // steps_per_epoch):
@@ -278,6 +279,11 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
         raise
     finally:
         bar.close()
+        # The epoch's prefetch thread first: left running, it keeps using the worker pool while the
+        # pool shuts down, which can deadlock in CPython's ProcessPoolExecutor before 3.12.8
+        # (gh-125451); seen as a hang after Ctrl-C.
+        if hasattr(batches, "close"):
+            batches.close()
         loader.close()
         checkpointer.close()
         writer.close()
