@@ -226,3 +226,17 @@ def test_ctrl_c_with_loader_workers_exits_and_keeps_its_steps(dataset, tmp_path)
     steps = Checkpointer(work / "checkpoints").all_steps()
     logged = max(m["step"] for m in read_metrics(work))
     assert "interrupted" in out and steps and max(steps) >= 3 and max(steps) >= logged, (steps, logged, out[-2000:])
+
+
+def test_deferred_interrupt_sets_a_flag_then_raises_on_the_second():
+    import signal
+
+    from fgcltp_jax.train.interrupt import DeferredInterrupt
+
+    before = signal.getsignal(signal.SIGINT)
+    with DeferredInterrupt() as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.requested  # the first Ctrl-C only asks
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    assert signal.getsignal(signal.SIGINT) is before

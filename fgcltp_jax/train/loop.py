@@ -24,6 +24,7 @@ from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader
 from fgcltp_jax.models.text_minilm import magnitude_order_loss
 from fgcltp_jax.train import losses, sharding
 from fgcltp_jax.train.checkpoints import Checkpointer
+from fgcltp_jax.train.interrupt import DeferredInterrupt
 from fgcltp_jax.train.metrics import MetricsWriter
 from fgcltp_jax.train.model import FGCLTP, ModelConfig
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, make_optimizer, trainable_mask
@@ -244,6 +245,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     await_each = mesh.devices.size > 1 and jax.default_backend() == "cpu"
     in_flight = None
     batches = None
+    stop = DeferredInterrupt().install()  # Ctrl-C from here on stops at a step boundary
     try:
         step = start
         for epoch in itertools.count(start // steps_per_epoch):
@@ -253,6 +255,8 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
             for batch in batches:
                 if step >= total_steps or (stop_after is not None and step - start >= stop_after):
                     break
+                if stop.requested:
+                    raise KeyboardInterrupt
                 state, metrics = step_fn(state, sharding.shard_batch(_model_batch(batch), mesh))
                 # Back-to-back sharded steps on many host CPU devices can stall a collective's
                 # rendezvous, so there each step is awaited. Elsewhere the previous step is: one
@@ -272,12 +276,15 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                 if step % config.checkpoint_every == 0 or step == total_steps:
                     checkpointer.save(step, state, {"config": _record(config), "step": step}, {"loss": float(metrics["loss"])})
                 bar.update(1)
+                if stop.requested:
+                    raise KeyboardInterrupt
             if hasattr(batches, "close"):
                 batches.close()
     except KeyboardInterrupt:
         _save_on_interrupt(checkpointer, state, config, start, last)
         raise
     finally:
+        stop.restore()
         bar.close()
         # The epoch's prefetch thread first: left running, it keeps using the worker pool while the
         # pool shuts down, which can deadlock in CPython's ProcessPoolExecutor before 3.12.8
