@@ -178,8 +178,9 @@ def _record(config: PretrainConfig) -> dict:
 
 def _save_on_interrupt(checkpointer: Checkpointer, state: TrainState, config: PretrainConfig, start: int, last: dict) -> None:
     """Ctrl-C keeps the work done so far: a checkpoint at the current step, so the next run resumes
-    there. If the interrupt came inside a step, the state passed in was donated to it and is gone;
-    the run then resumes from the last regular checkpoint."""
+    there. A second Ctrl-C can land inside a step (the first only sets ``DeferredInterrupt``'s flag);
+    the state passed in was then donated to that step and is gone, and the run resumes from the last
+    regular checkpoint."""
     try:
         step = int(state.step)
         if step > start and checkpointer.latest_step() != step:
@@ -255,7 +256,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
             for batch in batches:
                 if step >= total_steps or (stop_after is not None and step - start >= stop_after):
                     break
-                if stop.requested:
+                if stop.requested:  # Ctrl-C came during the last step or the wait for this batch
                     raise KeyboardInterrupt
                 state, metrics = step_fn(state, sharding.shard_batch(_model_batch(batch), mesh))
                 # Back-to-back sharded steps on many host CPU devices can stall a collective's
@@ -276,8 +277,6 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                 if step % config.checkpoint_every == 0 or step == total_steps:
                     checkpointer.save(step, state, {"config": _record(config), "step": step}, {"loss": float(metrics["loss"])})
                 bar.update(1)
-                if stop.requested:
-                    raise KeyboardInterrupt
             if hasattr(batches, "close"):
                 batches.close()
     except KeyboardInterrupt:
