@@ -53,3 +53,20 @@ def test_paper_pipeline_tiny(tmp_path, capsys, monkeypatch):
     out = capsys.readouterr().out
     assert "no touch to describe" in out and "Table III" in out
     assert set(json.loads((report / "results.json").read_text())["variants"]) == {"fgcltp", "image2d"}
+
+    # The report alone, from the eval JSONs brought back from elsewhere: no data, no training, and a
+    # variant not evaluated yet is named rather than silently missing.
+    shutil.rmtree(tmp_path / "paper" / "data")
+    (tmp_path / "paper" / "eval" / "image2d.json").unlink()
+    (report / "results.json").unlink()
+    paper.run(dataclasses.replace(config, report_only=True, variants=("fgcltp", "cltp", "image2d")))
+    out = capsys.readouterr().out
+    assert "Table III" in out and "left out of the report: cltp, image2d" in out
+    saved = json.loads((report / "results.json").read_text())
+    assert set(saved["variants"]) == {"fgcltp"} and saved["not_evaluated"] == ["cltp", "image2d"]
+    assert not (tmp_path / "paper" / "data").exists()
+    with pytest.raises(FileNotFoundError, match="no evaluation results"):
+        paper.run(dataclasses.replace(config, report_only=True, variants=("cltp",)))
+    (tmp_path / "paper" / "eval" / "fgcltp.json").write_text('{"probes": ')  # a torn copy
+    with pytest.raises(ValueError, match="fgcltp.json is not a readable stage result.*delete it"):
+        paper.run(dataclasses.replace(config, report_only=True))
