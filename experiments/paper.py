@@ -20,9 +20,9 @@ The variants are independent stages, so on one large GPU they can share it once 
 done: two processes with disjoint ``--variants`` (``XLA_PYTHON_CLIENT_MEM_FRACTION=0.45`` each and
 half the loader workers each, ``--pretrain.loader-workers 7`` on 16 cores), then one run with every
 variant, which reuses all their stages and writes the whole report. One process trains while the
-other compiles, starts its loader or fits probes: on one H200, two variants trained in 7 minutes
-side by side against about 12 one after the other. Run the data stage alone first: two processes
-generating one dataset would write the same shards.
+other compiles, starts its loader or fits probes: on one H200, two variants trained in about 7
+minutes side by side against about 12 one after the other. Run the data stage alone first: two
+processes generating one dataset would write the same shards.
 """
 
 from __future__ import annotations
@@ -264,30 +264,32 @@ def _needs_model(config: PaperConfig, variant: str) -> bool:
 
 
 def saved_results(config: PaperConfig) -> dict:
-    """The results of the finished evaluation stages in ``OUT/eval``, for ``report_only``."""
+    """The results of the finished evaluation stages in ``OUT/eval``, for ``report_only``; the stages
+    not yet run are listed under ``not_evaluated``."""
     results: dict = {"variants": {}}
+    missing = []
     for variant in config.variants:
-        path = config.out / "eval" / f"{variant}.json"
-        if path.exists():
-            results["variants"][variant] = read_stage(path)
-    if "fgcltp" in config.variants and (config.out / "eval" / "transfer.json").exists():
-        results["transfer"] = read_stage(config.out / "eval" / "transfer.json")
+        for name in _evaluations(variant):
+            path = config.out / "eval" / f"{name}.json"
+            if not path.exists():
+                missing.append(name)
+            elif name == "transfer":
+                results["transfer"] = read_stage(path)
+            else:
+                results["variants"][name] = read_stage(path)
     if not results["variants"]:
         raise FileNotFoundError(f"--report-only: no evaluation results in {config.out / 'eval'} for {', '.join(config.variants)}")
+    if missing:
+        results["not_evaluated"] = missing  # in results.json too, so a reader sees the gap
     return results
 
 
 def run(config: PaperConfig) -> dict:
     if config.report_only:
         results = saved_results(config)
-        missing = [v for v in config.variants if v not in results["variants"]]
-        if "fgcltp" in config.variants and "transfer" not in results:
-            missing.append("transfer (Table III)")
-        if missing:
-            results["not_evaluated"] = missing  # in results.json too, so a reader sees the gap
         print(write_report(config, results))
-        if missing:
-            print(f"not evaluated yet, left out of the report: {', '.join(missing)}")
+        if results.get("not_evaluated"):
+            print(f"not evaluated yet, left out of the report: {', '.join(results['not_evaluated'])}")
         print(f"report: {config.out / 'report'}")
         return results
     config.out.mkdir(parents=True, exist_ok=True)
