@@ -17,7 +17,7 @@ import time
 from benchmarks.common import report
 from fgcltp_jax.data import generate as gen
 from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader
-from fgcltp_jax.models.tokenizer import TextTokenizer
+from fgcltp_jax.text.tokenizer import TextTokenizer
 
 
 def samples_per_second(root, batch: int, workers: int, batches: int, tokenizer) -> float:

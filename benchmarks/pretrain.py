@@ -28,7 +28,7 @@ from benchmarks.common import report, time_call
 from benchmarks.flops import matmul_flops
 from fgcltp_jax.data.targets import NUM_TARGETS
 from fgcltp_jax.train import loop, sharding
-from fgcltp_jax.train.model import ModelConfig
+from fgcltp_jax.models.fgcltp import ModelConfig
 
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 

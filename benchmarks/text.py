@@ -3,7 +3,7 @@
     python -m benchmarks.text [--quick] [--batches 1 64 256] [--max-length 64]
 
 MiniLM (all-MiniLM-L6-v2, 6 layers, width 384) uses the pretrained weights when
-``models.pretrained.find_minilm`` finds them and random weights otherwise (the table says which;
+``text.pretrained.find_minilm`` finds them and random weights otherwise (the table says which;
 speed does not depend on the values). The CLIP text tower (``models.text_clip``, ViT-B/32 size,
 random weights) is timed too when that module is present. Inputs are random ids with random lengths
 (attention mask), padded to ``max_length``. The last printed line is a JSON object of the figures.
@@ -33,7 +33,7 @@ def random_batch(batch: int, length: int, vocab: int, seed: int = 0):
 def minilm_tower():
     try:
         module, params, _ = tm.load_minilm()
-        from fgcltp_jax.models.pretrained import find_minilm
+        from fgcltp_jax.text.pretrained import find_minilm
 
         source = f"pretrained ({find_minilm()})"
     except FileNotFoundError as err:

@@ -2,8 +2,7 @@
 
     python -m data_tools.describe --workdir RUN --data DATASET [--index 5 | --cloud FILE [--rest FILE]] [--style S]
 
-The run's model config is read from its latest checkpoint's JSON record (the training config as a
-dict; ``train.checkpoints``). ``--index`` (default 0) describes that global sample of DATASET and
+The run's model and config come from its latest checkpoint (``train.restore``). ``--index`` (default 0) describes that global sample of DATASET and
 prints its true base description next to the decoded one; ``--cloud`` describes a marker cloud
 (``data.real_clouds``: .npy, .txt/.csv or a Tac3D frame; ``--rest`` gives a plain cloud's rest frame).
 """
@@ -11,52 +10,9 @@ prints its true base description next to the decoded one; ``--cloud`` describes 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-from pathlib import Path
 
 import numpy as np
-
-
-def read_record(workdir: str | Path) -> dict:
-    """The latest checkpoint's JSON record ({"config": ..., "step": ...})."""
-    import orbax.checkpoint as ocp
-
-    from fgcltp_jax.train.checkpoints import Checkpointer
-
-    ckpt = Checkpointer(Path(workdir) / "checkpoints")
-    try:
-        step = ckpt.latest_step()
-        if step is None:
-            raise FileNotFoundError(f"no checkpoint in {workdir}/checkpoints: train the run first")
-        return ckpt.manager.restore(step, args=ocp.args.Composite(record=ocp.args.JsonRestore()))["record"]
-    finally:
-        ckpt.close()
-
-
-def model_config(record_config: dict):
-    """``ModelConfig`` from the record's ``config["model"]`` dict (unknown keys ignored)."""
-    from fgcltp_jax.models.text_minilm import MiniLMConfig
-    from fgcltp_jax.train.model import ModelConfig
-
-    m = dict(record_config.get("model", {}))
-    fields = {f.name for f in dataclasses.fields(ModelConfig)}
-    kw = {k: v for k, v in m.items() if k in fields}
-    if isinstance(kw.get("text"), dict):
-        tf = {f.name for f in dataclasses.fields(MiniLMConfig)}
-        kw["text"] = MiniLMConfig(**{k: v for k, v in kw["text"].items() if k in tf})
-    if "image_size" in kw:
-        kw["image_size"] = tuple(int(s) for s in kw["image_size"])
-    return ModelConfig(**kw)
-
-
-def pretrain_config(workdir: str, data: str):
-    from fgcltp_jax.train.loop import PretrainConfig
-
-    rec = read_record(workdir)["config"]
-    keep = {k: rec[k] for k in ("batch_size", "seed") if k in rec}
-    return PretrainConfig(data=str(data), workdir=str(workdir), model=model_config(rec), pretrained_text=False,
-                          paraphrases=False, progress=False, **keep)
 
 
 def main(argv=None) -> None:
@@ -72,10 +28,10 @@ def main(argv=None) -> None:
 
     from fgcltp_jax.data import language, real_clouds
     from fgcltp_jax.eval.describe import describe_touch
-    from fgcltp_jax.eval.features import eval_loader, trained
+    from fgcltp_jax.eval.features import eval_loader
+    from fgcltp_jax.train import restore
 
-    config = pretrain_config(args.workdir, args.data)
-    model, params = trained(config)
+    model, params, config = restore(args.workdir)
     style = args.style or config.model.caption_style
     loader = eval_loader(config, args.data, "all", batch_size=1)
     tokenizer = loader.tokenizer

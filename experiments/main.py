@@ -23,7 +23,8 @@ import numpy as np
 from fgcltp_jax import sensor
 from fgcltp_jax.cli import parse_with_presets
 from fgcltp_jax.eval.gallery import GalleryItem, write_gallery
-from fgcltp_jax.data import labels, language, vocab
+from fgcltp_jax.data import labels, language
+from fgcltp_jax.objects import vocab
 from fgcltp_jax.objects import analytic
 from fgcltp_jax.sensor import real_proxy
 

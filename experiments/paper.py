@@ -39,9 +39,9 @@ from fgcltp_jax.cli import parse_with_presets
 from fgcltp_jax.data.generate import GeneratorConfig, generate
 from fgcltp_jax.eval import features as feats
 from fgcltp_jax.eval import report
-from fgcltp_jax.train import compilation_cache
+from fgcltp_jax.train import compilation_cache, restore
 from fgcltp_jax.train.loop import PretrainConfig, finished, train
-from fgcltp_jax.train.model import VARIANTS
+from fgcltp_jax.models.fgcltp import VARIANTS
 
 PROBE_TASKS = ("shape", "texture", "depth", "area", "position", "slide", "twist")
 REGRESSION_QUANTITIES = ("depth", "position", "area", "axis", "slide")
@@ -145,7 +145,7 @@ class FeatureCache:
     @property
     def trained(self):
         if self._trained is None:
-            self._trained = feats.trained(self.run)
+            self._trained = restore(self.run.workdir)[:2]
         return self._trained
 
     def __call__(self, dataset: str, split: str) -> dict:
@@ -157,7 +157,7 @@ class FeatureCache:
 
 def evaluate_variant(config: PaperConfig, variant: str, data: dict[str, Path], features: FeatureCache | None = None) -> dict:
     from fgcltp_jax.eval import probes, regression, zero_shot
-    from fgcltp_jax.models.tokenizer import TextTokenizer
+    from fgcltp_jax.text.tokenizer import TextTokenizer
 
     features = features or FeatureCache(config, variant, data)
     run, model, params = features.run, features.model, features.params
@@ -241,10 +241,10 @@ def write_report(config: PaperConfig, results: dict) -> str:
 def describe_one(config: PaperConfig, data: dict[str, Path]) -> str:
     from fgcltp_jax.data import language, store
     from fgcltp_jax.eval.describe import describe_touch
-    from fgcltp_jax.models.tokenizer import TextTokenizer
+    from fgcltp_jax.text.tokenizer import TextTokenizer
 
     run = run_config(config, "fgcltp", data["gelstereo2"])
-    model, params = feats.trained(run)
+    model, params, _ = restore(run.workdir)
     loader = feats.eval_loader(run, str(data["gelstereo2"]), "test", batch_size=8, workers=0)
     batch = next(iter(loader.epoch(0)))
     sentence, _ = describe_touch(model, params, TextTokenizer.from_pretrained(), {k: v[:1] for k, v in batch.items()})

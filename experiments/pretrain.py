@@ -16,7 +16,7 @@ from pathlib import Path
 
 from fgcltp_jax.cli import parse_with_presets
 from fgcltp_jax.train.loop import PretrainConfig, train
-from fgcltp_jax.train.model import ModelConfig
+from fgcltp_jax.models.fgcltp import ModelConfig
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig
 
 PRESETS = {

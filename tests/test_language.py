@@ -11,8 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fgcltp_jax.data import language as L
-from fgcltp_jax.data import numeric_tokens as nt
-from fgcltp_jax.data import vocab
+from fgcltp_jax.text import numeric_tokens as nt
+from fgcltp_jax.objects import vocab
 
 NAN = math.nan
 SQUARE = (128, 128)

@@ -15,7 +15,7 @@ from fgcltp_jax.data import store
 from fgcltp_jax.data import targets as T
 from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader, caption_hash
 from fgcltp_jax.data.touches import TouchConfig
-from fgcltp_jax.models.tokenizer import TextTokenizer
+from fgcltp_jax.text.tokenizer import TextTokenizer
 from fgcltp_jax.sensor.unified import CANONICAL_SIDE, UNIFIED_POINTS
 
 

@@ -201,10 +201,6 @@ def test_default_frozen_rules_on_realistic_tree():
     assert all(not k.startswith("text/") for k in trainable - {"text/word_embeddings/numeric"})
     assert {k for k in labels if not k.startswith("text/")} <= trainable  # every other tower trains
     assert "logit_scale" in trainable and "proj_text/kernel" in trainable
-    # agrees with the text tower's own mask
-    own = _paths(text_minilm.text_trainable_mask(params["text"]))
-    mine = _paths(optim.trainable_mask(params))
-    assert all(mine["text/" + k] == v for k, v in own.items())
     # the CLIP tower's numeric table is trainable too; a non-text "numeric" is unaffected
     assert optim.param_labels({"text": {"token_embedding": {"numeric": 0, "base": 0}, "numeric_head": {"kernel": 0}}},
                               [(optim.TEXT_FROZEN_REGEX, "frozen")], "train") == \

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from fgcltp_jax.data import numeric_tokens as nt
+from fgcltp_jax.text import numeric_tokens as nt
 
 
 def test_sizes_and_order():

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from fgcltp_jax.data.vocab import CATEGORIES, SHAPE_CLASSES, TEXTURE_CLASSES
+from fgcltp_jax.objects.vocab import CATEGORIES, SHAPE_CLASSES, TEXTURE_CLASSES
 from fgcltp_jax.objects import library as L
 from fgcltp_jax.objects.mesh_loader import load_mesh, load_mesh_folder
 from fgcltp_jax.objects import surface

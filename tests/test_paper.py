@@ -10,7 +10,7 @@ import pytest
 from experiments import paper, proxy_ablation
 from fgcltp_jax.eval.proxy_ablation import EFFECTS
 from tests.test_pretrain import TINY_TEXT
-from fgcltp_jax.train.model import ModelConfig
+from fgcltp_jax.models.fgcltp import ModelConfig
 
 
 def test_paper_pipeline_tiny(tmp_path, capsys, monkeypatch):

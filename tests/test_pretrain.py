@@ -17,7 +17,7 @@ from fgcltp_jax.data.touches import TouchConfig
 from fgcltp_jax.models.text_minilm import MiniLMConfig
 from fgcltp_jax.train.loop import PretrainConfig, finished, train
 from fgcltp_jax.train.metrics import read_metrics
-from fgcltp_jax.train.model import ModelConfig
+from fgcltp_jax.models.fgcltp import ModelConfig
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig
 
 REPO = Path(__file__).resolve().parents[1]

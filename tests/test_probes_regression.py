@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from fgcltp_jax.data import labels as labels_lib
-from fgcltp_jax.data import vocab
+from fgcltp_jax.objects import vocab
 from fgcltp_jax.data.targets import targets_from_labels
 from fgcltp_jax.eval import probes, regression
 

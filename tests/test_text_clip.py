@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fgcltp_jax.data import numeric_tokens
+from fgcltp_jax.text import numeric_tokens
 from fgcltp_jax.models import text_clip
 from fgcltp_jax.models.clip_convert import (
     convert_clip_text_state_dict,

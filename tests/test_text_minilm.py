@@ -7,14 +7,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fgcltp_jax.data import numeric_tokens as nt
-from fgcltp_jax.models import pretrained
+from fgcltp_jax.text import numeric_tokens as nt
+from fgcltp_jax.text import pretrained
 from fgcltp_jax.models import text_minilm as tm
+from fgcltp_jax.train import losses, optim
 
 pytest.importorskip("tokenizers")
 pytest.importorskip("safetensors")
 
-from fgcltp_jax.models.tokenizer import TextTokenizer, check_numeric_tokens  # noqa: E402
+from fgcltp_jax.text.tokenizer import TextTokenizer, check_numeric_tokens  # noqa: E402
 
 
 def _have_weights() -> bool:
@@ -200,14 +201,16 @@ def test_numeric_rows_change_the_embedding(minilm):
 
 
 def test_masks():
+    # The freezing rules live in train.optim; on a bare text tower they freeze all but the numeric rows.
     _, params = tm.init_random(tm.MiniLMConfig(vocab_size=50, hidden_size=16, num_layers=2, num_heads=2, intermediate_size=32, max_position=16))
-    flat = {"/".join(str(getattr(k, "key", k)) for k in path): v for path, v in jax.tree_util.tree_flatten_with_path(tm.text_trainable_mask(params))[0]}
-    assert [k for k, v in flat.items() if v] == ["word_embeddings/numeric"]
-    full = jax.tree_util.tree_leaves_with_path(tm.text_trainable_mask(params, train_transformer=True))
-    frozen = ["/".join(str(getattr(k, "key", k)) for k in path) for path, v in full if not v]
-    assert frozen == ["word_embeddings/base"]
-    decay = jax.tree_util.tree_leaves_with_path(tm.numeric_weight_decay_mask({"params": params}))
-    assert ["/".join(str(getattr(k, "key", k)) for k in p) for p, v in decay if v] == ["params/word_embeddings/numeric"]
+    tree = {"text": params}
+    flat = {optim.path_string(path): v for path, v in jax.tree_util.tree_flatten_with_path(optim.trainable_mask(tree))[0]}
+    assert [k for k, v in flat.items() if v] == ["text/word_embeddings/numeric"]
+    full = optim.OptimizerConfig(frozen_rules=(r"text/(?:.*/)?base",))
+    leaves = jax.tree_util.tree_leaves_with_path(optim.trainable_mask(tree, full))
+    assert [optim.path_string(path) for path, v in leaves if not v] == ["text/word_embeddings/base"]
+    decay = jax.tree_util.tree_leaves_with_path(optim.decay_mask({"params": params}))
+    assert "params/word_embeddings/numeric" in [optim.path_string(p) for p, v in decay if v]
 
 
 def test_magnitude_order_loss():
@@ -220,11 +223,11 @@ def test_magnitude_order_loss():
         rows.append(np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], -1))
     ordered = jnp.asarray(np.concatenate(rows))
     assert ordered.shape[0] == n
-    assert float(tm.magnitude_order_loss(ordered)) == pytest.approx(0.0, abs=1e-6)
-    assert float(tm.magnitude_order_loss(ordered, margin=0.5)) > 0.0
+    assert float(losses.magnitude_order_loss(ordered)) == pytest.approx(0.0, abs=1e-6)
+    assert float(losses.magnitude_order_loss(ordered, margin=0.5)) > 0.0
     shuffled = ordered[np.random.default_rng(0).permutation(n)]
-    assert float(tm.magnitude_order_loss(shuffled)) > 0.05
-    g = jax.grad(tm.magnitude_order_loss)(shuffled)
+    assert float(losses.magnitude_order_loss(shuffled)) > 0.05
+    g = jax.grad(losses.magnitude_order_loss)(shuffled)
     assert g.shape == shuffled.shape and np.isfinite(np.asarray(g)).all()
 
 

@@ -8,14 +8,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fgcltp_jax.data import labels, numeric_tokens, real_clouds, vocab
+from fgcltp_jax.data import labels, real_clouds
+from fgcltp_jax.objects import vocab
+from fgcltp_jax.text import numeric_tokens
 from fgcltp_jax.data import generate as gen
 from fgcltp_jax.data.touches import TouchConfig
 from fgcltp_jax.eval import describe as describe_mod
 from fgcltp_jax.eval.describe import describe_touch
-from fgcltp_jax.eval.features import eval_loader, trained
+from fgcltp_jax.eval.features import eval_loader
+from fgcltp_jax.train import restore
 from fgcltp_jax.eval.zero_shot import TASKS, prompts, zero_shot
-from fgcltp_jax.models.tokenizer import check_numeric_tokens
+from fgcltp_jax.text.tokenizer import check_numeric_tokens
 from fgcltp_jax.train.loop import train
 from tests.test_pretrain import tiny_config
 
@@ -30,7 +33,9 @@ def run(tmp_path_factory):
     gen.generate(gen.GeneratorConfig(num_samples=48, touches_per_shard=8, touch=TouchConfig(points=16_384)), data)
     config = tiny_config(data, root / "run", max_steps=10, checkpoint_every=5)
     train(config)
-    model, params = trained(config)
+    model, params, restored = restore(config.workdir)
+    # The record gives back the config the run trained with (its schedule fitted to the run's length).
+    assert dataclasses.replace(restored, optimizer=config.optimizer) == config
     loader = eval_loader(config, str(data), "all", batch_size=16)
     return config, model, params, loader
 

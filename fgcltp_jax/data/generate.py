@@ -18,7 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from fgcltp_jax.data import labels as label_rules
-from fgcltp_jax.data import store, vocab
+from fgcltp_jax.data import store
+from fgcltp_jax.objects import vocab
 from fgcltp_jax.data.touches import PRIMITIVES, TouchConfig, plan_touch, surface_in_sensor_frame
 from fgcltp_jax.objects import surface
 from fgcltp_jax.objects.library import TactileObject, build_library

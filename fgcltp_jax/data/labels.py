@@ -193,7 +193,7 @@ def slide_sector(slide_deg) -> np.ndarray:
 
 def classes(sample) -> dict[str, tuple[np.ndarray, np.ndarray, tuple[str, ...]]]:
     """Per task: (class index (N,), valid (N,), class names), from stored label fields (numpy)."""
-    from fgcltp_jax.data import vocab
+    from fgcltp_jax.objects import vocab
 
     n = np.asarray(sample["depth"]).shape
     always = np.ones(n, bool)

@@ -8,7 +8,7 @@ paper's template
 
 in three styles that carry the same content at two resolutions:
 
-* ``"tokens"`` (FG-CLTP): every number is one numeric token of ``data.numeric_tokens``
+* ``"tokens"`` (FG-CLTP): every number is one numeric token of ``text.numeric_tokens``
   (``<depth_2.1>``, ``<area_0.21>``, ``<pos_x_0.45> <pos_y_0.60>``, ``<principal_90>``, ``<slide_135>``).
 * ``"numbers"`` (the paper's "w/o token" ablation): the *same bin values* written as plain numbers
   ("2.1 mm", "21 %", "(0.45, 0.60)", "90 degrees", "towards 135 degrees"), so tokens and numbers
@@ -74,7 +74,9 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from fgcltp_jax.data import labels, numeric_tokens, vocab
+from fgcltp_jax.data import labels
+from fgcltp_jax.objects import vocab
+from fgcltp_jax.text import numeric_tokens
 
 STYLES: tuple[str, ...] = ("tokens", "numbers", "words")
 

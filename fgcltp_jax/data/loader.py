@@ -384,7 +384,7 @@ class TactileLoader:
     def tokenizer(self):
         """The caption tokenizer (the installed MiniLM's unless one was given), loaded on first use."""
         if self._tokenizer is None:
-            from fgcltp_jax.models.tokenizer import TextTokenizer
+            from fgcltp_jax.text.tokenizer import TextTokenizer
 
             self._tokenizer = TextTokenizer.from_pretrained()
         return self._tokenizer

@@ -39,7 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from fgcltp_jax.data import labels, language, numeric_tokens, vocab
+from fgcltp_jax.data import labels, language
+from fgcltp_jax.objects import vocab
+from fgcltp_jax.text import numeric_tokens
 from fgcltp_jax.eval.zero_shot import embed_texts, embed_touches, normalize
 
 IMAGE_SIZE = (100, 100)  # (H, W): any size works, positions are normalised by it

@@ -1,7 +1,7 @@
 """Frozen-encoder features of a dataset split, computed once, batched and jitted.
 
-``trained(config)`` rebuilds a pretraining run's model and restores its latest parameters;
-``extract`` runs the frozen tactile tower (and, for zero-shot, the text tower) over a loader and
+A run's model and parameters come from ``train.restore(workdir)``; ``eval_loader`` reads a split the
+way the run saw it (its caption style and point channels), and ``extract`` runs the frozen tactile tower (and, for zero-shot, the text tower) over a loader and
 returns the features with every label field the loader passes through.
 """
 
@@ -15,9 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader
-from fgcltp_jax.train import loop
-from fgcltp_jax.train.checkpoints import Checkpointer
-from fgcltp_jax.train.model import FGCLTP
+from fgcltp_jax.models.fgcltp import FGCLTP
+from fgcltp_jax.train.runs import PretrainConfig
 
 LABEL_FIELDS = (
     "depth", "area", "position_px", "position_valid", "position_region", "axis_deg", "axis_valid", "slide_deg",
@@ -26,22 +25,7 @@ LABEL_FIELDS = (
 )
 
 
-def trained(config: loop.PretrainConfig, data: str | None = None):
-    """(model, params) of the run in ``config.workdir`` (its latest checkpoint)."""
-    # One small in-process batch gives the shapes (no worker processes, whatever the run used).
-    loader = loop.loader_for(dataclasses.replace(config, data=data or config.data, loader_workers=0, batch_size=2))
-    first = next(iter(loader.epoch(0)))
-    model, _, state = loop.build(dataclasses.replace(config, pretrained_text=False), first)
-    checkpointer = Checkpointer(f"{config.workdir}/checkpoints")
-    step = checkpointer.latest_step()
-    if step is None:
-        raise FileNotFoundError(f"no checkpoint in {config.workdir}/checkpoints: train the run first")
-    state, _ = checkpointer.restore(step, state)
-    checkpointer.close()
-    return model, state.params
-
-
-def eval_loader(config: loop.PretrainConfig, data: str, split: str, batch_size: int = 64, **changes) -> TactileLoader:
+def eval_loader(config: PretrainConfig, data: str, split: str, batch_size: int = 64, **changes) -> TactileLoader:
     """A deterministic, unshuffled, unaugmented loader of ``split`` with the run's caption style and
     no captions (features need none; ``captions=True`` in ``changes`` brings them back). It builds
     batches in the run's ``loader_workers`` processes (the same batches, sooner)."""

@@ -39,8 +39,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fgcltp_jax.data import labels, language, numeric_tokens, vocab
-from fgcltp_jax.train.model import FGCLTP
+from fgcltp_jax.data import labels, language
+from fgcltp_jax.objects import vocab
+from fgcltp_jax.text import numeric_tokens
+from fgcltp_jax.models.fgcltp import FGCLTP
 
 TASKS = ("depth", "area", "position", "slide", "twist", "shape", "texture")
 DEPTH_REPRESENTATIVE_MM = (0.2, 0.8, 1.7, 3.0)

@@ -31,7 +31,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 import jax
 import numpy as np
 
-from fgcltp_jax.data import numeric_tokens
+from fgcltp_jax.text import numeric_tokens
 from fgcltp_jax.models.numeric_embedding import BASE, NUMERIC
 from fgcltp_jax.models.text_clip import CLIPTextConfig
 
@@ -341,7 +341,7 @@ def init_numeric_from_words(
 ) -> dict:
     """A copy of ``params`` whose numeric rows are the mean pretrained embedding of their words.
 
-    Row ``i`` (token ``tokens[i]``, default ``data.numeric_tokens.all_tokens()``) becomes the mean of
+    Row ``i`` (token ``tokens[i]``, default ``text.numeric_tokens.all_tokens()``) becomes the mean of
     ``base[encode_fn(numeric_tokens.words(token))]``. ``encode_fn`` should return the BPE ids of the
     text without SOT/EOT (or list those in ``exclude_ids``); ids outside the base vocabulary are
     dropped. Accepts the ``params`` collection or ``{"params": ...}``.

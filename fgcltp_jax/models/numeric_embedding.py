@@ -2,7 +2,7 @@
 
 Ids ``< base_vocab`` index the pretrained table (param ``base``, frozen by the optimizer's mask, so
 weight decay cannot move it either); ids ``>= base_vocab`` are the numeric tokens of
-``data.numeric_tokens``, in that module's order, and index a separate table (param ``numeric``, the
+``text.numeric_tokens``, in that module's order, and index a separate table (param ``numeric``, the
 only rows that train and take weight decay). Keeping them apart, rather than masking rows of one
 table, makes "frozen" a property of the parameter path.
 """

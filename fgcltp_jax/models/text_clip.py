@@ -11,7 +11,7 @@ Differences from the PyTorch towers, all deliberate:
 * The word embedding is :class:`~fgcltp_jax.models.numeric_embedding.NumericExtendedEmbed`: ids
   ``< vocab_size`` read the pretrained table (param ``token_embedding/base``, meant to stay frozen),
   ids ``vocab_size + i`` read row ``i`` of the numeric-token table (param ``token_embedding/numeric``,
-  ``i`` = ``data.numeric_tokens.token_index``), which trains.
+  ``i`` = ``text.numeric_tokens.token_index``), which trains.
 * Pooling. OpenAI / open_clip (and HF before PR #24773) pool at ``argmax(input_ids)``, which is the
   EOT position only while EOT (49407) is the largest id. Our numeric tokens have ids > EOT, so that
   rule would pool at a numeric token. Here the pooled position is
@@ -50,7 +50,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from fgcltp_jax.data import numeric_tokens
+from fgcltp_jax.text import numeric_tokens
 from fgcltp_jax.models.numeric_embedding import NumericExtendedEmbed
 
 ACTIVATIONS = ("quick_gelu", "gelu")
@@ -87,7 +87,7 @@ class CLIPTextConfig:
         return self.hidden_size // self.num_heads
 
     def numeric_id(self, index: int) -> int:
-        """Token id of numeric token ``index`` (its row in ``data.numeric_tokens.all_tokens()``)."""
+        """Token id of numeric token ``index`` (its row in ``text.numeric_tokens.all_tokens()``)."""
         if not 0 <= index < self.num_numeric:
             raise ValueError(f"numeric index {index} out of range [0, {self.num_numeric})")
         return self.vocab_size + index

@@ -6,7 +6,7 @@ large-negative bias) followed by sentence-transformers' mean pooling over the at
 normalisation (``normalize=True``; all-MiniLM-L6-v2's ``modules.json`` ends with ``Normalize``).
 Word embeddings are a :class:`~fgcltp_jax.models.numeric_embedding.NumericExtendedEmbed`: the
 pretrained table (``base``, frozen) plus one row per numeric token (``numeric``, trainable), ids
-``>= vocab_size`` selecting the latter, as :class:`~fgcltp_jax.models.tokenizer.TextTokenizer` assigns.
+``>= vocab_size`` selecting the latter, as :class:`~fgcltp_jax.text.tokenizer.TextTokenizer` assigns.
 
 Parameter tree (``params`` collection)::
 
@@ -15,12 +15,8 @@ Parameter tree (``params`` collection)::
     layer_{i}/attention/{query, key, value, output}/{kernel, bias}    layer_{i}/attention_ln
     layer_{i}/intermediate/{kernel, bias}   layer_{i}/output/{kernel, bias}   layer_{i}/output_ln
 
-Training (paper: "the original tokens are frozen, while the newly added tokens are learnable"): use
-:func:`text_trainable_mask` with ``optax.masked`` / ``optax.multi_transform`` and
-:func:`numeric_weight_decay_mask` for weight decay. :func:`magnitude_order_loss` is an optional
-regulariser on the numeric table; the training loop adds ``magnitude_order_weight *
-magnitude_order_loss(params["word_embeddings"]["numeric"])`` only when ``magnitude_order_weight > 0``
-(it is off by default and not part of the paper).
+Training (paper: "the original tokens are frozen, while the newly added tokens are learnable"): the
+freezing rules are ``train.optim``'s, the one place they live.
 """
 
 from __future__ import annotations
@@ -36,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fgcltp_jax.data import numeric_tokens
+from fgcltp_jax.text import numeric_tokens
 from fgcltp_jax.models.numeric_embedding import BASE, NUMERIC, NumericExtendedEmbed
 
 WORD_EMBEDDINGS = "word_embeddings"
@@ -237,8 +233,8 @@ def load_minilm(path: str | os.PathLike | None = None, normalize: bool = True, d
     ``params`` is the ``params`` collection (call ``module.apply({"params": params}, ids, mask)``), with
     the numeric rows initialised from their words (:func:`numeric_rows_from_words`).
     """
-    from fgcltp_jax.models.pretrained import find_minilm, load_safetensors
-    from fgcltp_jax.models.tokenizer import TextTokenizer
+    from fgcltp_jax.text.pretrained import find_minilm, load_safetensors
+    from fgcltp_jax.text.tokenizer import TextTokenizer
 
     folder = find_minilm(path)
     tokenizer = TextTokenizer.from_pretrained(folder)
@@ -256,70 +252,6 @@ def load_minilm(path: str | os.PathLike | None = None, normalize: bool = True, d
 # Optimiser masks and the optional regulariser
 
 
-def _path_names(path) -> list[str]:
-    return [str(getattr(p, "key", getattr(p, "name", p))) for p in path]
-
-
-def _is_numeric(path) -> bool:
-    names = _path_names(path)
-    return len(names) >= 2 and names[-1] == NUMERIC and names[-2] == WORD_EMBEDDINGS
-
-
-def _is_base(path) -> bool:
-    names = _path_names(path)
-    return len(names) >= 2 and names[-1] == BASE and names[-2] == WORD_EMBEDDINGS
-
-
-def text_trainable_mask(params, train_transformer: bool = False):
-    """Bools like ``params`` (True = trainable). Default: only the numeric-token rows train (paper
-    IV-B: pretrained tokens frozen, new tokens learnable); the transformer and the pretrained token
-    table are frozen. ``train_transformer=True`` also trains every transformer weight (embeddings
-    LayerNorm, position/type embeddings, layers) but still never the pretrained token table ``base``.
-    Works on the bare ``params`` collection or on ``{"params": ...}``.
-    """
-    def trainable(path, _):
-        if _is_numeric(path):
-            return True
-        if _is_base(path):
-            return False
-        return bool(train_transformer)
-
-    return jax.tree_util.tree_map_with_path(trainable, params)
-
-
-def numeric_weight_decay_mask(params):
-    """Bools like ``params``: True only on the numeric-token rows (the only weights taking decay)."""
-    return jax.tree_util.tree_map_with_path(lambda path, _: _is_numeric(path), params)
-
-
-def magnitude_order_loss(numeric_table: jax.Array, margin: float = 0.0) -> jax.Array:
-    """Optional regulariser: within each numeric kind (its rows are consecutive, ascending, in
-    ``numeric_tokens.all_tokens()`` order), neighbours should be more similar than next-neighbours:
-    mean over triplets of ``relu(margin + cos(e_i, e_{i+2}) - cos(e_i, e_{i+1}))`` (angle kinds wrap
-    around). Each kind's triplets are averaged, then the kinds. Off unless the training loop adds it
-    (``magnitude_order_weight > 0``).
-    """
-    table = jnp.asarray(numeric_table, jnp.float32)
-    unit = table / jnp.maximum(jnp.linalg.norm(table, axis=-1, keepdims=True), 1e-8)
-    losses, start = [], 0
-    for kind in numeric_tokens.KINDS.values():
-        n = kind.count
-        e = unit[start : start + n]
-        start += n
-        if kind.circular:
-            e1, e2 = jnp.roll(e, -1, axis=0), jnp.roll(e, -2, axis=0)
-        else:
-            if n < 3:
-                continue
-            e, e1, e2 = e[:-2], e[1:-1], e[2:]
-        near = jnp.sum(e * e1, axis=-1)
-        far = jnp.sum(e * e2, axis=-1)
-        losses.append(jnp.mean(jax.nn.relu(margin + far - near)))
-    if start != table.shape[0]:
-        raise ValueError(f"numeric table has {table.shape[0]} rows, numeric_tokens has {start}")
-    return jnp.mean(jnp.stack(losses))
-
-
 def init_random(config: MiniLMConfig = MiniLMConfig(), seed: int = 0, normalize: bool = True, dtype=jnp.float32):
     """``(module, params)`` with random weights (benchmarks, shape tests)."""
     module = MiniLMEncoder(config, normalize=normalize, dtype=dtype)
@@ -335,8 +267,5 @@ __all__: list[str] = [
     "config_from_state_dict",
     "numeric_rows_from_words",
     "load_minilm",
-    "text_trainable_mask",
-    "numeric_weight_decay_mask",
-    "magnitude_order_loss",
     "init_random",
 ]

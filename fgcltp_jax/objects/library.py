@@ -23,7 +23,7 @@ import shapely.geometry as sg
 import shapely.ops
 import trimesh
 
-from fgcltp_jax.data.vocab import CATEGORIES, SHAPE_CLASSES
+from fgcltp_jax.objects.vocab import CATEGORIES, SHAPE_CLASSES
 from fgcltp_jax.objects.textures import SMOOTH, Texture
 
 N_OBJECTS = 136

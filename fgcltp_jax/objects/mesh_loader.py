@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from fgcltp_jax.data.vocab import CATEGORIES, SHAPE_CLASSES, TEXTURE_CLASSES
+from fgcltp_jax.objects.vocab import CATEGORIES, SHAPE_CLASSES, TEXTURE_CLASSES
 from fgcltp_jax.objects.library import TactileObject
 from fgcltp_jax.objects.textures import Texture
 

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fgcltp_jax.data.vocab import TEXTURE_CLASSES
+from fgcltp_jax.objects.vocab import TEXTURE_CLASSES
 
 _TWO_PI = 2.0 * np.pi
 _ROUGH_TERMS = 16

@@ -15,7 +15,7 @@ from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
 
 class Checkpointer:
-    def __init__(self, directory: str | Path, *, keep: int = 3, best_metric: str = "loss", async_save: bool = True):
+    def __init__(self, directory: str | Path, *, keep: int = 3, best_metric: str = "loss", async_save: bool = True, create: bool = True):
         self.directory = Path(directory).absolute()
         self.best_metric = best_metric
         policy = pp.AnyPreservationPolicy(
@@ -25,7 +25,7 @@ class Checkpointer:
                 pp.BestN(get_metric_fn=lambda metrics: -float(metrics[best_metric]), n=1),
             ]
         )
-        options = ocp.CheckpointManagerOptions(preservation_policy=policy, enable_async_checkpointing=async_save, create=True)
+        options = ocp.CheckpointManagerOptions(preservation_policy=policy, enable_async_checkpointing=async_save, create=create)
         self.manager = ocp.CheckpointManager(self.directory, options=options)
 
     def save(self, step: int, state: Any, record: dict, metrics: dict | None = None) -> None:
@@ -41,11 +41,17 @@ class Checkpointer:
     def all_steps(self) -> list[int]:
         return list(self.manager.all_steps())
 
-    def restore(self, step: int, abstract_state: Any) -> tuple[Any, dict]:
+    def restore(self, step: int, abstract_state: Any = None) -> tuple[Any, dict]:
+        """``(state, record)`` at ``step``. Without ``abstract_state`` the state comes back as saved:
+        nested dicts of arrays (``state["params"]``), with no optimizer or model to build."""
         restored = self.manager.restore(
             step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), record=ocp.args.JsonRestore())
         )
         return restored["state"], restored["record"]
+
+    def restore_record(self, step: int) -> dict:
+        """The JSON record at ``step`` alone (the config the run trained with)."""
+        return self.manager.restore(step, args=ocp.args.Composite(record=ocp.args.JsonRestore()))["record"]
 
     def wait(self) -> None:
         self.manager.wait_until_finished()

@@ -21,12 +21,11 @@ from flax import struct
 from tqdm import tqdm
 
 from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader
-from fgcltp_jax.models.text_minilm import magnitude_order_loss
 from fgcltp_jax.train import losses, sharding
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.interrupt import DeferredInterrupt
 from fgcltp_jax.train.metrics import MetricsWriter
-from fgcltp_jax.train.model import FGCLTP, ModelConfig
+from fgcltp_jax.models.fgcltp import FGCLTP, ModelConfig
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, make_optimizer, trainable_mask
 
 MODEL_INPUTS = ("points", "image", "input_ids", "attention_mask", "caption_id", "targets", "target_valid")
@@ -94,7 +93,7 @@ def loss_fn(params, batch, model: FGCLTP, config: PretrainConfig):
         metrics["regression"] = regression
         total = losses.total_loss(align, regression, config.regression_weight)
     if config.magnitude_order_weight > 0:
-        order = magnitude_order_loss(params["text"]["word_embeddings"]["numeric"])
+        order = losses.magnitude_order_loss(params["text"]["word_embeddings"]["numeric"])
         metrics["magnitude_order"] = order
         total = total + config.magnitude_order_weight * order
     metrics["align"] = align

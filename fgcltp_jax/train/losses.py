@@ -6,6 +6,8 @@ Physical Regression"), as pure ``jnp`` functions.
   modality pairs (tactile-text, tactile-image, text-image), with per-pair metrics.
 * :func:`regression_loss`: masked MSE of the auxiliary physical-regression head.
 * :func:`total_loss`: ``L_Total = L_Align + w * L_Regre`` (the paper uses ``w = 1``).
+* :func:`magnitude_order_loss`: an optional regulariser on the numeric-token table (off by default;
+  not part of the paper).
 
 Normalisation: the paper writes ``L_T->L = -1/2 sum_i log softmax_ii``; here each direction is the
 MEAN over the batch of ``-log softmax_ii`` (CLIP's convention, independent of batch size), and the
@@ -25,7 +27,9 @@ from typing import Mapping
 import jax
 import jax.numpy as jnp
 
-LOGIT_SCALE_INIT = math.log(1.0 / 0.07)
+from fgcltp_jax.models.fgcltp import LOGIT_SCALE_INIT  # re-exported: the model owns its initial value
+from fgcltp_jax.text import numeric_tokens
+
 LOGIT_SCALE_MAX = math.log(100.0)
 
 _NEG_INF = -jnp.inf
@@ -184,7 +188,36 @@ def total_loss(align, regression, regression_weight=1.0):
     return align + regression_weight * regression
 
 
+def magnitude_order_loss(numeric_table: jax.Array, margin: float = 0.0) -> jax.Array:
+    """Optional regulariser: within each numeric kind (its rows are consecutive, ascending, in
+    ``numeric_tokens.all_tokens()`` order), neighbours should be more similar than next-neighbours:
+    mean over triplets of ``relu(margin + cos(e_i, e_{i+2}) - cos(e_i, e_{i+1}))`` (angle kinds wrap
+    around). Each kind's triplets are averaged, then the kinds. Off unless the training loop adds it
+    (``magnitude_order_weight > 0``).
+    """
+    table = jnp.asarray(numeric_table, jnp.float32)
+    unit = table / jnp.maximum(jnp.linalg.norm(table, axis=-1, keepdims=True), 1e-8)
+    losses, start = [], 0
+    for kind in numeric_tokens.KINDS.values():
+        n = kind.count
+        e = unit[start : start + n]
+        start += n
+        if kind.circular:
+            e1, e2 = jnp.roll(e, -1, axis=0), jnp.roll(e, -2, axis=0)
+        else:
+            if n < 3:
+                continue
+            e, e1, e2 = e[:-2], e[1:-1], e[2:]
+        near = jnp.sum(e * e1, axis=-1)
+        far = jnp.sum(e * e2, axis=-1)
+        losses.append(jnp.mean(jax.nn.relu(margin + far - near)))
+    if start != table.shape[0]:
+        raise ValueError(f"numeric table has {table.shape[0]} rows, numeric_tokens has {start}")
+    return jnp.mean(jnp.stack(losses))
+
+
 __all__ = [
+    "magnitude_order_loss",
     "LOGIT_SCALE_INIT",
     "LOGIT_SCALE_MAX",
     "DEFAULT_PAIR_WEIGHTS",

@@ -1,4 +1,4 @@
-"""MiniLM's WordPiece tokenizer extended with the numeric tokens of ``data.numeric_tokens`` (paper IV-B).
+"""MiniLM's WordPiece tokenizer extended with the numeric tokens of ``text.numeric_tokens`` (paper IV-B).
 
 Every token of ``numeric_tokens.all_tokens()`` is an added token of the Hugging Face ``tokenizers``
 tokenizer and always stays one token, whatever surrounds it (``"area<area_0.21>."`` gives
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fgcltp_jax.data import numeric_tokens
+from fgcltp_jax.text import numeric_tokens
 
 # Anything shaped like ``<kind_value>``: a lower/upper-case word (may contain underscores), an
 # underscore, and a value without spaces or angle brackets.
@@ -40,7 +40,7 @@ def check_numeric_tokens(text: str) -> list[str]:
     if unknown:
         raise ValueError(
             f"unknown numeric token(s) {', '.join(repr(t) for t in unknown)}: not in the vocabulary of "
-            f"data.numeric_tokens (e.g. {numeric_tokens.token('depth', 2.1)}, {numeric_tokens.token('area', 0.21)}); "
+            f"text.numeric_tokens (e.g. {numeric_tokens.token('depth', 2.1)}, {numeric_tokens.token('area', 0.21)}); "
             "build tokens with numeric_tokens.token(kind, value)"
         )
     return [t.lower() for t in found]
@@ -80,10 +80,10 @@ class TextTokenizer:
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike | None = None) -> "TextTokenizer":
-        """From a MiniLM folder (``models.pretrained.find_minilm(path)``) or a ``tokenizer.json`` file."""
+        """From a MiniLM folder (``text.pretrained.find_minilm(path)``) or a ``tokenizer.json`` file."""
         if path is not None and Path(path).is_file():
             return cls(path)
-        from fgcltp_jax.models.pretrained import find_minilm
+        from fgcltp_jax.text.pretrained import find_minilm
 
         return cls(find_minilm(path) / "tokenizer.json")
 

@@ -18,18 +18,20 @@ The regression head reads the tactile feature of the point tower (of the image t
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from fgcltp_jax.data.targets import REGRESSION_TARGETS
 from fgcltp_jax.models.heads import ProjectionHead, RegressionHead
 from fgcltp_jax.models.image_encoder import IMAGE_PRESETS, ImageEncoder
 from fgcltp_jax.models.point_encoder import POINT_PRESETS, PointEncoder
 from fgcltp_jax.models.text_minilm import MiniLMConfig, MiniLMEncoder
 from fgcltp_jax.models.transformer import check_gelu
-from fgcltp_jax.train.losses import LOGIT_SCALE_INIT
+
+LOGIT_SCALE_INIT = math.log(1.0 / 0.07)
+"""CLIP's initial temperature, as open_clip: the logit scale is a parameter of the model."""
 
 VARIANTS = ("fgcltp", "fgcltp_notoken", "cltp", "image2d")
 CAPTION_STYLE = {"fgcltp": "tokens", "fgcltp_notoken": "numbers", "cltp": "words", "image2d": "words"}
@@ -51,6 +53,9 @@ class ModelConfig:
     """Compute the towers in bfloat16 (parameters, losses and the optimizer stay float32)."""
     gelu: str = "erf"
     """The point and image towers' GELU: ``erf`` (exact, as PointBERT and ViT) or ``tanh``."""
+    num_targets: int = 5
+    """Outputs of the regression head: the training loop checks it against ``data.targets``."""
+    logit_scale_init: float = LOGIT_SCALE_INIT
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -90,8 +95,8 @@ class FGCLTP(nn.Module):
         self.text = MiniLMEncoder(c.text, normalize=False, dtype=dtype)
         self.proj_text = ProjectionHead(c.embed_dim)
         if c.regression:
-            self.regression_head = RegressionHead(len(REGRESSION_TARGETS))
-        self.logit_scale = self.param("logit_scale", lambda _: jnp.asarray(LOGIT_SCALE_INIT, jnp.float32))
+            self.regression_head = RegressionHead(c.num_targets)
+        self.logit_scale = self.param("logit_scale", lambda _: jnp.asarray(c.logit_scale_init, jnp.float32))
 
     def __call__(self, batch: dict) -> dict:
         c = self.config

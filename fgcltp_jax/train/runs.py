@@ -1,0 +1,45 @@
+"""A finished (or interrupted) pretraining run, read back from its work folder.
+
+``restore(workdir)`` gives ``(model, params, config)`` from the latest checkpoint alone: the config is
+the JSON record saved with every checkpoint and the parameters are read without the optimizer state,
+so evaluation needs neither the dataset the run trained on nor the training loop.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fgcltp_jax import cli
+from fgcltp_jax.models.fgcltp import FGCLTP
+from fgcltp_jax.train.checkpoints import Checkpointer
+from fgcltp_jax.train.loop import PretrainConfig
+
+
+def _latest(workdir: str | Path) -> tuple[Checkpointer, int]:
+    checkpointer = Checkpointer(Path(workdir) / "checkpoints", create=False)
+    step = checkpointer.latest_step()
+    if step is None:
+        checkpointer.close()
+        raise FileNotFoundError(f"no checkpoint in {Path(workdir) / 'checkpoints'}: train the run first")
+    return checkpointer, step
+
+
+def config_of(workdir: str | Path) -> PretrainConfig:
+    """The training config of the run in ``workdir``, as its latest checkpoint recorded it."""
+    checkpointer, step = _latest(workdir)
+    try:
+        record = checkpointer.restore_record(step)
+    finally:
+        checkpointer.close()
+    return cli.from_dict(PretrainConfig, record["config"])
+
+
+def restore(workdir: str | Path) -> tuple[FGCLTP, dict, PretrainConfig]:
+    """``(model, params, config)`` of the run in ``workdir`` at its latest checkpoint."""
+    checkpointer, step = _latest(workdir)
+    try:
+        state, record = checkpointer.restore(step)
+    finally:
+        checkpointer.close()
+    config = cli.from_dict(PretrainConfig, record["config"])
+    return FGCLTP(config.model), state["params"], config
