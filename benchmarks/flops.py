@@ -2,8 +2,7 @@
 
 MFU divides these model FLOPs by time and peak. XLA's own cost analysis is no good for that on GPU:
 it leaves out the products it hands to cuBLAS / cuDNN as custom calls, and what it hands over depends
-on the compile (the base pretraining step read 1.83 and 1.48 TFLOP in two compiles of one H100
-machine, against 6.66 counted here). Counted: ``dot_general`` (2 x batch x M x N x K) and
+on the compile (docs/results.md). Counted: ``dot_general`` (2 x batch x M x N x K) and
 ``conv_general_dilated`` (2 x output elements x kernel window x input channels per group), through
 every nested jaxpr: jit, custom_jvp / custom_vjp, remat, ``cond`` (its costliest branch), ``scan``
 (times its length) and ``while`` (once: its trip count is not known statically, so loops of

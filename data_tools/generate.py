@@ -2,9 +2,10 @@
 
     python -m data_tools.generate [PRESET] --out DIR [--profiles gelstereo2 dmtac] [--config.num-samples N] ...
 
-PRESET is ``cpu-small`` (default: 1,536 frames, a minute or two on a laptop CPU) or ``full``
-(100,000 frames, the paper's size). Several profiles write one dataset each, under DIR/<profile>.
-A killed run picks up where it stopped when run again with the same arguments.
+PRESET (``fgcltp_jax.data.generate.GENERATOR_PRESETS``) is ``cpu-small`` (default: 1,536 frames, a
+minute or two on a laptop CPU) or ``gpu-full`` (100,000 frames, the paper's size). Several profiles
+write one dataset each, under DIR/<profile>. A killed run picks up where it stopped when run again
+with the same arguments.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from fgcltp_jax.cli import parse_with_presets
-from fgcltp_jax.data.generate import GeneratorConfig, generate
+from fgcltp_jax.data.generate import GENERATOR_PRESETS, GeneratorConfig, generate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,10 +29,7 @@ class GenerateArgs:
     config: GeneratorConfig = GeneratorConfig()
 
 
-PRESETS = {
-    "cpu-small": GenerateArgs(config=GeneratorConfig(num_samples=1536, touches_per_shard=32)),
-    "full": GenerateArgs(config=GeneratorConfig(num_samples=100_000, touches_per_shard=64)),
-}
+PRESETS = {name: GenerateArgs(config=config) for name, config in GENERATOR_PRESETS.items()}
 
 
 def run(args: GenerateArgs) -> list[Path]:

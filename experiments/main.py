@@ -6,9 +6,8 @@ It simulates a handful of touches (press, slide, twist; three sensor profiles an
 perturbation), prints their forces and solver statistics, writes a gallery PNG, describes one touch in
 the three caption styles, and then runs the paper's evaluation end to end on its small CPU preset
 (``experiments.paper cpu-small``: data, the four pretrained variants, probes, regression, zero-shot,
-cross-sensor transfer), printing the tables and describing one touch. About six minutes on a 2-core
-CPU; a second run reuses the finished stages.
-Later stages (data, pretraining, evaluation) join this run as they land.
+cross-sensor transfer), printing the tables and describing one touch. A few minutes on a 2-core CPU
+(timed in docs/results.md); a second run reuses the finished stages.
 """
 
 from __future__ import annotations
@@ -38,7 +37,7 @@ class MainConfig:
     profiles: tuple[str, ...] = ("gelstereo2", "dmtac", "gelsight_mini")
     """Sensor profiles to show (the first gets every primitive)."""
     paper: bool = True
-    """Run the paper's evaluation (experiments.paper) after the gallery."""
+    """Run the paper's evaluation (``experiments.paper``'s ``fgcltp_jax.eval.study``) after the gallery."""
 
 
 PRESETS = {"cpu-small": MainConfig()}
@@ -86,10 +85,10 @@ def run(config: MainConfig) -> Path:
     print(f"wrote {path}")
     describe_touch(first, *_touches(first)[1])
     if config.paper:
-        from experiments import paper
+        from fgcltp_jax.eval import study
 
         print("\nThe paper's evaluation, cpu-small preset:")
-        paper.run(dataclasses.replace(paper.PRESETS["cpu-small"], out=config.out_dir / "paper"))
+        study.run(dataclasses.replace(study.PAPER_PRESETS["cpu-small"], out=config.out_dir / "paper"))
     return path
 
 

@@ -15,14 +15,15 @@ import dataclasses
 import re
 from pathlib import Path
 
-from experiments import paper
 from fgcltp_jax.cli import parse_with_presets
+from fgcltp_jax.eval import Table, study
+from fgcltp_jax.eval.evaluators import ACCURACY, PROBE_TASKS
 
 
 @dataclasses.dataclass(frozen=True)
 class AblationConfig:
     paper_preset: str = "cpu-small"
-    """The ``experiments.paper`` preset whose source data and trained variant are used."""
+    """The ``experiments.paper`` preset (``eval.study.PAPER_PRESETS``) whose source data and trained variant are used."""
     paper_out: Path | None = None
     """That run's folder, if not the preset's own."""
     out: Path | None = None
@@ -39,22 +40,22 @@ def _slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
 
 
-def paper_run(config: AblationConfig) -> paper.PaperConfig:
-    if config.paper_preset not in paper.PRESETS:
-        raise ValueError(f"unknown paper preset {config.paper_preset!r}: one of {sorted(paper.PRESETS)}")
-    run = paper.PRESETS[config.paper_preset]
+def paper_run(config: AblationConfig) -> study.PaperConfig:
+    if config.paper_preset not in study.PAPER_PRESETS:
+        raise ValueError(f"unknown paper preset {config.paper_preset!r}: one of {sorted(study.PAPER_PRESETS)}")
+    run = study.PAPER_PRESETS[config.paper_preset]
     return run if config.paper_out is None else dataclasses.replace(run, out=Path(config.paper_out))
 
 
-def ablation_table(config: AblationConfig, run: paper.PaperConfig, out: Path) -> dict:
+def ablation_table(config: AblationConfig, run: study.PaperConfig, out: Path) -> dict:
     from fgcltp_jax.eval import probes
     from fgcltp_jax.eval.proxy_ablation import ablation_configs, perturbed_test_copy
 
-    data = {name: run.out / "data" / name for name in paper.dataset_specs(run)}
+    data = {name: run.out / "data" / name for name in study.dataset_specs(run)}
     if not (data["gelstereo2"] / "manifest.json").exists():
         raise FileNotFoundError(f"no source dataset in {data['gelstereo2']}: run `python -m experiments.paper {config.paper_preset}` first")
-    features = paper.FeatureCache(run, config.variant, data)
-    fitted = probes.fit_probes(features("gelstereo2", "train"), tasks=paper.PROBE_TASKS)
+    features = study.features_of(run, config.variant, data)
+    fitted = probes.fit_probes(features("gelstereo2", "train"), tasks=PROBE_TASKS)
     rows = {"clean": probes.evaluate_probes(fitted, features("gelstereo2", "test"))}
     for name, proxy in ablation_configs().items():
         print(f"[proxy ablation] {name}")
@@ -63,16 +64,17 @@ def ablation_table(config: AblationConfig, run: paper.PaperConfig, out: Path) ->
     return {"variant": config.variant, "rows": rows}
 
 
-def run(config: AblationConfig, paper_config: paper.PaperConfig | None = None) -> dict:
+def run(config: AblationConfig, paper_config: study.PaperConfig | None = None) -> dict:
     """``paper_config``: the paper run itself, where it is no preset (tests); else from ``config``."""
-    from fgcltp_jax.eval import report
+    from fgcltp_jax.eval.paper_report import write_table
+    from fgcltp_jax.eval.stages import stage
 
     run_cfg = paper_config or paper_run(config)
     out = Path(config.out) if config.out is not None else run_cfg.out / "proxy_ablation"
-    result = paper.stage(out / "proxy_ablation.json", lambda: ablation_table(config, run_cfg, out))
-    rows = [[name, *[res.get(t, {}).get("accuracy") for t in paper.PROBE_TASKS], paper.average_accuracy(res)] for name, res in result["rows"].items()]
-    print(report.write_table(rows, ["test frames", *paper.PROBE_TASKS, "average"], out / "proxy_ablation",
-                             f"Source-fitted probes of {result['variant']} under the real-proxy effects"))
+    result = stage(out / "proxy_ablation.json", lambda: ablation_table(config, run_cfg, out))
+    table = Table.build("proxy_ablation", f"Source-fitted probes of {result['variant']} under the real-proxy effects",
+                        ("test frames",), ACCURACY, [((name,), res) for name, res in result["rows"].items()])
+    print(write_table(table, out))
     return result
 
 

@@ -16,9 +16,9 @@ import json
 import typing
 from pathlib import Path
 
-from experiments.pretrain import PRESETS, ensure_data
 from fgcltp_jax.io_utils import atomic_path
 from fgcltp_jax.train.loop import PretrainConfig, train
+from fgcltp_jax.train.presets import PRETRAIN_PRESETS as PRESETS, ensure_data
 
 
 def _field_type(obj, name: str):

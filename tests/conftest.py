@@ -2,3 +2,32 @@ import os
 
 # Tests run on the CPU and must not grab a GPU's memory if one is present.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import dataclasses  # noqa: E402
+
+from fgcltp_jax.models.fgcltp import ModelConfig  # noqa: E402
+from fgcltp_jax.models.text_minilm import MiniLMConfig  # noqa: E402
+from fgcltp_jax.train.loop import PretrainConfig  # noqa: E402
+from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig  # noqa: E402
+
+# Shared helpers (``from tests.conftest import tiny_config``), so that no test module imports another.
+TINY_TEXT = MiniLMConfig(hidden_size=32, num_layers=1, num_heads=2, intermediate_size=64, max_position=64)
+"""A one-layer MiniLM-shaped text tower, trained from random init (no pretrained weights needed)."""
+
+
+def tiny_config(data, workdir, **changes) -> PretrainConfig:
+    """A pretraining config that trains in seconds on a CPU: tiny towers, batch 16, no pretrained text."""
+    config = PretrainConfig(
+        data=str(data),
+        workdir=str(workdir),
+        model=ModelConfig(point_preset="tiny", image_preset="tiny", embed_dim=32, text=TINY_TEXT),
+        optimizer=OptimizerConfig(schedule=ScheduleConfig(peak_lr=1e-3, warmup_steps=6)),
+        batch_size=16,
+        epochs=20,
+        pretrained_text=False,
+        paraphrases=False,
+        log_every=1,
+        checkpoint_every=4,
+        progress=False,
+    )
+    return dataclasses.replace(config, **changes)

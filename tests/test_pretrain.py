@@ -14,14 +14,11 @@ import pytest
 
 from fgcltp_jax.data import generate as gen
 from fgcltp_jax.data.touches import TouchConfig
-from fgcltp_jax.models.text_minilm import MiniLMConfig
 from fgcltp_jax.train.loop import PretrainConfig, finished, train
+from tests.conftest import tiny_config
 from fgcltp_jax.train.metrics import read_metrics
-from fgcltp_jax.models.fgcltp import ModelConfig
-from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig
 
 REPO = Path(__file__).resolve().parents[1]
-TINY_TEXT = MiniLMConfig(hidden_size=32, num_layers=1, num_heads=2, intermediate_size=64, max_position=64)
 
 
 @pytest.fixture(scope="module")
@@ -29,23 +26,6 @@ def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("pretrain") / "data"
     gen.generate(gen.GeneratorConfig(num_samples=96, touches_per_shard=8, touch=TouchConfig(points=16_384)), root)
     return root
-
-
-def tiny_config(data, workdir, **changes) -> PretrainConfig:
-    config = PretrainConfig(
-        data=str(data),
-        workdir=str(workdir),
-        model=ModelConfig(point_preset="tiny", image_preset="tiny", embed_dim=32, text=TINY_TEXT),
-        optimizer=OptimizerConfig(schedule=ScheduleConfig(peak_lr=1e-3, warmup_steps=6)),
-        batch_size=16,
-        epochs=20,
-        pretrained_text=False,
-        paraphrases=False,
-        log_every=1,
-        checkpoint_every=4,
-        progress=False,
-    )
-    return dataclasses.replace(config, **changes)
 
 
 def flat(params):
@@ -107,7 +87,7 @@ SHARDED = textwrap.dedent(
     os.environ["JAX_PLATFORMS"] = "cpu"
     import jax, numpy as np
     sys.path.insert(0, {repo!r})
-    from tests.test_pretrain import tiny_config
+    from tests.conftest import tiny_config
     from fgcltp_jax.train import loop, sharding
     config = tiny_config({data!r}, {work!r})
     batch = next(iter(loop.loader_for(config).epoch(0)))
@@ -182,7 +162,7 @@ INTERRUPTED = textwrap.dedent(
     import sys
     sys.path.insert(0, {repo!r})
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test asks for the stacks of a hang
-    from tests.test_pretrain import tiny_config
+    from tests.conftest import tiny_config
     from fgcltp_jax.train.loop import train
 
     if __name__ == "__main__":
@@ -240,3 +220,18 @@ def test_deferred_interrupt_sets_a_flag_then_raises_on_the_second():
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_the_clip_text_tower_trains(dataset, tmp_path):
+    # The paper's text tower: a CLIP transformer on the project's tokenizer, from random init.
+    from fgcltp_jax.models.fgcltp import CLIP_ON_PROJECT_TOKENIZER
+
+    clip = dataclasses.replace(CLIP_ON_PROJECT_TOKENIZER, hidden_size=32, num_layers=2, num_heads=4, intermediate_size=64, max_position=64)
+    model = dataclasses.replace(tiny_config(dataset, tmp_path).model, text_tower="clip", clip=clip)
+    config = tiny_config(dataset, tmp_path / "clip", max_steps=24, model=model)
+    result = train(config)
+    losses = [m["loss"] for m in read_metrics(tmp_path / "clip")]
+    assert np.mean(losses[-4:]) < 0.95 * np.mean(losses[:4])
+    assert set(result["params"]["text"]) >= {"token_embedding", "layers_0", "final_layer_norm"}
+    with pytest.raises(ValueError, match="no pretrained weights ship for the 'clip' text tower"):
+        train(dataclasses.replace(config, pretrained_text=True, workdir=str(tmp_path / "clip-pretrained")))

@@ -20,7 +20,7 @@ from fgcltp_jax.train import restore
 from fgcltp_jax.eval.zero_shot import TASKS, prompts, zero_shot
 from fgcltp_jax.text.tokenizer import check_numeric_tokens
 from fgcltp_jax.train.loop import train
-from tests.test_pretrain import tiny_config
+from tests.conftest import tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
 TAC3D = Path(__file__).resolve().parents[2] / "shared" / "real" / "tac3d" / "rest_frame_HDL1.txt"

@@ -64,6 +64,14 @@ class GeneratorConfig:
         return math.ceil(self.num_samples / self.samples_per_shard)
 
 
+GENERATOR_PRESETS = {
+    "cpu-small": GeneratorConfig(num_samples=1536, touches_per_shard=32),
+    "gpu-full": GeneratorConfig(num_samples=100_000, touches_per_shard=64),
+}
+"""The datasets of ``data_tools.generate``'s presets (``cpu-small`` is also the one the CPU pretraining
+preset generates when its folder is missing: ``train.presets.ensure_data``)."""
+
+
 @functools.lru_cache(maxsize=4)
 def _load_folder(folder: str) -> tuple[TactileObject, ...]:
     from fgcltp_jax.objects.mesh_loader import load_mesh_folder

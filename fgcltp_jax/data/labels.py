@@ -139,7 +139,7 @@ def compute(profile: SensorProfile, marker_displacement: jax.Array, contact_mask
     w = touching.astype(jnp.float32)
     deformed_xy = rest[:, :2] + marker_displacement[:, :2]
     # Each in-contact marker weighs by its indentation: the lattice's discreteness then biases the axis
-    # far less (measured on a long cylinder at 26 angles: worst error 1.95 deg unweighted).
+    # far less (long-cylinder figures, weighted and unweighted, in docs/results.md).
     depth_w = w * jnp.maximum(-marker_displacement[:, 2], 0.0)
     depth_w = depth_w / jnp.maximum(jnp.sum(depth_w), 1e-12)
     mean_xy = jnp.sum(deformed_xy * depth_w[:, None], axis=0)

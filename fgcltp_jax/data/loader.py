@@ -588,9 +588,8 @@ class TactileLoader:
 
     def _finish_batch(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The array half: rotate, drop and unify the marker clouds, rotate the images. JAX on the
-        default device, in the process that trains: on an accelerator this is a few milliseconds a
-        batch, where on CPU cores it was most of a batch's cost (the cloud's k-nearest search: 365
-        ms for 256 samples on the 2-core CPU, against 52 ms for the captions)."""
+        default device, in the process that trains: the cloud's k-nearest search is cheap on an
+        accelerator and was most of a batch's cost on CPU cores (docs/results.md)."""
         cfg, aug = self.config, self.config.augment
         batch = dict(batch)
         markers, keep, angle, image_u8 = (batch.pop(k) for k in ("_markers", "_keep", "_angle", "_image"))

@@ -48,22 +48,18 @@ class SceneConfig:
     tactile: bool = True  # False: no sensing, zero tactile observations (vision-only runs, timing)
     # The pads' tangential solve stops at this tolerance or iteration count (the dataset solves to
     # 3e-4 with up to 300). Each control step starts from the last one's tractions, so a capped solve
-    # carries on converging over the next steps. Against 1e-6 solves over 90-step expert rollouts
-    # (4 worlds), 1e-3 with at most 16 iterations left marker errors of at most 3.3 um (tube) and
-    # 1.6 um (eraser), near the DM-Tac markers' 1 um noise; 8 iterations left 11 um. On one H100
-    # at 4096 worlds the cap took insert_tube from 299k to 354k physics steps/s (docs/results.md).
+    # carries on converging over the next steps; the cap keeps marker errors near the DM-Tac markers'
+    # 1 um noise at a fraction of the cost (figures in docs/results.md).
     tangential_tol: float = 1e-3
     tangential_max_iter: int = 16
-    # Vmapped solves iterate until the batch's slowest stops, and few solves are slow (expert rollouts:
-    # a mean of 1.8 iterations a solve against a maximum of 16). So every solve of a batch takes at
-    # most ``first`` iterations, then only the unfinished ones carry on, alone, in a pool of ``share``
-    # of the batch, up to ``tangential_max_iter`` (all of them when more are unfinished than the pool
-    # holds). The answers are the plain solves' (``contact.solve_tangential``); None: plain. On one
-    # H100 at 4096 worlds: insert_tube 403k -> 552k physics steps/s (docs/results.md).
+    # Vmapped solves iterate until the batch's slowest stops, and few solves are slow. So every solve
+    # of a batch takes at most ``first`` iterations, then only the unfinished ones carry on, alone, in
+    # a pool of ``share`` of the batch, up to ``tangential_max_iter`` (all of them when more are
+    # unfinished than the pool holds). The answers are the plain solves' (``contact.solve_tangential``);
+    # None: plain. Speed-up measured in docs/results.md.
     tangential_compaction: tuple[int, float] | None = (4, 0.25)
-    # The normal solve's tolerance (the dataset's: 1e-4). Over the same rollouts, 1e-3 left marker z
-    # errors of at most 0.37 um (tube) and 1.1 um (eraser) and normal-force errors of at most 1-2 mN
-    # (of 18-21 N); on the 2-core CPU at 64 worlds it ran insert_tube 31 % and wipe_board 14 % faster.
+    # The normal solve's tolerance (the dataset's: 1e-4). Looser here because a scene solves every
+    # control step and errors stay far below the markers' noise (docs/results.md).
     normal_tol: float = 1e-3
     solver_iterations: int = 4
     line_search_iterations: int = 8

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from fgcltp_jax.models.heads import ProjectionHead, RegressionHead
 from fgcltp_jax.models.image_encoder import IMAGE_PRESETS, ImageEncoder
 from fgcltp_jax.models.point_encoder import POINT_PRESETS, PointEncoder
+from fgcltp_jax.models.text_clip import CLIPTextConfig, CLIPTextTransformer, vit_b_32_text
 from fgcltp_jax.models.text_minilm import MiniLMConfig, MiniLMEncoder
 from fgcltp_jax.models.transformer import check_gelu
 
@@ -34,6 +35,10 @@ LOGIT_SCALE_INIT = math.log(1.0 / 0.07)
 """CLIP's initial temperature, as open_clip: the logit scale is a parameter of the model."""
 
 VARIANTS = ("fgcltp", "fgcltp_notoken", "cltp", "image2d")
+TEXT_TOWERS = ("minilm", "clip")
+# The CLIP tower reads the project's tokenizer (MiniLM WordPiece ids, numeric tokens after them); with
+# an attention mask it pools at the last attended position, the [SEP].
+CLIP_ON_PROJECT_TOKENIZER = vit_b_32_text(vocab_size=MiniLMConfig().vocab_size, eos_token_id=102, projection_dim=None)
 CAPTION_STYLE = {"fgcltp": "tokens", "fgcltp_notoken": "numbers", "cltp": "words", "image2d": "words"}
 
 
@@ -44,17 +49,22 @@ class ModelConfig:
     image_preset: str = "tiny"
     image_size: tuple[int, int] = (128, 128)
     displacement_channels: bool = True
-    """Feed the point tower the displacement (mm / 10) beside the unified xyz. In the unified cloud the
-    in-plane marker motion is only 0.01-0.1 units; measured on the cpu-small data, fgcltp linear probes
-    for slide went 0.21 -> 0.56 and twist 0.47 -> 0.64 with these channels (average 0.53 -> 0.63)."""
+    """Feed the point tower the displacement (mm / 10) beside the unified xyz: in the unified cloud the
+    in-plane marker motion is only 0.01-0.1 units, too small for the tower to see slide and twist
+    (probe figures in docs/results.md)."""
     embed_dim: int = 256
     text: MiniLMConfig = MiniLMConfig()
+    text_tower: str = "minilm"
+    """``minilm`` (all-MiniLM-L6-v2, pretrained offline) or ``clip`` (the paper's CLIP text transformer,
+    shaped by ``clip``; no CLIP weights ship offline, so it starts from random init)."""
+    clip: CLIPTextConfig = CLIP_ON_PROJECT_TOKENIZER
     bf16: bool = False
     """Compute the towers in bfloat16 (parameters, losses and the optimizer stay float32)."""
     gelu: str = "erf"
     """The point and image towers' GELU: ``erf`` (exact, as PointBERT and ViT) or ``tanh``."""
-    num_targets: int = 5
-    """Outputs of the regression head: the training loop checks it against ``data.targets``."""
+    num_targets: int = 8
+    """Outputs of the regression head (angles as sin, cos pairs): the training loop checks it against
+    ``data.targets``."""
     logit_scale_init: float = LOGIT_SCALE_INIT
 
     def __post_init__(self):
@@ -63,6 +73,8 @@ class ModelConfig:
         if self.point_preset not in POINT_PRESETS:
             raise ValueError(f"unknown point preset {self.point_preset!r}; choose from {sorted(POINT_PRESETS)}")
         check_gelu(self.gelu)
+        if self.text_tower not in TEXT_TOWERS:
+            raise ValueError(f"unknown text tower {self.text_tower!r}; choose from {TEXT_TOWERS}")
         if self.image_preset not in IMAGE_PRESETS:
             raise ValueError(f"unknown image preset {self.image_preset!r}; choose from {sorted(IMAGE_PRESETS)}")
 
@@ -92,7 +104,10 @@ class FGCLTP(nn.Module):
         image = dataclasses.replace(IMAGE_PRESETS[c.image_preset], image_size=tuple(c.image_size), dtype=dtype, gelu=c.gelu)
         self.image = ImageEncoder(image)
         self.proj_image = ProjectionHead(c.embed_dim)
-        self.text = MiniLMEncoder(c.text, normalize=False, dtype=dtype)
+        if c.text_tower == "clip":
+            self.text = CLIPTextTransformer(c.clip, dtype=dtype)
+        else:
+            self.text = MiniLMEncoder(c.text, normalize=False, dtype=dtype)
         self.proj_text = ProjectionHead(c.embed_dim)
         if c.regression:
             self.regression_head = RegressionHead(c.num_targets)
@@ -103,8 +118,7 @@ class FGCLTP(nn.Module):
         out = {"logit_scale": self.logit_scale}
         image_feature = self.image(batch["image"]).astype(jnp.float32)
         out["image"] = self.proj_image(image_feature)
-        text_feature = self.text(batch["input_ids"], batch["attention_mask"]).astype(jnp.float32)
-        out["text"] = self.proj_text(text_feature)
+        out["text"] = self.embed_text(batch["input_ids"], batch["attention_mask"])
         tactile_feature = image_feature
         if "tactile" in c.modalities:
             tactile_feature = self.point(batch["points"]).astype(jnp.float32)
@@ -121,5 +135,8 @@ class FGCLTP(nn.Module):
         return self.image(batch["image"]).astype(jnp.float32)
 
     def embed_text(self, input_ids: jax.Array, attention_mask: jax.Array) -> jax.Array:
-        return self.proj_text(self.text(input_ids, attention_mask).astype(jnp.float32))
+        feature = self.text(input_ids, attention_mask)
+        if self.config.text_tower == "clip":
+            feature = feature.pooler_output if feature.text_embeds is None else feature.text_embeds
+        return self.proj_text(feature.astype(jnp.float32))
 

@@ -12,12 +12,11 @@ Two choices made for speed, neither changing the function's family:
   PointBERT converter expects.
 * ``gelu``: ``"erf"`` is the exact GELU of torch ``nn.GELU()`` (PointBERT, ViT; the default);
   ``"tanh"`` its tanh approximation (``nn.GELU(approximate="tanh")``, at most ~1e-3 apart), the form
-  cuBLAS epilogues implement. Its speed on a GPU has not been measured yet.
+  cuBLAS epilogues implement.
 
-cuDNN's fused attention (``jax.nn.dot_product_attention(implementation="cudnn")``) was tried and is
-not used: on an H100 with jax 0.11.2 it rejects these sequences ("Unsupported sequence length Q 65,
-KV 65": 64 groups or patches plus CLS). Attention is a small part of the step here: in a kernel
-profile of the base pretraining step on an H100, the largest softmax kernel took 0.6 of 47 ms.
+cuDNN's fused attention (``jax.nn.dot_product_attention(implementation="cudnn")``) is not used: jax
+0.11.2 rejects these sequences on GPU (64 groups or patches plus CLS = 65 tokens), and attention is
+a small part of the step anyway (kernel profile in docs/results.md).
 
 Parameter tree of one block::
 

@@ -1,11 +1,10 @@
 """Dense, area-weighted samples of an object's surface near a contact, drawn on the accelerator.
 
 Every touch of the dataset needs tens of thousands of surface points around its contact point (the
-height-field splat needs a few per cell). Drawn on the host in numpy, that was 6-20 ms a touch and
-the generator's limit on a GPU machine (planning ~300 touches/s a core, and 0.6 MB of points a touch
-to ship). Here the faces of all objects sit in one device-resident table (``SurfaceTable``) and
-``sample`` is a pure JAX function of (table, object id, contact, key), vmapped over the touches of a
-shard whatever their objects.
+height-field splat needs a few per cell). Drawn on the host in numpy, they limited the generator on
+a GPU machine (host time per touch, and the points shipped to the device). Here the faces of all
+objects sit in one device-resident table (``SurfaceTable``) and ``sample`` is a pure JAX function
+of (table, object id, contact, key), vmapped over the touches of a shard whatever their objects.
 
 The rule (one place): a face is a candidate when its centroid is within ``radius`` + its longest
 edge of the contact (so no face touching the ball is missed) and, for consistently wound meshes,

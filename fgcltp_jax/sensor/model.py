@@ -60,10 +60,9 @@ def sense(
     (use ``simulate`` or ``check_inputs`` outside jit). ``warm``: a nearby reading (the previous frame
     of a sequence, the last control step of a scene; anything with its ``pressure`` and ``traction``
     fields will do) whose pressure and tractions start the solvers; the answer is the same to within
-    the solvers' tolerances. (Measured on press-slide and press-twist sequences: 11 % fewer tangential
-    iterations, so it pays only where frames are close.) ``normal_tol`` / ``tangential_tol`` /
-    ``tangential_max_iter``: the solvers' stopping rules (``contact.solve_normal`` /
-    ``solve_tangential``); the defaults are the dataset's. ``tangential_compaction``: how a vmapped
+    the solvers' tolerances. (It saves iterations only where frames are close; docs/results.md.)
+    ``normal_tol`` / ``tangential_tol`` / ``tangential_max_iter``: the solvers' stopping rules
+    (``contact.solve_normal`` / ``solve_tangential``); the defaults are the dataset's. ``tangential_compaction``: how a vmapped
     batch of tangential solves is pooled (``contact.solve_tangential``; None: plain)."""
     k = contact.kernels_for(profile)
     surface = heightfield.posed(profile, height, motion)
@@ -126,8 +125,7 @@ def check_inputs(profile: SensorProfile, height, motion: Motion) -> None:
 
 def default_chunk() -> int | None:
     """Touches per vmapped chunk: small on CPU, where a working set that fits the caches beats one
-    huge vectorised batch (2 cores, batch 1024: 67 touches/s unchunked; chunks of 16 / 32 / 64 gave
-    106 / 100 / 99, and on a batch of 256, 99 / 107 / 108); the whole batch on accelerators."""
+    huge vectorised batch (chunk sizes compared in docs/results.md); the whole batch on accelerators."""
     return 32 if jax.default_backend() == "cpu" else None
 
 

@@ -1,6 +1,6 @@
 """JAX's persistent compilation cache, switched on by the experiment scripts (not by the library).
 
-A train step of the base towers takes about a minute to compile on an H100. ``experiments.paper``
+A train step of the base towers is slow to compile on a GPU (docs/results.md). ``experiments.paper``
 compiles the same step for ``fgcltp`` and ``fgcltp_notoken`` (the same shapes), and every resumed
 run of a time-sliced job compiles it again; with the cache on, those compiles are read from disk.
 The cache is process-wide JAX configuration, so it is set where a process starts (the scripts'

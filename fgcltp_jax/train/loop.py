@@ -21,6 +21,7 @@ from flax import struct
 from tqdm import tqdm
 
 from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader
+from fgcltp_jax.data.targets import NUM_TARGETS
 from fgcltp_jax.train import losses, sharding
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.interrupt import DeferredInterrupt
@@ -50,7 +51,7 @@ class PretrainConfig:
     magnitude_order_weight: float = 0.0
     """Weight of the optional magnitude-ordering regulariser of the numeric-token rows (0 = off)."""
     pretrained_text: bool = True
-    """Start the text tower from the MiniLM weights (else random; for tests and benchmarks)."""
+    """Start the text tower from the MiniLM weights (else random: tests, benchmarks and the CLIP tower)."""
     paraphrases: bool = True
     augment: AugmentConfig = AugmentConfig()
     """Marker dropout and in-plane rotations (labels rotated to match) of training batches."""
@@ -105,8 +106,7 @@ def trainable_grads(params, batch, model: FGCLTP, config: PretrainConfig):
     """(gradients, metrics) of ``loss_fn``, with frozen parameters behind stop_gradient: their
     gradients are known zeros, so XLA drops the weight-gradient products of the frozen text tower (the
     gradient still flows through its activations to the numeric-token rows). The update is the same,
-    since the optimizer zeroes frozen updates anyway; on the 2-core CPU the tiny benchmark step went
-    from 85.8 to 64.0 GFLOP and from 302 to 234 ms."""
+    since the optimizer zeroes frozen updates anyway, and the step is cheaper (docs/results.md)."""
     trainable = trainable_mask(params, config.optimizer)
 
     def loss_of_trainable(p):
@@ -138,9 +138,13 @@ def _model_batch(batch: dict) -> dict:
 
 def build(config: PretrainConfig, sample_batch: dict):
     """(model, optimizer, initial state) for ``config``; the text tower from MiniLM if asked."""
+    if config.model.num_targets != NUM_TARGETS:
+        raise ValueError(f"model.num_targets is {config.model.num_targets}, but the data has {NUM_TARGETS} regression targets")
+    if config.pretrained_text and config.model.text_tower != "minilm":
+        raise ValueError(f"no pretrained weights ship for the {config.model.text_tower!r} text tower: set pretrained_text=False (random init)")
     model = FGCLTP(config.model)
-    # Parameters depend on the shapes, not the batch size: initialise on one sample, jitted. Base
-    # towers on the 2-core CPU: 10.0 s eagerly at batch 32, 6.9 s this way, the same values.
+    # Parameters depend on the shapes, not the batch size: initialise on one sample, jitted, which is
+    # faster than an eager init on a full batch and gives the same values.
     one = jax.tree.map(lambda x: jnp.asarray(x)[:1], _model_batch(sample_batch))
     params = jax.jit(model.init)(jax.random.key(config.seed), one)["params"]
     params = jax.tree.map(lambda x: x, params)  # plain dict

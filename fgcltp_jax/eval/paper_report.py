@@ -1,0 +1,38 @@
+"""The report of a study: every evaluator's tables (markdown, CSV) and plots, and ``results.json``.
+
+``results`` is laid out as the stages store it: ``{"variants": {variant: {evaluator: result, ...}},
+<evaluator of one variant>: result, "not_evaluated": [...]}``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from fgcltp_jax.eval import Evaluator, Table, report
+
+
+def results_of(evaluator: Evaluator, results: dict, variants: Sequence[str]) -> dict[str, dict]:
+    """``{variant: result}`` of ``evaluator`` over the evaluated ``variants``, in their order."""
+    if evaluator.variant is not None:
+        return {evaluator.variant: results[evaluator.name]} if evaluator.name in results else {}
+    evaluated = results["variants"]
+    return {v: evaluated[v][evaluator.name] for v in variants if evaluator.name in evaluated.get(v, {})}
+
+
+def write_table(table: Table, folder: Path) -> str:
+    """``folder/<stem>.md`` and ``.csv``; returns the markdown."""
+    return report.write_table([list(row) for row in table.rows], list(table.header), folder / table.stem, table.title)
+
+
+def write_report(folder: Path, results: dict, evaluators: Sequence[Evaluator], variants: Sequence[str]) -> str:
+    """Every evaluator's tables and plots in ``folder``, then ``results.json``; returns the tables' markdown."""
+    texts = []
+    for evaluator in evaluators:
+        evaluated = results_of(evaluator, results, variants)
+        if not evaluated:
+            continue
+        texts += [write_table(table, folder) for table in evaluator.tables(evaluated)]
+        evaluator.plots(evaluated, folder)
+    report.write_json(results, folder / "results.json")
+    return "\n".join(texts)

@@ -1,0 +1,111 @@
+"""A study's stage cache: each stage's JSON result in its output folder, reused when it is there, and
+the frozen features of one trained run, computed once per (dataset, split) in a process.
+
+* :func:`stage` ``(path, fn)``: ``fn()`` unless ``path`` exists; the result gains ``seconds``.
+* :func:`stage_of` ``(path, names, fn)``: a stage holding several evaluators' results under their
+  names; a reused file that lacks some of ``names`` gets them added (``fn(missing)``).
+* :func:`read_stage` ``(path)``: a stage's result, or a ValueError naming the torn file.
+* :class:`FeatureCache`: ``features(dataset, split)``, and ``inputs(needs)`` for an evaluator.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from fgcltp_jax.eval import Inputs, Needs, report
+from fgcltp_jax.eval import features as feats
+from fgcltp_jax.train import restore
+from fgcltp_jax.train.loop import PretrainConfig
+
+
+def stage(path: Path, fn: Callable[[], dict]) -> dict:
+    """Run ``fn`` unless ``path`` (its JSON result) exists; return the result."""
+    if path.exists():
+        print(f"  reusing {path}")
+        return read_stage(path)
+    start = time.perf_counter()
+    result = fn()
+    result = {**result, "seconds": round(time.perf_counter() - start, 1)}
+    report.write_json(result, path)
+    return json.loads(path.read_text())
+
+
+def stage_of(path: Path, names: Sequence[str], fn: Callable[[list[str]], dict]) -> dict:
+    """:func:`stage` of a file holding ``{name: result}`` for ``names``: where the reused file lacks some
+    (a run that selects another evaluator), ``fn(missing)`` computes those alone and they are added."""
+    if not path.exists():
+        return stage(path, lambda: fn(list(names)))
+    print(f"  reusing {path}")
+    result = read_stage(path)
+    missing = [name for name in names if name not in result]
+    if not missing:
+        return result
+    print(f"  adding {', '.join(missing)} to {path}")
+    start = time.perf_counter()
+    added = fn(missing)
+    seconds = result.pop("seconds", 0.0) + time.perf_counter() - start
+    report.write_json({**result, **added, "seconds": round(seconds, 1)}, path)
+    return json.loads(path.read_text())
+
+
+def read_stage(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is not a readable stage result ({err}); delete it to run that stage again") from err
+
+
+def missing_from(path: Path, names: Sequence[str]) -> list[str]:
+    """Which of ``names`` the stage file ``path`` does not hold yet (all of them when it is absent)."""
+    if not path.exists():
+        return list(names)
+    held = read_stage(path)
+    return [name for name in names if name not in held]
+
+
+class FeatureCache:
+    """Features of one trained run, computed once per (dataset, split) in this process: the
+    evaluators of one variant share its source features. The trained parameters are read on first
+    use, so a run whose evaluation stages are all done reads nothing.
+
+    ``data``: dataset name -> folder (more can be added before they are asked for)."""
+
+    def __init__(self, run: PretrainConfig, data: dict[str, Path], batch_size: int):
+        self.run, self.data, self.batch_size = run, data, batch_size
+        self._trained = None
+        self._done: dict[tuple[str, str], dict] = {}
+
+    @property
+    def model(self):
+        return self.trained[0]
+
+    @property
+    def params(self):
+        return self.trained[1]
+
+    @property
+    def trained(self):
+        if self._trained is None:
+            self._trained = restore(self.run.workdir)[:2]
+        return self._trained
+
+    def loader(self, dataset: str, split: str):
+        return feats.eval_loader(self.run, str(self.data[dataset]), split, batch_size=self.batch_size)
+
+    def __call__(self, dataset: str, split: str) -> dict:
+        if (dataset, split) not in self._done:
+            self._done[dataset, split] = feats.extract(self.model, self.params, self.loader(dataset, split))
+        return self._done[dataset, split]
+
+    def inputs(self, needs: Needs, *, seed: int = 0) -> Inputs:
+        """What an evaluator with ``needs`` runs on (the model, loaders and tokenizer only if it needs them)."""
+        features = {key: self(*key) for key in needs.features}
+        if not needs.model:
+            return Inputs(features=features, seed=seed)
+        from fgcltp_jax.text.tokenizer import TextTokenizer
+
+        return Inputs(features=features, seed=seed, model=self.model, params=self.params, loader=self.loader,
+                      tokenizer=TextTokenizer.from_pretrained(), caption_style=self.run.model.caption_style)

@@ -1,0 +1,208 @@
+"""The paper's study as library code: its config and presets, its three datasets, and the run over
+stages (data; per variant, pretraining and its evaluation stages; the report), each stage reused
+from ``OUT`` when it is there (``eval.stages``). ``experiments.paper`` is its command line.
+
+The evaluations are those of ``PaperConfig.evals``, by name from the registry (``fgcltp_jax.eval``).
+The evaluators of every variant share a stage, ``OUT/eval/<variant>.json`` ``{name: result}``; an
+evaluator of one variant's encoder (``transfer``) has its own, ``OUT/eval/<name>.json``, run right
+after that variant's, on the same cached features.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from fgcltp_jax import eval as registry
+from fgcltp_jax.data.generate import GeneratorConfig, generate
+from fgcltp_jax.eval import paper_report
+from fgcltp_jax.eval.stages import FeatureCache, missing_from, read_stage, stage, stage_of
+from fgcltp_jax.models.fgcltp import VARIANTS
+from fgcltp_jax.train import compilation_cache, restore
+from fgcltp_jax.train.loop import PretrainConfig, finished, train
+from fgcltp_jax.train.presets import PRETRAIN_PRESETS
+
+EVALS = ("probes", "regression", "zero_shot", "transfer")
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperConfig:
+    out: Path = Path("outputs/paper/cpu-small")
+    source_samples: int = 2304
+    """Frames of the gelstereo2 source dataset (and of its real-proxy twin)."""
+    target_samples: int = 768
+    """Frames of the dmtac dataset."""
+    touches_per_shard: int = 32
+    variants: tuple[str, ...] = VARIANTS
+    evals: tuple[str, ...] = EVALS
+    """The evaluations, by name from ``fgcltp_jax.eval``'s registry (probes, regression, zero_shot, transfer)."""
+    pretrain: PretrainConfig = dataclasses.replace(PRETRAIN_PRESETS["cpu-small"], epochs=1, log_every=10, checkpoint_every=100)
+    """The pretraining of every variant (its data and workdir are set per run)."""
+    eval_batch: int = 64
+    seed: int = 0
+    compilation_cache: bool = True
+    """Keep compiled programs in ``OUT/jax_cache`` (``train.compilation_cache``): the two regression
+    variants share a train step, and a resumed stage compiles nothing it compiled before."""
+    report_only: bool = False
+    """Write the report from the ``OUT/eval`` JSON files alone: no data, no training, no evaluation.
+    For results brought back from another machine; variants not yet evaluated are left out, and named."""
+
+
+PAPER_PRESETS = {
+    "cpu-small": PaperConfig(),
+    "gpu-full": PaperConfig(
+        out=Path("outputs/paper/gpu-full"),
+        source_samples=100_000,
+        target_samples=20_000,
+        touches_per_shard=512,
+        pretrain=PRETRAIN_PRESETS["gpu-full"],
+        eval_batch=512,
+    ),
+}
+
+
+def dataset_specs(config: PaperConfig) -> dict[str, GeneratorConfig]:
+    """The three datasets of the data stage, by name (their folders are ``OUT/data/<name>``)."""
+    return {
+        "gelstereo2": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.seed),
+        "gelstereo2_proxy": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.seed, real_proxy=True),
+        "dmtac": GeneratorConfig(profile="dmtac", num_samples=config.target_samples, touches_per_shard=config.touches_per_shard, seed=config.seed + 1),
+    }
+
+
+def datasets(config: PaperConfig) -> dict[str, Path]:
+    root = config.out / "data"
+    specs = dataset_specs(config)
+    for name, spec in specs.items():
+        print(f"[data] {name}: {spec.num_samples} samples")
+        generate(spec, root / name)  # resumes; a finished dataset returns at once
+    return {name: root / name for name in specs}
+
+
+def run_config(config: PaperConfig, variant: str, data: Path) -> PretrainConfig:
+    model = dataclasses.replace(config.pretrain.model, variant=variant)
+    return dataclasses.replace(config.pretrain, data=str(data), workdir=str(config.out / "runs" / variant), model=model, seed=config.seed)
+
+
+def features_of(config: PaperConfig, variant: str, data: dict[str, Path]) -> FeatureCache:
+    """The feature cache of ``variant``'s trained encoder over the ``data`` folders."""
+    return FeatureCache(run_config(config, variant, data["gelstereo2"]), data, config.eval_batch)
+
+
+def stages(config: PaperConfig, variant: str) -> list[tuple[str, tuple[registry.Evaluator, ...]]]:
+    """``(stage name, its evaluators)`` of ``variant``: its own (every-variant evaluators, when any is
+    selected), then one per evaluator of its encoder alone. A stage's file is ``OUT/eval/<name>.json``."""
+    evaluators = [registry.get(name) for name in config.evals]
+    shared = tuple(e for e in evaluators if e.variant is None)
+    return ([(variant, shared)] if shared else []) + [(e.name, (e,)) for e in evaluators if e.variant == variant]
+
+
+def _path(config: PaperConfig, name: str) -> Path:
+    return config.out / "eval" / f"{name}.json"
+
+
+def _pending(config: PaperConfig, variant: str) -> bool:
+    """Whether a stage of ``variant`` still needs its trained encoder. Once its evaluations are written
+    the checkpoints can go: a run resumed elsewhere from the ``eval/`` JSON files alone trains nothing again."""
+    for name, evaluators in stages(config, variant):
+        path = _path(config, name)
+        if missing_from(path, [e.name for e in evaluators]) if name == variant else not path.exists():
+            return True
+    return False
+
+
+def evaluate(config: PaperConfig, variant: str, features: FeatureCache, results: dict) -> None:
+    """Run (or reuse) ``variant``'s evaluation stages into ``results``."""
+    for name, evaluators in stages(config, variant):
+        if name == variant:
+            print(f"[evaluate] {variant}")
+
+            def run_some(names, evaluators=evaluators):
+                chosen = [e for e in evaluators if e.name in names]
+                inputs = features.inputs(registry.Needs.union(e.needs for e in chosen), seed=config.seed)
+                return {e.name: e.run(inputs) for e in chosen}
+
+            results["variants"][variant] = stage_of(_path(config, name), [e.name for e in evaluators], run_some)
+        else:
+            (evaluator,) = evaluators
+            print(f"[{name}] {variant}")
+            results[name] = stage(_path(config, name), lambda: evaluator.run(features.inputs(evaluator.needs, seed=config.seed)))
+
+
+def saved_results(config: PaperConfig) -> dict:
+    """The results of the finished evaluation stages in ``OUT/eval``, for ``report_only``; the stages
+    not yet run are listed under ``not_evaluated``."""
+    results: dict = {"variants": {}}
+    missing = []
+    for variant in config.variants:
+        for name, _ in stages(config, variant):
+            path = _path(config, name)
+            if not path.exists():
+                missing.append(name)
+            elif name == variant:
+                results["variants"][name] = read_stage(path)
+            else:
+                results[name] = read_stage(path)
+    if not results["variants"] and len(results) == 1:  # not one stage's result
+        raise FileNotFoundError(f"--report-only: no evaluation results in {config.out / 'eval'} for {', '.join(config.variants)}")
+    if missing:
+        results["not_evaluated"] = missing  # in results.json too, so a reader sees the gap
+    return results
+
+
+def write_report(config: PaperConfig, results: dict) -> str:
+    evaluators = [registry.get(name) for name in config.evals]
+    return paper_report.write_report(config.out / "report", results, evaluators, config.variants)
+
+
+def describe_one(config: PaperConfig, data: dict[str, Path]) -> str:
+    from fgcltp_jax.data import language, store
+    from fgcltp_jax.eval import features as feats
+    from fgcltp_jax.eval.describe import describe_touch
+    from fgcltp_jax.text.tokenizer import TextTokenizer
+
+    run = run_config(config, "fgcltp", data["gelstereo2"])
+    model, params, _ = restore(run.workdir)
+    loader = feats.eval_loader(run, str(data["gelstereo2"]), "test", batch_size=8, workers=0)
+    batch = next(iter(loader.epoch(0)))
+    sentence, _ = describe_touch(model, params, TextTokenizer.from_pretrained(), {k: v[:1] for k, v in batch.items()})
+    dataset = store.open_dataset(data["gelstereo2"])
+    truth = language.describe_sample(dataset[int(batch["index"][0])], "tokens", tuple(dataset.metadata["profile"]["image_size"]))
+    return f"touch {int(batch['index'][0])}:\n  decoded: {sentence}\n  truth:   {truth}"
+
+
+def run(config: PaperConfig) -> dict:
+    for name in config.evals:
+        registry.get(name)  # an unknown name fails before any stage runs
+    if config.report_only:
+        results = saved_results(config)
+        print(write_report(config, results))
+        if results.get("not_evaluated"):
+            print(f"not evaluated yet, left out of the report: {', '.join(results['not_evaluated'])}")
+        print(f"report: {config.out / 'report'}")
+        return results
+    config.out.mkdir(parents=True, exist_ok=True)
+    if config.compilation_cache:
+        compilation_cache.enable(config.out / "jax_cache")
+    data = datasets(config)
+    results: dict = {"variants": {}}
+    for variant in config.variants:
+        print(f"[pretrain] {variant}")
+        run_cfg = run_config(config, variant, data["gelstereo2"])
+        if not _pending(config, variant):
+            print(f"  not needed: {variant}'s evaluation stages are done")
+        elif finished(run_cfg):
+            print(f"  reusing {run_cfg.workdir}")
+        else:
+            train(run_cfg)
+        features = features_of(config, variant, data)
+        evaluate(config, variant, features, results)
+        del features  # a variant's features are not kept past its stages
+    print(write_report(config, results))
+    if "fgcltp" in config.variants:
+        if finished(run_config(config, "fgcltp", data["gelstereo2"])):
+            print(describe_one(config, data))
+        else:
+            print(f"no trained fgcltp in {config.out / 'runs' / 'fgcltp'} (its evaluations were reused without it): no touch to describe")
+    print(f"report: {config.out / 'report'}")
+    return results
