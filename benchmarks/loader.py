@@ -16,7 +16,8 @@ import time
 
 from benchmarks.common import report
 from fgcltp_jax.data import generate as gen
-from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader
+from fgcltp_jax.data.augment import AugmentConfig
+from fgcltp_jax.data.loader import LoaderConfig, TactileLoader
 from fgcltp_jax.text.tokenizer import TextTokenizer
 
 

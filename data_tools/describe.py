@@ -26,15 +26,16 @@ def main(argv=None) -> None:
     parser.add_argument("--style", default=None, choices=("tokens", "numbers", "words"))
     args = parser.parse_args(argv)
 
-    from fgcltp_jax.data import language, real_clouds
+    from fgcltp_jax.data import labels, language, real_clouds
     from fgcltp_jax.eval.describe import describe_touch
     from fgcltp_jax.eval.features import eval_loader
+    from fgcltp_jax.text.tokenizer import TextTokenizer
     from fgcltp_jax.train import restore
 
     model, params, config = restore(args.workdir)
     style = args.style or config.model.caption_style
     loader = eval_loader(config, args.data, "all", batch_size=1)
-    tokenizer = loader.tokenizer
+    tokenizer = TextTokenizer.from_pretrained()
     if args.cloud is not None:
         rest, deformed = real_clouds.load_frame(args.cloud, args.rest)
         points = real_clouds.to_unified(rest, deformed, displacement_channels=config.model.displacement_channels)
@@ -46,9 +47,9 @@ def main(argv=None) -> None:
         index = 0 if args.index is None else args.index
         if index not in set(loader.indices.tolist()):
             raise SystemExit(f"{args.data}: no sample {index} (0-{int(loader.indices.max())})")
-        batch = loader._build_batch(np.asarray([index], np.int64), 0)
+        batch = loader.batch([index])
         text, slots = describe_touch(model, params, tokenizer, batch, style)
-        sample = {k: np.asarray(batch[k])[0] for k in language.REQUIRED_KEYS}
+        sample = {k: np.asarray(batch[k])[0] for k in labels.LABEL_FIELDS}
         print(f"sample {index}")
         print(f"true:      {language.describe(sample, style, loader.image_size)}")
     print(f"described: {text}")

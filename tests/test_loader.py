@@ -1,4 +1,4 @@
-"""The pretraining loader (data.loader) and the regression targets (data.targets)."""
+"""The pretraining loader (data.loader, data.augment, data.prefetch) and the regression targets (data.targets)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,12 @@ import pytest
 from fgcltp_jax.data import generate as gen
 from fgcltp_jax.data import store
 from fgcltp_jax.data import targets as T
-from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader, caption_hash
+from fgcltp_jax.data import augment
+from fgcltp_jax.data.augment import AugmentConfig
+from fgcltp_jax.data.loader import LoaderConfig, TactileLoader, caption_hash
 from fgcltp_jax.data.touches import TouchConfig
 from fgcltp_jax.text.tokenizer import TextTokenizer
+from fgcltp_jax.sensor.profiles import get_profile
 from fgcltp_jax.sensor.unified import CANONICAL_SIDE, UNIFIED_POINTS
 
 
@@ -333,6 +336,39 @@ def test_marker_dropout_leaves_a_finite_cloud(dataset, tokenizer):
     np.testing.assert_array_equal(cat(base, "targets"), cat(drop, "targets"))
 
 
+@pytest.mark.parametrize("channels", [False, True])
+def test_points_from_markers_equal_the_loaders_clouds(dataset, tokenizer, channels):
+    batch = next(iter(plain(dataset, tokenizer, displacement_channels=channels)))
+    markers = dataset.field("markers")[batch["index"]]
+    rest = np.asarray(dataset.metadata["marker_rest"])
+    np.testing.assert_array_equal(augment.points_from_markers(markers, rest, channels), batch["points"])
+    one = augment.points_from_markers(markers[3], rest, displacement_channels=channels)
+    assert one.shape == (UNIFIED_POINTS, 6 if channels else 3) and one.dtype == np.float32
+    np.testing.assert_allclose(one, batch["points"][3], atol=1e-6)
+    # Any sensor's lattice, e.g. dmtac's 400 markers (the scenes' pads): a rest frame is flat and still.
+    pad = get_profile("dmtac").marker_rest()
+    still = augment.points_from_markers(pad, pad, displacement_channels=True)
+    assert still.shape == (UNIFIED_POINTS, 6) and np.all(still[:, 2:] == 0.0)
+    with pytest.raises(ValueError, match="N = 400"):
+        augment.points_from_markers(markers[0], pad)
+
+
+def test_batch_of_given_indices_equals_the_epochs(dataset, tokenizer):
+    loader = make(dataset, tokenizer, batch_size=8, seed=3, augment=AugmentConfig(marker_dropout=0.1, rotation_deg=20.0), prefetch=0)
+    first = next(iter(loader.epoch(1)))
+    again = loader.batch(first["index"], epoch=1)
+    assert again.keys() == first.keys()
+    for key in first:
+        np.testing.assert_array_equal(again[key], first[key], err_msg=key)
+    with pytest.raises(IndexError, match="indices"):
+        loader.batch([len(dataset)])
+
+
+def test_captions_need_a_tokenizer(dataset):
+    with pytest.raises(ValueError, match="tokenizer"):
+        TactileLoader(dataset, LoaderConfig())
+
+
 def test_points_keep_absolute_depth(dataset, tokenizer):
     batches = collect(plain(dataset, tokenizer))
     pts = cat(batches, "points")
@@ -355,7 +391,7 @@ def _settle(count, timeout=5.0):
 def test_prefetch_reraises_worker_errors_without_leaking(dataset, tokenizer):
     before = threading.active_count()
     loader = make(dataset, tokenizer, batch_size=4, prefetch=2)
-    original = loader._build_batch
+    original = loader.batch
     calls = []
 
     def flaky(idx, epoch):
@@ -364,7 +400,7 @@ def test_prefetch_reraises_worker_errors_without_leaking(dataset, tokenizer):
             raise RuntimeError("boom in the worker")
         return original(idx, epoch)
 
-    loader._build_batch = flaky
+    loader.batch = flaky
     it = loader.epoch(0)
     first = next(it)
     assert first["points"].shape[0] == 4
@@ -426,7 +462,7 @@ def test_a_loader_without_captions_builds_the_same_arrays(dataset, tokenizer):
     config = LoaderConfig(batch_size=8, shuffle=False, split="all", augment=AugmentConfig(), prefetch=0)
     with_text = next(iter(TactileLoader(dataset, config, tokenizer=tokenizer)))
     bare_loader = TactileLoader(dataset, dataclasses.replace(config, captions=False))
-    assert bare_loader._tokenizer is None  # none needed, none loaded (until asked for)
+    assert bare_loader.tokenizer is None  # none needed, none given
     bare = next(iter(bare_loader))
     assert "input_ids" in with_text and not {"input_ids", "attention_mask", "caption_id"} & set(bare)
     for key in bare:

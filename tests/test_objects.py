@@ -329,7 +329,7 @@ def test_loader_folder_tags(tmp_path):
 
 def test_ycb_meshes():
     if not YCB.is_dir() or not any(YCB.glob("*.stl")):
-        pytest.skip(f"no YCB meshes under {YCB}")
+        pytest.skip(f"no YCB meshes (*.stl) in {YCB}: the test reads shared/meshes/ycb in a shared/ folder beside the checkout")
     objs = load_mesh_folder(YCB)
     assert len(objs) >= 1
     for o in objs:

@@ -1,20 +1,34 @@
-"""The one-command evaluation on a tiny configuration: every stage runs, tables and plots appear, a
-second run reuses the finished stages."""
+"""The paper's study on a tiny configuration, run once for the module: every stage runs, the tables and
+plots appear and agree with the results, a second run reuses the finished stages, the evaluations
+alone carry a run, and the report can be written from them alone. Tests that change the output work
+on a copy of it."""
 
+import contextlib
+import csv
 import dataclasses
+import io
 import json
 import shutil
+import types
 
+import numpy as np
 import pytest
 
-from experiments import paper, proxy_ablation
+from experiments import proxy_ablation
+from fgcltp_jax import eval as registry
+from fgcltp_jax.eval import study
+from fgcltp_jax.eval.evaluators import PROBE_TASKS
 from fgcltp_jax.eval.proxy_ablation import EFFECTS
-from tests.test_pretrain import TINY_TEXT
+from fgcltp_jax.eval.regression import QUANTITIES
 from fgcltp_jax.models.fgcltp import ModelConfig
+from tests.conftest import TINY_TEXT
+
+REPORT_FILES = ("fig5_classification.md", "fig5_classification.csv", "table2_regression.md", "table3_transfer.md",
+                "zero_shot.md", "fig5_classification.png", "table3_transfer.png", "results.json")
 
 
-def test_paper_pipeline_tiny(tmp_path, capsys, monkeypatch):
-    base = paper.PRESETS["cpu-small"]
+def tiny_paper(out) -> study.PaperConfig:
+    base = study.PAPER_PRESETS["cpu-small"]
     pretrain = dataclasses.replace(
         base.pretrain,
         model=ModelConfig(point_preset="tiny", image_preset="tiny", embed_dim=32, text=TINY_TEXT),
@@ -24,49 +38,198 @@ def test_paper_pipeline_tiny(tmp_path, capsys, monkeypatch):
         max_steps=6,
         progress=False,
     )
-    config = dataclasses.replace(base, out=tmp_path / "paper", source_samples=96, target_samples=192, touches_per_shard=8,
-                                 variants=("fgcltp", "image2d"), pretrain=pretrain, eval_batch=32)
-    paper.run(config)
-    # The real-proxy ablation on the same run: a row per effect, the clean row equal to Table III's source row.
-    ablation = proxy_ablation.run(proxy_ablation.AblationConfig(), config)
-    assert set(ablation["rows"]) == {"clean", "all effects", *[f"without {e}" for e in EFFECTS]}
-    transfer = json.loads((tmp_path / "paper" / "eval" / "transfer.json").read_text())
-    assert ablation["rows"]["clean"]["average"]["accuracy"] == pytest.approx(transfer["gelstereo2"]["transfer"]["average"]["accuracy"], abs=1e-6)
-    assert (tmp_path / "paper" / "proxy_ablation" / "proxy_ablation.md").exists()
-    report = tmp_path / "paper" / "report"
-    for name in ("fig5_classification.md", "fig5_classification.csv", "table2_regression.md", "table3_transfer.md",
-                 "zero_shot.md", "fig5_classification.png", "table3_transfer.png", "results.json"):
+    return dataclasses.replace(base, out=out, source_samples=96, target_samples=192, touches_per_shard=8,
+                               variants=("fgcltp", "image2d"), pretrain=pretrain, eval_batch=32)
+
+
+@pytest.fixture(scope="module")
+def paper(tmp_path_factory):
+    """The whole study, then the real-proxy ablation on the same run; what they printed and saved."""
+    config = tiny_paper(tmp_path_factory.mktemp("paper") / "paper")
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        returned = study.run(config)
+        ablation = proxy_ablation.run(proxy_ablation.AblationConfig(), config)
+    results = json.loads((config.out / "report" / "results.json").read_text())
+    return types.SimpleNamespace(config=config, returned=returned, results=results, ablation=ablation, printed=printed.getvalue())
+
+
+def copy_of(paper, tmp_path, *keep) -> study.PaperConfig:
+    """The study's config on a copy of the folders ``keep`` of its output."""
+    for name in keep:
+        shutil.copytree(paper.config.out / name, tmp_path / "paper" / name)
+    return dataclasses.replace(paper.config, out=tmp_path / "paper")
+
+
+def csv_table(path) -> list[list[str]]:
+    with open(path) as f:
+        return list(csv.reader(f))
+
+
+def csv_rows(path) -> dict[str, list[str]]:
+    """The table's rows by their first cell."""
+    return {row[0]: row[1:] for row in csv_table(path)[1:]}
+
+
+def test_every_stage_writes_its_tables_plots_and_results(paper):
+    report = paper.config.out / "report"
+    for name in REPORT_FILES:
         assert (report / name).exists(), name
-    results = json.loads((report / "results.json").read_text())
-    assert set(results["variants"]) == {"fgcltp", "image2d"}
-    assert 0.0 <= results["variants"]["fgcltp"]["probes"]["depth"]["accuracy"] <= 1.0
-    out = capsys.readouterr().out
-    assert "Table III" in out and "decoded:" in out
-    # A rerun reuses every stage: a finished variant is not even rebuilt to take no step.
-    monkeypatch.setattr(paper, "train", lambda *a, **k: pytest.fail("a finished variant was trained again"))
-    paper.run(config)
+    assert set(paper.results["variants"]) == {"fgcltp", "image2d"}
+    assert set(paper.results["variants"]["fgcltp"]) == {"probes", "regression", "zero_shot", "seconds"}
+    assert json.dumps(paper.returned, sort_keys=True) == json.dumps(paper.results, sort_keys=True)
+    assert "Table III" in paper.printed and "decoded:" in paper.printed
+
+
+def test_the_tables_show_the_results(paper):
+    report = paper.config.out / "report"
+    fig5 = csv_rows(report / "fig5_classification.csv")
+    table2 = csv_rows(report / "table2_regression.csv")
+    for variant, result in paper.results["variants"].items():
+        probes = result["probes"]
+        expected = [probes[t].get("accuracy") for t in PROBE_TASKS] + [probes["average"]["accuracy"]]
+        assert fig5[variant] == ["" if v is None else str(round(v, 6)) for v in expected]
+        assert float(table2[variant][-3]) == pytest.approx(result["regression"]["macro"]["mae"], abs=1e-6)
+    header = csv_table(report / "table2_regression.csv")[0]
+    assert header[:4] == ["method", "depth MAE", "depth RMSE", "depth R2"] and header[-3:] == ["avg MAE", "avg RMSE", "avg R2"]
+    transfer = csv_table(report / "table3_transfer.csv")
+    assert [row[:2] for row in transfer[1:]] == [
+        ["gelstereo2 (source)", "source probes"],
+        ["gelstereo2 real-proxy", "source probes"], ["gelstereo2 real-proxy", "target probes"],
+        ["dmtac (unseen sensor)", "source probes"], ["dmtac (unseen sensor)", "target probes"],
+    ]
+
+
+def test_probe_results_count_what_they_score(paper):
+    for result in paper.results["variants"].values():
+        probes = result["probes"]
+        assert probes["average"]["tasks"]
+        for task in probes["average"]["tasks"]:
+            p = probes[task]
+            confusion = np.asarray(p["confusion"])
+            assert confusion.sum() == p["num_test"] > 0
+            assert p["accuracy"] == pytest.approx(np.trace(confusion) / p["num_test"])
+            assert p["majority"] == pytest.approx(confusion.sum(axis=1).max() / p["num_test"])
+        assert probes["average"]["accuracy"] == pytest.approx(np.mean([probes[t]["accuracy"] for t in probes["average"]["tasks"]]))
+
+
+def test_transfer_source_row_is_the_probe_evaluation_and_depth_is_learnt(paper):
+    # The source-fitted probes of Table III are fitted on the same features as Fig. 5's: equal.
+    transfer, probes = paper.results["transfer"], paper.results["variants"]["fgcltp"]["probes"]
+    for task in PROBE_TASKS:
+        assert transfer["gelstereo2"]["transfer"][task].get("accuracy") == probes[task].get("accuracy"), task
+    source = transfer["gelstereo2"]["transfer"]["average"]["accuracy"]
+    assert transfer["sim_to_real_gap"] == pytest.approx(source - transfer["gelstereo2_proxy"]["transfer"]["average"]["accuracy"])
+    assert transfer["cross_sensor_gap"] == pytest.approx(source - transfer["dmtac"]["transfer"]["average"]["accuracy"])
+    # dmtac's test split spreads over the depth bins (the source's tiny one has a single bin): its
+    # depth is readable from the 6-step encoder, so a probe fitted there beats the majority rate.
+    depth = transfer["dmtac"]["target_fitted"]["depth"]
+    assert depth["accuracy"] > depth["majority"]
+
+
+def test_regression_metrics_are_consistent(paper):
+    for result in paper.results["variants"].values():
+        reg = result["regression"]
+        for q in QUANTITIES:
+            if reg[q]["n"]:
+                assert 0 <= reg[q]["mae"] <= reg[q]["rmse"], q
+                assert len(reg[q]["prediction"]) == reg[q]["n"], q
+        assert reg["macro"]["mae"] == pytest.approx(np.nanmean([reg[q]["mae"] for q in QUANTITIES]))
+    assert paper.results["variants"]["fgcltp"]["regression"]["depth"]["n"] == paper.results["variants"]["fgcltp"]["probes"]["depth"]["num_test"]
+
+
+def test_zero_shot_scores_every_valid_test_label(paper):
+    for result in paper.results["variants"].values():
+        zs, probes = result["zero_shot"], result["probes"]
+        for task in PROBE_TASKS:
+            assert np.asarray(zs[task]["confusion"]).sum() == zs[task]["count"], task
+            assert zs[task]["accuracy"] == pytest.approx(np.trace(np.asarray(zs[task]["confusion"])) / zs[task]["count"]), task
+        assert zs["depth"]["count"] == probes["depth"]["num_test"]
+
+
+def test_proxy_ablation_has_a_row_per_effect_and_the_clean_row_of_table_iii(paper):
+    rows = paper.ablation["rows"]
+    assert set(rows) == {"clean", "all effects", *[f"without {e}" for e in EFFECTS]}
+    transfer = json.loads((paper.config.out / "eval" / "transfer.json").read_text())
+    assert rows["clean"]["average"]["accuracy"] == pytest.approx(transfer["gelstereo2"]["transfer"]["average"]["accuracy"], abs=1e-6)
+    assert (paper.config.out / "proxy_ablation" / "proxy_ablation.md").exists()
+
+
+def test_a_rerun_reuses_every_stage(paper, capsys, monkeypatch):
+    # Not even a finished variant is rebuilt to take no step; the report comes out the same.
+    monkeypatch.setattr(study, "train", lambda *a, **k: pytest.fail("a finished variant was trained again"))
+    again = study.run(paper.config)
     assert "reusing" in capsys.readouterr().out
-    # The evaluations alone carry a run: without its checkpoints nothing trains, the report is whole.
-    shutil.rmtree(tmp_path / "paper" / "runs")
-    (report / "results.json").unlink()
-    paper.run(config)
+    assert json.dumps(again, sort_keys=True) == json.dumps(paper.results, sort_keys=True)
+
+
+def test_the_evaluations_alone_carry_a_run(paper, tmp_path, capsys, monkeypatch):
+    # Without its checkpoints nothing trains and the report is whole.
+    monkeypatch.setattr(study, "train", lambda *a, **k: pytest.fail("a variant with its evaluations was trained again"))
+    config = copy_of(paper, tmp_path, "data", "eval")
+    study.run(config)
     out = capsys.readouterr().out
     assert "no touch to describe" in out and "Table III" in out
-    assert set(json.loads((report / "results.json").read_text())["variants"]) == {"fgcltp", "image2d"}
+    assert set(json.loads((config.out / "report" / "results.json").read_text())["variants"]) == {"fgcltp", "image2d"}
 
-    # The report alone, from the eval JSONs brought back from elsewhere: no data, no training, and a
-    # variant not evaluated yet is named rather than silently missing.
-    shutil.rmtree(tmp_path / "paper" / "data")
-    (tmp_path / "paper" / "eval" / "image2d.json").unlink()
-    (report / "results.json").unlink()
-    paper.run(dataclasses.replace(config, report_only=True, variants=("fgcltp", "cltp", "image2d")))
+
+def test_report_only_from_the_eval_folder_names_what_is_missing(paper, tmp_path, capsys):
+    # The eval JSONs brought back from elsewhere: no data, no training, the same tables, and a variant
+    # not evaluated yet is named rather than silently missing.
+    config = copy_of(paper, tmp_path, "eval")
+    (config.out / "eval" / "image2d.json").unlink()
+    study.run(dataclasses.replace(config, report_only=True, variants=("fgcltp", "cltp", "image2d")))
     out = capsys.readouterr().out
     assert "Table III" in out and "left out of the report: cltp, image2d" in out
+    report = config.out / "report"
     saved = json.loads((report / "results.json").read_text())
     assert set(saved["variants"]) == {"fgcltp"} and saved["not_evaluated"] == ["cltp", "image2d"]
-    assert not (tmp_path / "paper" / "data").exists()
+    assert not (config.out / "data").exists()
+    original = paper.config.out / "report"
+    assert (report / "table3_transfer.md").read_text() == (original / "table3_transfer.md").read_text()
+    assert csv_rows(report / "fig5_classification.csv")["fgcltp"] == csv_rows(original / "fig5_classification.csv")["fgcltp"]
+
+
+def test_report_only_without_results_or_with_a_torn_file_fails(paper, tmp_path):
+    config = copy_of(paper, tmp_path, "eval")
     with pytest.raises(FileNotFoundError, match="no evaluation results"):
-        paper.run(dataclasses.replace(config, report_only=True, variants=("cltp",)))
-    (tmp_path / "paper" / "eval" / "fgcltp.json").write_text('{"probes": ')  # a torn copy
+        study.run(dataclasses.replace(config, report_only=True, variants=("cltp",)))
+    (config.out / "eval" / "fgcltp.json").write_text('{"probes": ')  # a torn copy
     with pytest.raises(ValueError, match="fgcltp.json is not a readable stage result.*delete it"):
-        paper.run(dataclasses.replace(config, report_only=True))
+        study.run(dataclasses.replace(config, report_only=True))
+
+
+def test_evals_pick_the_evaluators_of_the_report(paper, tmp_path, capsys):
+    config = dataclasses.replace(copy_of(paper, tmp_path, "eval"), report_only=True, evals=("probes", "transfer"))
+    study.run(config)
+    out = capsys.readouterr().out
+    assert "Fig. 5" in out and "Table III" in out and "Table II)" not in out and "Zero-shot" not in out
+    assert not (config.out / "report" / "table2_regression.md").exists()
+    with pytest.raises(KeyError, match="unknown evaluator 'nope'.*probes, regression, zero_shot, transfer"):
+        study.run(dataclasses.replace(config, evals=("probes", "nope")))
+
+
+def test_a_newly_selected_evaluator_is_added_to_a_finished_stage(paper, tmp_path, capsys, monkeypatch):
+    # fgcltp's stage lost its regression: a run computes that alone, and gets the same numbers.
+    monkeypatch.setattr(study, "train", lambda *a, **k: pytest.fail("trained again"))
+    config = dataclasses.replace(copy_of(paper, tmp_path, "data", "eval", "runs"), variants=("fgcltp",), evals=("probes", "regression"))
+    stage = config.out / "eval" / "fgcltp.json"
+    stored = json.loads(stage.read_text())
+    stage.write_text(json.dumps({k: v for k, v in stored.items() if k != "regression"}))
+    results = study.run(config)
+    assert "adding regression to" in capsys.readouterr().out
+    assert json.dumps(results["variants"]["fgcltp"]["regression"]) == json.dumps(stored["regression"])
+    assert json.dumps(results["variants"]["fgcltp"]["probes"]) == json.dumps(stored["probes"])
+
+
+def test_the_registry():
+    assert registry.names()[:4] == ("probes", "regression", "zero_shot", "transfer")
+    assert [name for name in registry.names() if registry.get(name).needs.model] == ["zero_shot"]
+    assert registry.get("transfer").variant == "fgcltp" and registry.get("probes").variant is None
+    assert set(registry.get("transfer").needs.features) >= {("gelstereo2", "train"), ("dmtac", "test")}
+
+    class Another(registry.Evaluator):
+        name = "probes"
+
+    with pytest.raises(ValueError, match="taken"):
+        registry.register(Another)

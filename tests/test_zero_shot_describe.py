@@ -1,5 +1,6 @@
 """Zero-shot classification, touch-to-text decoding, real marker clouds and the describe CLI."""
 
+import dataclasses
 import re
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from fgcltp_jax.eval.describe import describe_touch
 from fgcltp_jax.eval.features import eval_loader
 from fgcltp_jax.train import restore
 from fgcltp_jax.eval.zero_shot import TASKS, prompts, zero_shot
-from fgcltp_jax.text.tokenizer import check_numeric_tokens
+from fgcltp_jax.text.tokenizer import TextTokenizer, check_numeric_tokens
 from fgcltp_jax.train.loop import train
 from tests.conftest import tiny_config
 
@@ -36,7 +37,7 @@ def run(tmp_path_factory):
     model, params, restored = restore(config.workdir)
     # The record gives back the config the run trained with (its schedule fitted to the run's length).
     assert dataclasses.replace(restored, optimizer=config.optimizer) == config
-    loader = eval_loader(config, str(data), "all", batch_size=16)
+    loader = eval_loader(config, str(data), "all", batch_size=16, tokenizer=TextTokenizer.from_pretrained())
     return config, model, params, loader
 
 
@@ -50,10 +51,11 @@ def test_zero_shot_accuracies_and_class_counts(run):
         r = result[task]
         assert len(r["classes"]) == c and r["confusion"].shape == (c, c)
         assert r["confusion"].sum() == r["count"]
-        if r["count"]:
-            assert 0.0 <= r["accuracy"] <= 1.0
+        if r["count"]:  # the accuracy is the confusion matrix's diagonal share
+            assert r["accuracy"] == pytest.approx(np.trace(r["confusion"]) / r["count"])
     assert result["depth"]["count"] == loader.num_samples
-    assert 0.0 <= result["average"] <= 1.0
+    scored = [result[t]["accuracy"] for t in TASKS if result[t]["count"]]
+    assert result["average"] == pytest.approx(np.mean(scored))
 
 
 def test_prompts_cover_every_class_in_every_style():

@@ -30,6 +30,10 @@ Definitions (sensor frame: x right, y up on the face, z out of the gel; angles i
   0.41 mm grid), or the texture is untagged ("unknown"). "smooth" is always decidable.
 * ``wrench``: force (N) and torque (N mm) on the sensor, from the simulation.
 
+``LABEL_FIELDS`` names the labels, the one list of them (batches, descriptions, targets and the
+evaluation take theirs from it): the fields of ``Labels`` except the measurements behind the flags
+(``axis_ratio``, ``slide_mm``, ``twist_rad``, and the raw ``wrench``), then ``OBJECT_LABELS``.
+
 Classes (probes, zero-shot, the qualitative captions; ``classes``):
 
 =========  =====================================================================  ==========
@@ -49,6 +53,8 @@ depth 0.8 mm; median area 0.04, 90 % below 0.21).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -73,23 +79,41 @@ TWIST_MIN_RAD = 0.005
 REGION_GRID = 3
 
 
+def _measure():
+    """A field of ``Labels`` that is a measurement behind a label (the number its flag thresholds, or
+    the raw wrench), not a label: stored, but not part of ``LABEL_FIELDS``."""
+    return struct.field(metadata={"label": False})
+
+
 @struct.dataclass
 class Labels:
+    """The contact labels of one frame (``compute``), every field stored under its name."""
+
     depth: jax.Array
     area: jax.Array
     position_px: jax.Array  # (2,)
     position_region: jax.Array  # int32
     position_valid: jax.Array
     axis_deg: jax.Array
-    axis_ratio: jax.Array
+    axis_ratio: jax.Array = _measure()  # s1 / s2, behind axis_valid
     axis_valid: jax.Array
     slide_deg: jax.Array
-    slide_mm: jax.Array  # length of the mean in-contact displacement
+    slide_mm: jax.Array = _measure()  # length of the mean in-contact displacement, behind slide_valid
     slide_valid: jax.Array
-    twist_rad: jax.Array
+    twist_rad: jax.Array = _measure()  # behind twist_sign and twist_valid
     twist_sign: jax.Array  # int32
     twist_valid: jax.Array
-    wrench: jax.Array  # (6,)
+    wrench: jax.Array = _measure()  # (6,)
+
+
+# The label schema, named once: every list of label fields (the loader's batches, the descriptions'
+# records, the evaluation's features) is this one or built from it.
+CONTACT_LABELS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Labels) if f.metadata.get("label", True))
+"""The labels of the contact (``compute``)."""
+OBJECT_LABELS: tuple[str, ...] = ("shape", "texture", "texture_valid")
+"""The labels of the object touched, from its tags (``texture_valid``: ``texture_resolvable``)."""
+LABEL_FIELDS: tuple[str, ...] = CONTACT_LABELS + OBJECT_LABELS
+"""Every label of a sample, by its stored name: what a description, a class and a target are made of."""
 
 
 def texture_resolvable(profile: SensorProfile, texture: Texture) -> bool:

@@ -61,6 +61,11 @@ Other rules:
   content unit (``content_units``) of the base exactly. The grammar's choices do not depend on the
   style, so paraphrase k of one record is the same sentence in all three styles, only the values
   differ (tokens <-> numbers <-> words).
+
+Phrases for sentences built elsewhere on the same words (the zero-shot prompts, ``eval.zero_shot``):
+``check_style``, ``article`` / ``with_article`` ("an irregular object"), ``upper_first`` and the word
+tables (``DEPTH_CUTS``, ``AREA_CUTS``, ``REGION_WORDS``, ``SLIDE_WORDS`` / ``SLIDE_PHRASES``,
+``SHAPE_WORDS``, ``TEXTURE_WORDS``). A record's fields are ``labels.LABEL_FIELDS``.
 """
 
 from __future__ import annotations
@@ -91,7 +96,7 @@ AREA_CUTS: tuple[tuple[float, str], ...] = tuple(zip((*labels.AREA_CUTS, math.in
 REGION_WORDS: tuple[str, ...] = labels.REGION_CLASSES
 AXIS_WORDS: tuple[str, ...] = ("horizontal", "rising diagonal", "vertical", "falling diagonal")  # centred on 0, 45, 90, 135
 SLIDE_WORDS: tuple[str, ...] = ("right", "upper right", "up", "upper left", "left", "lower left", "down", "lower right")
-_SLIDE_PHRASES: dict[str, str] = {w: ("upwards" if w == "up" else "downwards" if w == "down" else f"to the {w}") for w in SLIDE_WORDS}
+SLIDE_PHRASES: dict[str, str] = {w: ("upwards" if w == "up" else "downwards" if w == "down" else f"to the {w}") for w in SLIDE_WORDS}
 TWIST_WORDS: dict[int, str] = {1: "counter-clockwise", -1: "clockwise"}
 
 SHAPE_WORDS: dict[str, str] = {
@@ -108,10 +113,6 @@ TEXTURE_WORDS: dict[str, str | None] = {
 }
 assert set(SHAPE_WORDS) == set(vocab.SHAPE_CLASSES) and set(TEXTURE_WORDS) == set(vocab.TEXTURE_CLASSES)
 
-REQUIRED_KEYS: tuple[str, ...] = (
-    "depth", "area", "position_px", "position_valid", "position_region", "axis_deg", "axis_valid",
-    "slide_deg", "slide_valid", "twist_sign", "twist_valid", "shape", "texture", "texture_valid",
-)
 
 
 def depth_category(depth_bin: float) -> str:
@@ -184,6 +185,7 @@ class LabelRecord:
     shape: int
     texture: int
     texture_valid: bool
+    # One field per label of ``labels.LABEL_FIELDS`` (checked below the class).
 
     def __post_init__(self):
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
@@ -227,20 +229,24 @@ class LabelRecord:
         """The record of one sample (``Dataset.__getitem__``'s dict; extra keys are ignored)."""
         if isinstance(sample, LabelRecord):
             return sample
-        missing = [k for k in REQUIRED_KEYS if k not in sample]
+        missing = [k for k in labels.LABEL_FIELDS if k not in sample]
         if missing:
-            raise ValueError(f"label record: missing key(s) {', '.join(map(repr, missing))}; a sample needs {', '.join(REQUIRED_KEYS)}")
-        return cls(**{k: sample[k] for k in REQUIRED_KEYS})
+            raise ValueError(f"label record: missing key(s) {', '.join(map(repr, missing))}; a sample needs {', '.join(labels.LABEL_FIELDS)}")
+        return cls(**{k: sample[k] for k in labels.LABEL_FIELDS})
 
     @property
     def contact(self) -> bool:
         return self.position_valid
 
 
+assert {f.name for f in dataclasses.fields(LabelRecord)} == set(labels.LABEL_FIELDS), "LabelRecord must hold labels.LABEL_FIELDS"
+
+
 # ------------------------------------------------------------------------------------------- values
 
 
-def _check_style(style: str) -> str:
+def check_style(style: str) -> str:
+    """``style`` if it is one of ``STYLES``, else a ValueError naming them."""
     if style not in STYLES:
         raise ValueError(f"unknown description style {style!r}; styles: {', '.join(STYLES)}")
     return style
@@ -261,7 +267,7 @@ def _fmt(kind: str, v: float) -> str:
     return numeric_tokens.KINDS[kind].format(v)
 
 
-def _article(phrase: str) -> str:
+def article(phrase: str) -> str:
     """"a" or "an" before ``phrase`` (by sound: "an 8 %", "an 11 %", "a U-shaped", "an irregular")."""
     m = re.match(r"(\d+)", phrase)
     if m:
@@ -325,7 +331,7 @@ def _values(record: LabelRecord, style: str, image_size: Sequence[int] | None) -
     if record.slide_valid:
         tok, v = _bin("slide", record.slide_deg)
         slide = {"tokens": f"towards {tok}", "numbers": f"towards {_fmt('slide', v)} degrees",
-                 "words": _SLIDE_PHRASES[slide_word(v)]}[style]
+                 "words": SLIDE_PHRASES[slide_word(v)]}[style]
     if record.twist_valid:
         twist = TWIST_WORDS[record.twist_sign]
     return _Values(objects=objects, contact=True, depth=depth, position=position, area=area, axis=axis, slide=slide, twist=twist)
@@ -340,12 +346,14 @@ def _join(items: Sequence[str]) -> str:
     return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
 
 
-def _cap(s: str) -> str:
+def upper_first(s: str) -> str:
+    """``s`` with its first letter upper-cased (the rest kept: "a U-shaped ..." -> "A U-shaped ...")."""
     return s[:1].upper() + s[1:]
 
 
-def _np(obj: str) -> str:
-    return f"{_article(obj)} {obj}"
+def with_article(obj: str) -> str:
+    """``obj`` after its indefinite article: "an irregular object", "a U-shaped cylindrical object"."""
+    return f"{article(obj)} {obj}"
 
 
 # Motion clauses: participle and finite (third person, the object as subject) forms.
@@ -396,14 +404,14 @@ class _Parts:
 
     def __init__(self, v: _Values, pick: _Pick):
         self.v, self.pick = v, pick
-        self.obj = _np(pick(v.objects))
+        self.obj = with_article(pick(v.objects))
         self.motion = pick.order([k for k in ("axis", "slide", "twist") if getattr(v, k) is not None])
 
     def fmt(self, template: str) -> str:
         return template.format(d=self.v.depth, p=self.v.position, o=self.obj)
 
     def area_with(self) -> str:
-        return self.pick(_AREA_WITH).format(a=f"{_article(self.v.area)} {self.v.area}")
+        return self.pick(_AREA_WITH).format(a=f"{article(self.v.area)} {self.v.area}")
 
     def area_sentence(self) -> str:
         return self.pick(_AREA_SENTENCE).format(self.v.area) + "."
@@ -417,19 +425,19 @@ class _Parts:
 
 # Each form renders one sentence structure; ``needs_motion`` forms exist only with a motion clause.
 def _f_fragment(x: _Parts) -> str:  # the paper's template (the base description)
-    return f"{_cap(x.obj)}, {_join([x.fmt(x.pick(_PRESS_PART)) + ' ' + x.area_with(), *x.part()])}."
+    return f"{upper_first(x.obj)}, {_join([x.fmt(x.pick(_PRESS_PART)) + ' ' + x.area_with(), *x.part()])}."
 
 
 def _f_fragment_area_first(x: _Parts) -> str:
-    return f"{_cap(x.obj)} {x.area_with()}, {_join([x.fmt(x.pick(_PRESS_PART)), *x.part()])}."
+    return f"{upper_first(x.obj)} {x.area_with()}, {_join([x.fmt(x.pick(_PRESS_PART)), *x.part()])}."
 
 
 def _f_passive(x: _Parts) -> str:
-    return f"{_cap(x.obj)} {_join([x.fmt(x.pick(_PRESS_PASSIVE)) + ' ' + x.area_with(), *x.fin()])}."
+    return f"{upper_first(x.obj)} {_join([x.fmt(x.pick(_PRESS_PASSIVE)) + ' ' + x.area_with(), *x.fin()])}."
 
 
 def _f_object_active(x: _Parts) -> str:
-    return f"{_cap(x.obj)} {_join([x.fmt(x.pick(_PRESS_ACTIVE)) + ' ' + x.area_with(), *x.fin()])}."
+    return f"{upper_first(x.obj)} {_join([x.fmt(x.pick(_PRESS_ACTIVE)) + ' ' + x.area_with(), *x.fin()])}."
 
 
 def _f_sensor(x: _Parts) -> str:
@@ -443,11 +451,11 @@ def _f_gel(x: _Parts) -> str:
 
 
 def _f_split_passive(x: _Parts) -> str:
-    return f"{_cap(x.obj)} {x.fmt(x.pick(_PRESS_PASSIVE))} {x.area_with()}. {x.pick(_SUBJECTS)} {_join(x.fin())}."
+    return f"{upper_first(x.obj)} {x.fmt(x.pick(_PRESS_PASSIVE))} {x.area_with()}. {x.pick(_SUBJECTS)} {_join(x.fin())}."
 
 
 def _f_split_fragment(x: _Parts) -> str:
-    return f"{_cap(x.obj)}, {x.fmt(x.pick(_PRESS_PART))} {x.area_with()}. {x.pick(_SUBJECTS)} {_join(x.fin())}."
+    return f"{upper_first(x.obj)}, {x.fmt(x.pick(_PRESS_PART))} {x.area_with()}. {x.pick(_SUBJECTS)} {_join(x.fin())}."
 
 
 def _f_split_sensor(x: _Parts) -> str:
@@ -455,11 +463,11 @@ def _f_split_sensor(x: _Parts) -> str:
 
 
 def _f_area_sentence(x: _Parts) -> str:
-    return f"{_cap(x.obj)} {_join([x.fmt(x.pick(_PRESS_PASSIVE)), *x.fin()])}. {x.area_sentence()}"
+    return f"{upper_first(x.obj)} {_join([x.fmt(x.pick(_PRESS_PASSIVE)), *x.fin()])}. {x.area_sentence()}"
 
 
 def _f_area_sentence_active(x: _Parts) -> str:
-    return f"{_cap(x.obj)} {_join([x.fmt(x.pick(_PRESS_ACTIVE)), *x.fin()])}. {x.area_sentence()}"
+    return f"{upper_first(x.obj)} {_join([x.fmt(x.pick(_PRESS_ACTIVE)), *x.fin()])}. {x.area_sentence()}"
 
 
 def _f_area_sentence_gel(x: _Parts) -> str:
@@ -482,8 +490,8 @@ _FORMS: tuple[tuple[Callable[[_Parts], str], bool], ...] = (
 
 
 def _no_contact(v: _Values, pick: _Pick) -> str:
-    o = _np(pick(v.objects))
-    return pick(_NO_CONTACT).format(O=_cap(o), o=o)
+    o = with_article(pick(v.objects))
+    return pick(_NO_CONTACT).format(O=upper_first(o), o=o)
 
 
 def _base(v: _Values) -> str:
@@ -501,7 +509,7 @@ def _record(record: LabelRecord | Mapping[str, Any]) -> LabelRecord:
 def describe(record: LabelRecord | Mapping[str, Any], style: str, image_size: Sequence[int] | None = None) -> str:
     """The base description of ``record`` in ``style`` (paraphrase 0). ``image_size`` (H, W) of the
     tactile image is needed by the tokens and numbers styles of a record with contact."""
-    _check_style(style)
+    check_style(style)
     return _base(_values(_record(record), style, image_size))
 
 
@@ -512,7 +520,7 @@ def paraphrases(
     description first, then seeded grammar variants (one per structural form in turn, in a seeded
     order, with seeded synonyms and clause orders). Deterministic for a seed. A record without
     contact has 14 phrasings (so ``n`` <= 14 there); one with contact has hundreds or more."""
-    _check_style(style)
+    check_style(style)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n must be a positive int, got {n!r}")
     n = int(n)
@@ -524,7 +532,7 @@ def paraphrases(
     if not v.contact:
         variants = []
         for o in v.objects:
-            variants += [t.format(O=_cap(_np(o)), o=_np(o)) for t in _NO_CONTACT]
+            variants += [t.format(O=upper_first(with_article(o)), o=with_article(o)) for t in _NO_CONTACT]
         variants = [t for t in dict.fromkeys(variants) if t != base]
         rng.shuffle(variants)
         out += variants[: n - 1]
@@ -573,7 +581,7 @@ def _word_units() -> list[tuple[str, str]]:
     units += [(w, f"area:{w}") for _, w in AREA_CUTS]
     units += [(f"the {w}", f"position:{w}") for w in REGION_WORDS]
     units += [(f"the {w}", f"axis:{w}") for w in AXIS_WORDS]
-    units += [(p, f"slide:{w}") for w, p in _SLIDE_PHRASES.items()]
+    units += [(p, f"slide:{w}") for w, p in SLIDE_PHRASES.items()]
     # Longest first, so "to the upper left" (slide) wins over "the upper left" (position) and
     # "counter-clockwise" over "clockwise".
     return sorted(units, key=lambda u: -len(u[0]))
@@ -596,7 +604,7 @@ def content_units(text: str, style: str) -> Counter:
     plus, in every style, the twist direction (``"twist:clockwise"``). Anything number-like left over
     outside the style's units is counted too, as ``"stray:..."`` (so a leak shows up as a difference).
     """
-    _check_style(style)
+    check_style(style)
     units: Counter = Counter(f"twist:{m}" for m in _TWIST_RE.findall(text))
     rest = _TWIST_RE.sub(" ", text)
     if style == "tokens":

@@ -6,7 +6,7 @@ K = ``len(targets.REGRESSION_TARGETS)``, N = markers of the profile):
 =================== ============== ======== =======================================================
 key                 shape          dtype    meaning
 =================== ============== ======== =======================================================
-``points``          (B, 529, C)    float32  unified cloud (``sensor.unified.unify``), C = 3, or 6 with
+``points``          (B, 529, C)    float32  unified cloud (``augment.clouds``), C = 3, or 6 with
                                             ``displacement_channels`` (xyz, then displacement / 10 mm)
 ``image``           (B, H, W, 3)   float32  tactile image in [0, 1]
 ``input_ids``       (B, L)         int32    tokenised caption ([CLS] ... [SEP] [PAD]...)
@@ -32,89 +32,56 @@ key                 shape          dtype    meaning
 ``rotation_deg``    (B,)           float32  in-plane rotation applied to this sample (0 without)
 =================== ============== ======== =======================================================
 
+The label keys (``depth`` ... ``index``) are ``BATCH_LABELS``: the stored ``labels.LABEL_FIELDS``
+and ``object`` passed through, then the global index and the targets.
+
 Sampling. The ``split`` field selects the samples (``"train"`` = 0, ``"test"`` = 1, ``"all"``). With
 ``shuffle`` an epoch is the permutation ``default_rng([seed, epoch])`` of the selected indices, so the
 same (seed, epoch) gives identical batches and epochs differ; each batch is read shard by shard from
 the memory-mapped store (never the whole dataset). Per-sample randomness (paraphrase choice, rotation,
 marker dropout) comes from ``default_rng([seed, epoch, index])``, independent of the batch size.
+``batch(indices, epoch)`` builds the batch of any global indices as that epoch would.
 
 Captions. ``language.describe_sample`` of the (augmented) labels in ``caption_style``. With
 ``paraphrases`` each sample has a fixed pool of ``num_paraphrases`` phrasings (seeded by the loader
 seed and the sample index) and every epoch picks one of them at random; without, the base description.
+They are tokenised by the ``tokenizer`` the loader is given (the one of the text tower they train,
+e.g. ``text.tokenizer.TextTokenizer.from_pretrained()``); a loader with ``captions=False`` needs none.
 
-Augmentation (``AugmentConfig``), training-time only:
+Augmentation (``AugmentConfig``, training-time only; the rules are ``data.augment``'s): marker dropout
+and an in-plane rotation of cloud, image and labels together.
 
-* ``marker_dropout``: that fraction of the markers (rounded, at most N - 4) is marked lost (NaN) before
-  unifying; ``unify`` interpolates from the remaining ones.
-* ``rotation_deg``: an in-plane rotation by phi ~ U[-rotation_deg, rotation_deg] (or exactly
-  ``rotation_deg`` with ``fixed_rotation``) about the face centre (the sensor-frame origin), applied to
-  the rest *and* deformed markers, so it rotates the displacement field. The labels follow:
-  ``slide_deg + phi`` (mod 360), ``axis_deg + phi`` (mod 180), ``position_px`` rotated about the image
-  centre (in millimetres, so a non-square face is handled) and ``position_region`` recomputed from it;
-  the image is rotated too (bilinear, edge pixels replicated) unless ``rotate_image=False``. Depth,
-  twist sign, shape and texture are rotation invariant. **Rule for positions leaving the image:** a
-  sample whose rotated contact centroid would fall outside the image is *not rotated* (phi = 0 for it,
-  reported in ``rotation_deg``); labels are never clamped. Markers whose rotated rest position leaves
-  the rest lattice's box are dropped (the unified frame stays the face's: its normalising box is pinned
-  to the unrotated lattice by two anchor points that carry no displacement). ``area`` is kept: a
-  contact near a corner may lose a little of its patch to that crop at non-right angles.
+A batch is built in two halves: the host half (reads, randomness, label rotation, captions, tokens:
+numpy and Python), in this process or in ``workers`` processes (``prefetch.WorkerPool``), and the
+array half (``augment.clouds`` and ``augment.images``: JAX on the default device, in this process).
+A ``prefetch.PrefetchIterator`` thread keeps ``prefetch`` batches ready.
 """
 
 from __future__ import annotations
 
-import collections
-import concurrent.futures
+import contextlib
 import dataclasses
 import functools
 import hashlib
 import math
-import multiprocessing
 import os
-import queue
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from fgcltp_jax.data import language, targets as target_rules
-from fgcltp_jax.data.labels import REGION_GRID
+from fgcltp_jax.data import augment, labels, language, targets as target_rules
+from fgcltp_jax.data.augment import AugmentConfig
+from fgcltp_jax.data.prefetch import PrefetchIterator, WorkerPool, resolve_workers
 from fgcltp_jax.data.store import Dataset, open_dataset
-from fgcltp_jax.sensor.unified import DISPLACEMENT_UNIT_MM, unify
 
 SPLITS: dict[str, int | None] = {"train": 0, "test": 1, "all": None}
 
-# Stored fields a batch reads (the heavy ones: markers and image).
-_LABEL_FIELDS = (
-    "depth", "area", "position_px", "position_valid", "position_region", "axis_deg", "axis_valid",
-    "slide_deg", "slide_valid", "twist_sign", "twist_valid", "shape", "texture", "texture_valid", "object",
-)
-_READ_FIELDS = ("markers", "image") + _LABEL_FIELDS
-_MIN_KEPT_MARKERS = 4
-_INSIDE_TOL_MM = 1e-3
-
-
-@dataclasses.dataclass(frozen=True)
-class AugmentConfig:
-    marker_dropout: float = 0.0
-    """Fraction of markers marked lost before unifying, in [0, 1)."""
-    rotation_deg: float = 0.0
-    """Maximum in-plane rotation (degrees, in [0, 180]) about the face centre."""
-    fixed_rotation: bool = False
-    """Rotate every sample by exactly ``rotation_deg`` (tests, ablations) instead of a uniform draw."""
-    rotate_image: bool = True
-    """Rotate the tactile image with the markers (keeps image, cloud and labels consistent)."""
-
-    def __post_init__(self):
-        if not 0.0 <= float(self.marker_dropout) < 1.0:
-            raise ValueError(f"marker_dropout must lie in [0, 1), got {self.marker_dropout!r}")
-        if not 0.0 <= float(self.rotation_deg) <= 180.0:
-            raise ValueError(f"rotation_deg must lie in [0, 180], got {self.rotation_deg!r}")
-
-    @property
-    def rotates(self) -> bool:
-        return float(self.rotation_deg) > 0.0
+STORED_LABELS: tuple[str, ...] = labels.LABEL_FIELDS + ("object",)
+"""The stored fields a batch passes through: the labels and the object id."""
+BATCH_LABELS: tuple[str, ...] = STORED_LABELS + ("index", "targets", "target_valid")
+"""Every label key of a batch: the stored ones, the global sample index and the regression targets."""
+_READ_FIELDS = ("markers", "image") + STORED_LABELS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,164 +140,22 @@ def caption_hash(text: str) -> int:
     return int.from_bytes(hashlib.blake2b(text.encode("utf-8"), digest_size=8).digest(), "little", signed=True)
 
 
-# ------------------------------------------------------------------------------------------- jitted parts
-
-
-@functools.lru_cache(maxsize=16)
-def _points_fn(displacement_channels: bool) -> Callable:
-    """jit(vmap(rotate + drop + unify)); jax.jit keeps one compiled program per batch shape."""
-
-    def one(rest, markers, keep, angle, anchors, box_lo, box_hi):
-        c, s = jnp.cos(angle), jnp.sin(angle)
-        rot = jnp.array([[c, -s], [s, c]], jnp.float32)
-
-        def rotate(p):
-            return jnp.concatenate([p[:, :2] @ rot.T, p[:, 2:]], axis=-1)
-
-        rest_r, deformed_r = rotate(rest), rotate(markers)
-        inside = jnp.all((rest_r[:, :2] >= box_lo - _INSIDE_TOL_MM) & (rest_r[:, :2] <= box_hi + _INSIDE_TOL_MM), axis=-1)
-        rest_r = jnp.where(inside[:, None], rest_r, jnp.nan)
-        deformed_r = jnp.where((inside & keep)[:, None], deformed_r, jnp.nan)
-        # The anchors pin the normalising box to the unrotated lattice; NaN deformed: never interpolated from.
-        rest_all = jnp.concatenate([rest_r, anchors], axis=0)
-        deformed_all = jnp.concatenate([deformed_r, jnp.full_like(anchors, jnp.nan)], axis=0)
-        cloud = unify(rest_all, deformed_all)
-        if displacement_channels:
-            return jnp.concatenate([cloud.points, cloud.displacement / DISPLACEMENT_UNIT_MM], axis=-1)
-        return cloud.points
-
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, None)))
-
-
-@functools.lru_cache(maxsize=16)
-def _image_fn(image_size: tuple[int, int], face: tuple[float, float]) -> Callable:
-    """jit(vmap(rotate one uint8 image by ``angle`` about its centre)), bilinear, edges replicated."""
-    h, w = image_size
-    fx, fy = face
-    u = (np.arange(w) + 0.5) * fx / w - 0.5 * fx
-    v = 0.5 * fy - (np.arange(h) + 0.5) * fy / h
-    xx, yy = np.meshgrid(u, v)
-    pix = jnp.asarray(np.stack([xx, yy], axis=-1), jnp.float32)  # (H, W, 2) pixel centres, mm
-
-    def one(image, angle):
-        img = image.astype(jnp.float32) / 255.0
-        c, s = jnp.cos(angle), jnp.sin(angle)
-        # source of output point p' is R^T p'
-        sx = c * pix[..., 0] + s * pix[..., 1]
-        sy = -s * pix[..., 0] + c * pix[..., 1]
-        col = jnp.clip((sx / fx + 0.5) * w - 0.5, 0.0, w - 1.0)
-        row = jnp.clip((0.5 - sy / fy) * h - 0.5, 0.0, h - 1.0)
-        c0 = jnp.clip(jnp.floor(col), 0, w - 2).astype(jnp.int32)
-        r0 = jnp.clip(jnp.floor(row), 0, h - 2).astype(jnp.int32)
-        tc = (col - c0)[..., None]
-        tr = (row - r0)[..., None]
-        top = img[r0, c0] * (1 - tc) + img[r0, c0 + 1] * tc
-        bottom = img[r0 + 1, c0] * (1 - tc) + img[r0 + 1, c0 + 1] * tc
-        out = jnp.clip(top * (1 - tr) + bottom * tr, 0.0, 1.0)
-        return jnp.where(angle == 0.0, img, out)
-
-    return jax.jit(jax.vmap(one))
-
-
-# --------------------------------------------------------------------------------------------- prefetch
-
-
-def _worker(make_iter: Callable[[], Iterator], q: queue.Queue, stop: threading.Event) -> None:
-    def put(item) -> bool:
-        while not stop.is_set():
-            try:
-                q.put(item, timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    try:
-        it = make_iter()
-        try:
-            for batch in it:
-                if not put(("item", batch)):
-                    return
-        finally:
-            close = getattr(it, "close", None)
-            if close is not None:
-                close()
-        put(("end", None))
-    except BaseException as e:  # noqa: BLE001 - handed to the consumer, which re-raises it
-        put(("error", e))
-
-
-class PrefetchIterator(Iterator[dict[str, np.ndarray]]):
-    """Runs ``make_iter()`` in a daemon thread, ``depth`` items ahead through a bounded queue.
-
-    An exception in the worker is re-raised by ``__next__``. ``close()`` (also on ``with`` exit and on
-    garbage collection) stops and joins the thread. The worker holds no reference to this object, so
-    dropping the iterator is enough to end it.
-    """
-
-    def __init__(self, make_iter: Callable[[], Iterator], depth: int):
-        self._queue: queue.Queue = queue.Queue(maxsize=max(1, int(depth)))
-        self._stop = threading.Event()
-        self._done = False
-        self._thread = threading.Thread(
-            target=_worker, args=(make_iter, self._queue, self._stop), name="TactileLoader-prefetch", daemon=True
-        )
-        self._thread.start()
-
-    def __iter__(self) -> PrefetchIterator:
-        return self
-
-    def __next__(self) -> dict[str, np.ndarray]:
-        if self._done:
-            raise StopIteration
-        while True:
-            try:
-                kind, payload = self._queue.get(timeout=0.1)
-                break
-            except queue.Empty:
-                if not self._thread.is_alive() and self._queue.empty():
-                    self.close()
-                    raise RuntimeError("TactileLoader prefetch thread died without a result") from None
-        if kind == "item":
-            return payload
-        self.close()
-        if kind == "error":
-            raise payload
-        raise StopIteration
-
-    def close(self, timeout: float = 60.0) -> None:
-        self._done = True
-        self._stop.set()
-        while True:  # free the worker if it is blocked on a full queue
-            try:
-                self._queue.get_nowait()
-            except queue.Empty:
-                break
-        if self._thread.is_alive() and self._thread is not threading.current_thread():
-            self._thread.join(timeout)
-
-    def __enter__(self) -> PrefetchIterator:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 - interpreter shutdown
-            pass
-
-
-# ----------------------------------------------------------------------------------------------- loader
-
-
 class TactileLoader:
-    """Batches of unified clouds, images, tokenised captions and targets from a dataset (module notes)."""
+    """Batches of unified clouds, images, tokenised captions and targets from a dataset (module notes).
+
+    ``tokenizer`` encodes the captions (``encode_batch(texts, max_length)``, e.g.
+    ``text.tokenizer.TextTokenizer``); it is required unless ``config.captions`` is False."""
 
     def __init__(self, dataset_or_root: Dataset | str | os.PathLike, config: LoaderConfig = LoaderConfig(), tokenizer=None):
+        if config.captions and tokenizer is None:
+            raise ValueError(
+                "a loader with captions needs a tokenizer: pass tokenizer= (e.g. "
+                "fgcltp_jax.text.tokenizer.TextTokenizer.from_pretrained(), the MiniLM tower's), "
+                "or set captions=False"
+            )
         self.dataset = dataset_or_root if isinstance(dataset_or_root, Dataset) else open_dataset(dataset_or_root)
         self.config = config
+        self.tokenizer = tokenizer
         ds = self.dataset
         names = {f.name for f in ds.fields}
         missing = [f for f in _READ_FIELDS + ("split",) if f not in names]
@@ -338,19 +163,16 @@ class TactileLoader:
             raise ValueError(f"{ds.root}: dataset lacks field(s) {missing} the loader reads")
         md = ds.metadata
         try:
-            self.rest = np.asarray(md["marker_rest"], np.float32)
+            rest = np.asarray(md["marker_rest"], np.float32)
             profile = md["profile"]
             self.image_size: tuple[int, int] = (int(profile["image_size"][0]), int(profile["image_size"][1]))
             grid, cell = profile["grid"], float(profile["cell_size"])
         except (KeyError, TypeError, IndexError) as e:
             raise ValueError(f"{ds.root}: metadata lacks marker_rest / profile ({type(e).__name__}: {e})") from None
         self.face: tuple[float, float] = (int(grid[1]) * cell, int(grid[0]) * cell)  # (x width, y height) mm
-        if self.rest.ndim != 2 or self.rest.shape[1] != 3:
-            raise ValueError(f"{ds.root}: marker_rest has shape {self.rest.shape}, expected (N, 3)")
-        self.num_markers = self.rest.shape[0]
-        self._box_lo = self.rest[:, :2].min(axis=0)
-        self._box_hi = self.rest[:, :2].max(axis=0)
-        self._anchors = np.array([[*self._box_lo, 0.0], [*self._box_hi, 0.0]], np.float32)
+        if rest.ndim != 2 or rest.shape[1] != 3:
+            raise ValueError(f"{ds.root}: marker_rest has shape {rest.shape}, expected (N, 3)")
+        self.lattice = augment.Lattice.from_rest(rest)
 
         # Shard offsets and the split field, one shard at a time (only the small split column is read).
         counts, splits = [], []
@@ -373,21 +195,18 @@ class TactileLoader:
             )
         self.indices = selected
         self._read_lock = threading.Lock()  # the store's shard cache is not thread-safe
-        self._tokenizer = tokenizer
-        if config.captions:
-            self.tokenizer  # noqa: B018  (load it now: a missing tokenizer fails here, not mid-epoch)
-        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self._pool: WorkerPool | None = None
 
     # -- sizes
 
     @property
-    def tokenizer(self):
-        """The caption tokenizer (the installed MiniLM's unless one was given), loaded on first use."""
-        if self._tokenizer is None:
-            from fgcltp_jax.text.tokenizer import TextTokenizer
+    def rest(self) -> np.ndarray:
+        """The rest marker lattice (N, 3) mm (the dataset's ``marker_rest``)."""
+        return self.lattice.rest
 
-            self._tokenizer = TextTokenizer.from_pretrained()
-        return self._tokenizer
+    @property
+    def num_markers(self) -> int:
+        return self.lattice.num_markers
 
     @property
     def num_samples(self) -> int:
@@ -433,52 +252,50 @@ class TactileLoader:
         pool = self._worker_pool()
         if pool is None:
             for step in steps:
-                yield self._build_batch(order[step * b:(step + 1) * b], epoch)
+                yield self.batch(order[step * b:(step + 1) * b], epoch)
             return
-        # Keep two batches a worker in flight and hand them out in order.
-        window: collections.deque = collections.deque()
-        try:
-            for step in steps:
-                window.append(pool.submit(_host_batch_in_worker, order[step * b:(step + 1) * b], epoch))
-                if len(window) >= 2 * self._num_workers:
-                    yield self._finish_batch(window.popleft().result())
-            while window:
-                yield self._finish_batch(window.popleft().result())
-        finally:
-            for future in window:
-                future.cancel()
+        with contextlib.closing(pool.map((order[step * b:(step + 1) * b], epoch) for step in steps)) as host_halves:
+            for host in host_halves:
+                yield self._finish_batch(host)
 
-    @property
-    def _num_workers(self) -> int:
-        n = self.config.workers
-        return max((os.cpu_count() or 3) - 2, 1) if n == -1 else n
-
-    def _worker_pool(self) -> concurrent.futures.ProcessPoolExecutor | None:
+    def _worker_pool(self) -> WorkerPool | None:
         """The batch-building processes, started on first use and kept until ``close``."""
-        if self._num_workers == 0:
+        processes = resolve_workers(self.config.workers)
+        if processes == 0:
             return None
         if self._pool is None:
             config = dataclasses.replace(self.config, workers=0, prefetch=0)
-            self._pool = concurrent.futures.ProcessPoolExecutor(
-                self._num_workers,
-                mp_context=multiprocessing.get_context("spawn"),
-                initializer=_init_worker,
-                initargs=(str(self.dataset.root), config, self._tokenizer if not config.captions else self.tokenizer),
-            )
+            self._pool = WorkerPool(processes, functools.partial(_host_batch_builder, str(self.dataset.root), config, self.tokenizer))
         return self._pool
 
     def close(self) -> None:
         """Stop the batch-building processes, if any (a later epoch starts them again)."""
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool.close()
             self._pool = None
 
-    def __del__(self):
-        pool = getattr(self, "_pool", None)
-        if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
-
     # -- one batch
+
+    def batch(self, indices, epoch: int = 0) -> dict[str, np.ndarray]:
+        """The batch of global sample ``indices`` (any of the dataset's, in this order) as ``epoch``
+        builds them: the same paraphrases and augmentation as in ``epoch(epoch)``."""
+        idx = self._check_indices(indices)
+        return self._finish_batch(self._host_batch(idx, int(epoch)))
+
+    def captions(self, indices, epoch: int = 0) -> list[str]:
+        """The caption texts of global sample ``indices`` as ``epoch`` would give them (for inspection)."""
+        idx = self._check_indices(indices)
+        raw = self._read(idx)
+        para, angle, _ = self._sample_randomness(idx, epoch)
+        augment.rotate_labels(raw, angle, self.image_size, self.face)
+        return self._captions(raw, idx, para)
+
+    def _check_indices(self, indices) -> np.ndarray:
+        idx = np.asarray(indices, np.int64).reshape(-1)
+        total = int(self._offsets[-1])
+        if idx.size and (idx.min() < 0 or idx.max() >= total):
+            raise IndexError(f"{self.dataset.root}: sample indices must lie in [0, {total}), got {idx.min()}..{idx.max()}")
+        return idx
 
     def _read(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """The stored fields of global indices ``idx`` (batch order), gathered shard by shard."""
@@ -500,7 +317,7 @@ class TactileLoader:
         """(paraphrase index (B,), rotation rad (B,), kept markers (B, N)) from (seed, epoch, index)."""
         cfg, aug = self.config, self.config.augment
         n = self.num_markers
-        n_drop = min(int(round(aug.marker_dropout * n)), n - _MIN_KEPT_MARKERS)
+        n_drop = aug.dropped_markers(n)
         para = np.zeros(idx.size, np.int64)
         angle = np.zeros(idx.size, np.float64)
         keep = np.ones((idx.size, n), bool)
@@ -509,50 +326,16 @@ class TactileLoader:
             k = int(rng.integers(cfg.num_paraphrases))
             u = float(rng.uniform(-1.0, 1.0))
             para[i] = k if cfg.paraphrases else 0
-            if aug.rotates:
-                angle[i] = np.deg2rad(aug.rotation_deg if aug.fixed_rotation else aug.rotation_deg * u)
+            angle[i] = aug.rotation_rad(u)
             if n_drop > 0:
                 keep[i, rng.choice(n, n_drop, replace=False)] = False
         return para, angle, keep
-
-    def _rotate_labels(self, raw: dict[str, np.ndarray], angle: np.ndarray) -> np.ndarray:
-        """Rotate the position / axis / slide labels of ``raw`` in place; returns the angles applied
-        (0 where the rotated centroid would leave the image: such samples are not rotated)."""
-        h, w = self.image_size
-        fx, fy = self.face
-        pos = raw["position_px"].astype(np.float64)
-        valid = raw["position_valid"].astype(bool)
-        x = (pos[:, 0] / w - 0.5) * fx
-        y = (0.5 - pos[:, 1] / h) * fy
-        c, s = np.cos(angle), np.sin(angle)
-        u_new = ((c * x - s * y) / fx + 0.5) * w
-        v_new = (0.5 - (s * x + c * y) / fy) * h
-        inside = (u_new >= 0) & (u_new <= w) & (v_new >= 0) & (v_new <= h)
-        angle = np.where(valid & ~inside, 0.0, angle)
-        turned = angle != 0.0
-        if not turned.any():
-            return angle
-        deg = np.rad2deg(angle)
-        move = turned & valid
-        new_pos = np.stack([u_new, v_new], axis=-1)
-        raw["position_px"] = np.where(move[:, None], new_pos, pos).astype(np.float32)
-        col = np.clip(np.floor(u_new / w * REGION_GRID), 0, REGION_GRID - 1)
-        row = np.clip(np.floor(v_new / h * REGION_GRID), 0, REGION_GRID - 1)
-        region = (row * REGION_GRID + col).astype(np.int8)
-        raw["position_region"] = np.where(move, region, raw["position_region"]).astype(np.int8)
-        for key, period in (("slide_deg", 360.0), ("axis_deg", 180.0)):
-            old = raw[key].astype(np.float64)
-            new = np.mod(old + deg, period)
-            new = np.where(new >= period, 0.0, new)
-            ok = raw[key.replace("_deg", "_valid")].astype(bool)
-            raw[key] = np.where(turned & ok, new, old).astype(np.float32)
-        return angle
 
     def _captions(self, raw: dict[str, np.ndarray], idx: np.ndarray, para: np.ndarray) -> list[str]:
         cfg = self.config
         texts = []
         for i, index in enumerate(idx.tolist()):
-            record = {k: raw[k][i] for k in language.REQUIRED_KEYS}
+            record = {k: raw[k][i] for k in labels.LABEL_FIELDS}
             if cfg.paraphrases:
                 pool_seed = int(cfg.seed) * 1_000_003 + int(index)
                 texts.append(language.describe_sample(
@@ -568,7 +351,7 @@ class TactileLoader:
         cfg = self.config
         raw = self._read(idx)
         para, angle, keep = self._sample_randomness(idx, epoch)
-        angle = self._rotate_labels(raw, angle)
+        angle = augment.rotate_labels(raw, angle, self.image_size, self.face)
         tgt, valid = target_rules.targets_from_labels(raw, self.image_size)
         batch: dict[str, np.ndarray] = {"targets": tgt, "target_valid": valid}
         if cfg.captions:
@@ -579,7 +362,7 @@ class TactileLoader:
                 attention_mask=np.asarray(tokens["attention_mask"], np.int32),
                 caption_id=np.array([caption_hash(t) for t in texts], np.int64),
             )
-        for key in _LABEL_FIELDS:
+        for key in STORED_LABELS:
             batch[key] = np.ascontiguousarray(raw[key])
         batch["index"] = idx.astype(np.int64)
         batch["rotation_deg"] = np.rad2deg(angle).astype(np.float32)
@@ -590,42 +373,17 @@ class TactileLoader:
         """The array half: rotate, drop and unify the marker clouds, rotate the images. JAX on the
         default device, in the process that trains: the cloud's k-nearest search is cheap on an
         accelerator and was most of a batch's cost on CPU cores (docs/results.md)."""
-        cfg, aug = self.config, self.config.augment
+        cfg = self.config
         batch = dict(batch)
         markers, keep, angle, image_u8 = (batch.pop(k) for k in ("_markers", "_keep", "_angle", "_image"))
-        points = _points_fn(bool(cfg.displacement_channels))(self.rest, markers, keep, angle, self._anchors, self._box_lo, self._box_hi)
-        if aug.rotates and aug.rotate_image and np.any(angle != 0.0):
-            image = np.asarray(_image_fn(self.image_size, self.face)(image_u8, angle))
-        else:
-            image = image_u8.astype(np.float32) * np.float32(1.0 / 255.0)
-        return {"points": np.asarray(points, np.float32), "image": image, **batch}
-
-    def _build_batch(self, idx: np.ndarray, epoch: int) -> dict[str, np.ndarray]:
-        return self._finish_batch(self._host_batch(idx, epoch))
-
-    def captions(self, indices, epoch: int = 0) -> list[str]:
-        """The caption texts of global sample ``indices`` as ``epoch`` would give them (for inspection)."""
-        idx = np.asarray(indices, np.int64).reshape(-1)
-        raw = self._read(idx)
-        para, angle, _ = self._sample_randomness(idx, epoch)
-        self._rotate_labels(raw, angle)
-        return self._captions(raw, idx, para)
+        points = augment.clouds(self.lattice, markers, keep, angle, cfg.displacement_channels)
+        image = augment.images(image_u8, angle, cfg.augment, self.image_size, self.face)
+        return {"points": points, "image": image, **batch}
 
 
-__all__ = ["AugmentConfig", "LoaderConfig", "PrefetchIterator", "TactileLoader", "caption_hash", "SPLITS"]
+def _host_batch_builder(root: str, config: LoaderConfig, tokenizer):
+    """In a worker process: a loader of ``root`` and its host-half function (``prefetch.WorkerPool``)."""
+    return TactileLoader(root, config, tokenizer=tokenizer)._host_batch
 
 
-# ------------------------------------------------------------------------------------- worker processes
-_WORKER_LOADER: TactileLoader | None = None
-
-
-def _init_worker(root: str, config: LoaderConfig, tokenizer) -> None:
-    from fgcltp_jax.data.host_worker import init_host_worker
-
-    init_host_worker()
-    global _WORKER_LOADER
-    _WORKER_LOADER = TactileLoader(root, config, tokenizer=tokenizer)
-
-
-def _host_batch_in_worker(idx: np.ndarray, epoch: int) -> dict[str, np.ndarray]:
-    return _WORKER_LOADER._host_batch(idx, epoch)
+__all__ = ["BATCH_LABELS", "LoaderConfig", "SPLITS", "STORED_LABELS", "TactileLoader", "caption_hash"]

@@ -9,7 +9,7 @@ file           content
 ``.txt/.csv``  N rows of 3 numbers, whitespace or comma separated (``#`` comments and blank lines skipped)
 Tac3D block    text with blocks under ``---name---`` headers (``3D_Positions``, ``3D_Displacements``,
                ``3D_Forces``, ``3D_ResultantForce``, ``3D_ResultantMoment``), as written by the Tac3D SDK
-               (``/work/shared/real/tac3d/rest_frame_HDL1.txt``); detected by its headers, any suffix
+               (such as ``rest_frame_HDL1.txt`` of the Tac3D sensor); detected by its headers, any suffix
 ============== =========================================================================================
 
 * ``load_cloud(path)`` -> (N, 3): the cloud (for a Tac3D file, its current ``3D_Positions``).

@@ -33,13 +33,19 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from fgcltp_jax.data.labels import LABEL_FIELDS
+
 REGRESSION_TARGETS: tuple[str, ...] = (
     "depth", "area", "pos_x", "pos_y", "axis_cos", "axis_sin", "slide_cos", "slide_sin",
 )
 NUM_TARGETS = len(REGRESSION_TARGETS)
 DEPTH_SCALE_MM = 4.0
 
-# Which label mask validates each target (None: always valid).
+# Which label each target encodes, and which label mask validates it (None: always valid).
+TARGET_SOURCES: dict[str, str] = {
+    "depth": "depth", "area": "area", "pos_x": "position_px", "pos_y": "position_px",
+    "axis_cos": "axis_deg", "axis_sin": "axis_deg", "slide_cos": "slide_deg", "slide_sin": "slide_deg",
+}
 TARGET_MASKS: dict[str, str | None] = {
     "depth": None, "area": None,
     "pos_x": "position_valid", "pos_y": "position_valid",
@@ -48,7 +54,10 @@ TARGET_MASKS: dict[str, str | None] = {
 }
 TARGET_INDEX: dict[str, int] = {name: i for i, name in enumerate(REGRESSION_TARGETS)}
 
-_REQUIRED = ("depth", "area", "position_px", "position_valid", "axis_deg", "axis_valid", "slide_deg", "slide_valid")
+_READS = {*TARGET_SOURCES.values(), *(m for m in TARGET_MASKS.values() if m is not None)}
+assert _READS <= set(LABEL_FIELDS), f"targets read fields that are no labels: {_READS - set(LABEL_FIELDS)}"
+REQUIRED_LABELS: tuple[str, ...] = tuple(f for f in LABEL_FIELDS if f in _READS)
+"""The label fields the targets are made of (``labels.LABEL_FIELDS`` order)."""
 
 
 def _image_hw(image_size: Sequence[int]) -> tuple[float, float]:
@@ -64,7 +73,7 @@ def targets_from_labels(batch: Mapping[str, np.ndarray], image_size: Sequence[in
     ``batch`` holds at least ``depth``, ``area`` (B,), ``position_px`` (B, 2), ``axis_deg``,
     ``slide_deg`` (B,) and the masks ``position_valid``, ``axis_valid``, ``slide_valid`` (B,).
     """
-    missing = [k for k in _REQUIRED if k not in batch]
+    missing = [k for k in REQUIRED_LABELS if k not in batch]
     if missing:
         raise KeyError(f"targets_from_labels: missing label field(s) {missing}")
     h, w = _image_hw(image_size)

@@ -88,7 +88,7 @@ def _values(kind: str) -> list[float]:
 
 def slot_values(style: str) -> dict[str, list]:
     """The candidate values of every slot in ``style`` (before merging equal captions)."""
-    language._check_style(style)
+    language.check_style(style)
     out: dict[str, list] = {
         "depth": _values("depth"),
         "area": _values("area"),

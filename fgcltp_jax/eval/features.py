@@ -1,8 +1,9 @@
 """Frozen-encoder features of a dataset split, computed once, batched and jitted.
 
 A run's model and parameters come from ``train.restore(workdir)``; ``eval_loader`` reads a split the
-way the run saw it (its caption style and point channels), and ``extract`` runs the frozen tactile tower (and, for zero-shot, the text tower) over a loader and
-returns the features with every label field the loader passes through.
+way the run saw it (its caption style and point channels), and ``extract`` runs the frozen tactile
+tower over a loader and returns the features with every label key of its batches
+(``loader.BATCH_LABELS``).
 """
 
 from __future__ import annotations
@@ -14,28 +15,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader
+from fgcltp_jax.data.augment import AugmentConfig
+from fgcltp_jax.data.loader import BATCH_LABELS, LoaderConfig, TactileLoader
 from fgcltp_jax.models.fgcltp import FGCLTP
 from fgcltp_jax.train.runs import PretrainConfig
 
-LABEL_FIELDS = (
-    "depth", "area", "position_px", "position_valid", "position_region", "axis_deg", "axis_valid", "slide_deg",
-    "slide_valid", "twist_sign", "twist_valid", "shape", "texture", "texture_valid", "object", "index",
-    "targets", "target_valid",
-)
-
-
-def eval_loader(config: PretrainConfig, data: str, split: str, batch_size: int = 64, **changes) -> TactileLoader:
+def eval_loader(config: PretrainConfig, data: str, split: str, batch_size: int = 64, tokenizer=None, **changes) -> TactileLoader:
     """A deterministic, unshuffled, unaugmented loader of ``split`` with the run's caption style and
-    no captions (features need none; ``captions=True`` in ``changes`` brings them back). It builds
-    batches in the run's ``loader_workers`` processes (the same batches, sooner)."""
+    no captions (features need none; ``captions=True`` in ``changes`` brings them back, with a
+    ``tokenizer``). It builds batches in the run's ``loader_workers`` processes (the same batches,
+    sooner)."""
     loader_config = LoaderConfig(
         batch_size=batch_size, split=split, seed=config.seed, shuffle=False, drop_last=False,
         caption_style=config.model.caption_style, paraphrases=False, captions=False,
         displacement_channels=config.model.displacement_channels, augment=AugmentConfig(),
         workers=config.loader_workers,
     )
-    return TactileLoader(data, dataclasses.replace(loader_config, **changes))
+    return TactileLoader(data, dataclasses.replace(loader_config, **changes), tokenizer=tokenizer)
 
 
 @functools.lru_cache(maxsize=8)
@@ -51,7 +47,7 @@ def extract(model: FGCLTP, params, loader: TactileLoader) -> dict[str, np.ndarra
         for batch in loader.epoch(0):
             inputs = {k: jnp.asarray(batch[k]) for k in ("points", "image") if k in batch}
             chunks["features"].append(encode(params, inputs))  # fetched at the end: the device runs ahead
-            for name in LABEL_FIELDS:
+            for name in BATCH_LABELS:
                 if name in batch:
                     chunks.setdefault(name, []).append(np.asarray(batch[name]))
     finally:

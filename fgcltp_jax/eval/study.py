@@ -101,14 +101,16 @@ def _path(config: PaperConfig, name: str) -> Path:
     return config.out / "eval" / f"{name}.json"
 
 
+def _done(config: PaperConfig, variant: str, name: str, evaluators) -> bool:
+    if name != variant:
+        return _path(config, name).exists()
+    return not missing_from(_path(config, name), [e.name for e in evaluators])
+
+
 def _pending(config: PaperConfig, variant: str) -> bool:
     """Whether a stage of ``variant`` still needs its trained encoder. Once its evaluations are written
     the checkpoints can go: a run resumed elsewhere from the ``eval/`` JSON files alone trains nothing again."""
-    for name, evaluators in stages(config, variant):
-        path = _path(config, name)
-        if missing_from(path, [e.name for e in evaluators]) if name == variant else not path.exists():
-            return True
-    return False
+    return not all(_done(config, variant, name, evaluators) for name, evaluators in stages(config, variant))
 
 
 def evaluate(config: PaperConfig, variant: str, features: FeatureCache, results: dict) -> None:

@@ -49,8 +49,6 @@ DEPTH_REPRESENTATIVE_MM = (0.2, 0.8, 1.7, 3.0)
 AREA_REPRESENTATIVE = (0.01, 0.04, 0.10, 0.30)
 POSITION_THIRDS = (0.15, 0.5, 0.85)
 PROMPT_LENGTH = 32
-_LABEL_FIELDS = ("depth", "area", "position_valid", "position_region", "slide_deg", "slide_valid", "twist_sign",
-                 "twist_valid", "shape", "texture", "texture_valid")
 
 
 def _tok(kind: str, v: float) -> str:
@@ -62,12 +60,12 @@ def _fmt(kind: str, v: float) -> str:
 
 
 def _with_area(a: str) -> str:
-    return f"An object with {language._article(a)} {a} contact area."
+    return f"An object with {language.article(a)} {a} contact area."
 
 
 def prompts(style: str) -> dict[str, list[str]]:
     """Per task, one prompt per class (the order of ``labels.classes``' class names)."""
-    language._check_style(style)
+    language.check_style(style)
     out: dict[str, list[str]] = {}
     if style == "tokens":
         out["depth"] = [f"An object, pressed {_tok('depth', v)}." for v in DEPTH_REPRESENTATIVE_MM]
@@ -83,11 +81,11 @@ def prompts(style: str) -> dict[str, list[str]]:
         out["depth"] = [f"An object, pressed {adv}." for _, _, adv in language.DEPTH_CUTS]
         out["area"] = [_with_area(w) for _, w in language.AREA_CUTS]
         out["position"] = [f"An object, pressed at the {w}." for w in language.REGION_WORDS]
-        out["slide"] = [f"An object sliding {language._SLIDE_PHRASES[w]}." for w in language.SLIDE_WORDS]
+        out["slide"] = [f"An object sliding {language.SLIDE_PHRASES[w]}." for w in language.SLIDE_WORDS]
     out["twist"] = [f"An object twisting {w}." for w in labels.TWIST_CLASSES]
-    out["shape"] = [f"{language._cap(language._np(language.SHAPE_WORDS[s] + ' object'))}." for s in vocab.SHAPE_CLASSES]
+    out["shape"] = [f"{language.upper_first(language.with_article(language.SHAPE_WORDS[s] + ' object'))}." for s in vocab.SHAPE_CLASSES]
     out["texture"] = [
-        f"{language._cap(language._np(language.TEXTURE_WORDS[t] + ' object'))}." if language.TEXTURE_WORDS[t] else "An object."
+        f"{language.upper_first(language.with_article(language.TEXTURE_WORDS[t] + ' object'))}." if language.TEXTURE_WORDS[t] else "An object."
         for t in vocab.TEXTURE_CLASSES
     ]
     return out
@@ -141,10 +139,10 @@ def zero_shot(model: FGCLTP, params, loader, tokenizer, style: str | None = None
     table = prompts(style)
     names = [t for t in TASKS for _ in table[t]]
     text = embed_texts(model, params, tokenizer, [p for t in TASKS for p in table[t]])
-    touch, fields = [], {k: [] for k in _LABEL_FIELDS}
+    touch, fields = [], {k: [] for k in labels.LABEL_FIELDS}
     for batch in loader.epoch(0):
         touch.append(embed_touches(model, params, batch))
-        for k in _LABEL_FIELDS:
+        for k in labels.LABEL_FIELDS:
             fields[k].append(np.asarray(batch[k]))
     touch = np.concatenate(touch)
     sample = {k: np.concatenate(v) for k, v in fields.items()}

@@ -1,10 +1,10 @@
-"""JAX's persistent compilation cache, switched on by the experiment scripts (not by the library).
+"""JAX's persistent compilation cache, switched on where a job starts (the experiment scripts, the study's run).
 
-A train step of the base towers is slow to compile on a GPU (docs/results.md). ``experiments.paper``
-compiles the same step for ``fgcltp`` and ``fgcltp_notoken`` (the same shapes), and every resumed
+A train step of the base towers is slow to compile on a GPU (docs/results.md). The paper's study
+(``eval.study``) compiles the same step for ``fgcltp`` and ``fgcltp_notoken`` (the same shapes), and every resumed
 run of a time-sliced job compiles it again; with the cache on, those compiles are read from disk.
 The cache is process-wide JAX configuration, so it is set where a process starts (the scripts'
-``main``), never inside ``train``.
+``main``, ``eval.study.run``), never inside ``train``.
 """
 
 from __future__ import annotations

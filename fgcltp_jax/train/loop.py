@@ -20,8 +20,10 @@ import optax
 from flax import struct
 from tqdm import tqdm
 
-from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader
+from fgcltp_jax.data.augment import AugmentConfig
+from fgcltp_jax.data.loader import LoaderConfig, TactileLoader
 from fgcltp_jax.data.targets import NUM_TARGETS
+from fgcltp_jax.text.tokenizer import TextTokenizer
 from fgcltp_jax.train import losses, sharding
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.interrupt import DeferredInterrupt
@@ -161,6 +163,9 @@ def build(config: PretrainConfig, sample_batch: dict):
 
 
 def loader_for(config: PretrainConfig, split: str = "train", tokenizer=None) -> TactileLoader:
+    """The loader of ``split`` as the run trains on it (shuffled and augmented only for "train"); the
+    captions are tokenised by ``tokenizer`` (default: ``TextTokenizer.from_pretrained()``, the
+    installed MiniLM's WordPiece and the numeric tokens, which both text towers read)."""
     loader_config = LoaderConfig(
         batch_size=config.batch_size,
         split=split,
@@ -172,7 +177,7 @@ def loader_for(config: PretrainConfig, split: str = "train", tokenizer=None) -> 
         augment=config.augment if split == "train" else AugmentConfig(),
         workers=config.loader_workers if split == "train" else 0,
     )
-    return TactileLoader(config.data, loader_config, tokenizer=tokenizer)
+    return TactileLoader(config.data, loader_config, tokenizer=tokenizer or TextTokenizer.from_pretrained())
 
 
 def _record(config: PretrainConfig) -> dict:
