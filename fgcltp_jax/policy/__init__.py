@@ -1,0 +1,1 @@
+"""3D-TLA and its baselines: tactile-language-action policies trained on the scenes' demonstrations."""

@@ -1,0 +1,303 @@
+"""The policies' training data: a task's demonstrations, its split, the frozen touch features, and the
+per-method windows and chunks as index arithmetic that runs inside the jitted step.
+
+* Split by the manifest's seeds: 0-149 train, 150-165 validation. Normalisers see training episodes
+  only (their active steps).
+* Frames (e, t) are drawn uniformly over the active steps of the training episodes.
+* A chunk of H actions starting at step s takes steps s, s+1, ... clamped into [0, L-1] (L: the
+  episode's length), so targets past the end repeat the last action; ``is_pad`` marks them (ACT).
+  3D-TLA and ACT start at t; DP starts at its oldest frame, t-1 (Diffusion Policy's sampler), and
+  executes from index 1. DP's frames (t-1, t) are clamped at 0, so t = 0 repeats.
+* Every gather indexes one episode's own (T, ...) rows, so no window or chunk crosses episodes.
+* Depth stays uint8 on the device and becomes ``u8 / 255``; the encoders apply
+  ``vision.preprocess_depth`` (quantise, then [-1, 1]) themselves.
+* Touch: each pad's markers -> the unified cloud on the profile's rest lattice (with the displacement
+  channels the encoder's run trained with) -> frozen ``FGCLTP.encode``: (E, T, 2, F), computed once per
+  (encoder run, demo folder) and cached (:class:`TouchCache`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from fgcltp_jax.data.augment import Lattice, cloud_kernel
+from fgcltp_jax.envs import demos as demo_files
+from fgcltp_jax.io_utils import atomic_path
+from fgcltp_jax.policy.normalize import Normalizer, fit
+from fgcltp_jax.sensor.profiles import get_profile
+
+TRAIN_SEEDS = range(0, 150)
+VAL_SEEDS = range(150, 166)
+METHODS = ("tla", "dp", "act", "dp_t", "act_t")
+NORMALIZER_KIND = {"tla": "quantile", "dp": "minmax", "dp_t": "minmax", "act": "meanstd", "act_t": "meanstd"}
+NUM_PADS = 2
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TaskDemos:
+    """One task's demonstrations, E episodes of horizon T (arrays as stored, memory-mapped)."""
+
+    root: Path
+    manifest: dict
+    markers: np.ndarray  # (E, T, 2, N, 3) float16 mm
+    image: np.ndarray  # (E, T, H, W) uint8 depth
+    proprio: np.ndarray  # (E, T, P) float32
+    action: np.ndarray  # (E, T, A) float32
+    length: np.ndarray  # (E,) int32 active steps (a prefix of each episode)
+
+    @property
+    def task(self) -> str:
+        return self.manifest["task"]
+
+    @property
+    def instruction(self) -> str:
+        return self.manifest["instruction"]
+
+    @property
+    def seeds(self) -> np.ndarray:
+        return np.asarray(self.manifest["seeds"], np.int64)
+
+
+def load_task_demos(root: str | Path, task: str | None = None) -> TaskDemos:
+    """The demonstrations in ``root`` (a task's folder, or its parent when ``task`` is given);
+    a foreign schema, another task or a gap in ``active`` is a clear error."""
+    root = Path(root)
+    if task is not None and not (root / "manifest.json").exists() and (root / task / "manifest.json").exists():
+        root = root / task
+    manifest, arrays = demo_files.load(root)
+    if task is not None and manifest["task"] != task:
+        raise ValueError(f"{root} holds demonstrations of task {manifest['task']!r}, not {task!r}")
+    active = np.asarray(arrays["active"], bool)
+    length = active.sum(axis=1).astype(np.int32)
+    if not np.array_equal(active, np.arange(active.shape[1]) < length[:, None]):
+        raise ValueError(f"{root}: 'active' is not a prefix of every episode")
+    if (length == 0).any():
+        raise ValueError(f"{root}: episodes {np.flatnonzero(length == 0).tolist()} have no active step")
+    return TaskDemos(root, manifest, arrays["tactile_markers"], arrays["image"], arrays["proprio"], arrays["action"], length)
+
+
+def split_episodes(seeds, train=TRAIN_SEEDS, val=VAL_SEEDS) -> tuple[np.ndarray, np.ndarray]:
+    """Episode indices (into the manifest's order) of the training and the validation seeds."""
+    seeds = np.asarray(seeds)
+    train_idx = np.flatnonzero(np.isin(seeds, np.asarray(train)))
+    val_idx = np.flatnonzero(np.isin(seeds, np.asarray(val)))
+    if train_idx.size == 0:
+        raise ValueError(f"no episode has a training seed ({train.start}-{train.stop - 1}); seeds are {seeds.tolist()}")
+    return train_idx, val_idx
+
+
+def active_rows(x: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """The active steps of ``x`` (E, T, D) stacked: (sum(length), D)."""
+    return np.concatenate([np.asarray(x[e, :n], np.float32) for e, n in enumerate(length)])
+
+
+def fit_normalizers(demos: TaskDemos, episodes: np.ndarray, kind: str) -> dict[str, Normalizer]:
+    """``{"action", "proprio"}`` normalisers of ``kind`` over the active steps of ``episodes``."""
+    length = demos.length[episodes]
+    return {name: fit(active_rows(getattr(demos, name)[episodes], length), kind) for name in ("action", "proprio")}
+
+
+def normalizers_to_json(normalizers: dict[str, Normalizer]) -> str:
+    return json.dumps({k: v.to_dict() for k, v in normalizers.items()}, indent=1)
+
+
+def normalizers_from_json(text: str) -> dict[str, Normalizer]:
+    return {k: Normalizer.from_dict(v) for k, v in json.loads(text).items()}
+
+
+# ------------------------------------------------------------------------------ index arithmetic
+
+
+def frame_table(length: np.ndarray) -> np.ndarray:
+    """(sum(length), 2) int32 rows (episode, step) of every active step of episodes with ``length`` (E,)."""
+    e = np.repeat(np.arange(len(length)), length)
+    t = np.concatenate([np.arange(n) for n in length])
+    return np.stack([e, t], axis=-1).astype(np.int32)
+
+
+def chunk_index(t: jax.Array, length: jax.Array, horizon: int, start: int = 0) -> tuple[jax.Array, jax.Array]:
+    """Steps ``t + start + [0, H)`` (..., H) clamped into [0, length - 1], and ``is_pad`` (..., H): True
+    past the episode's end. ``t``, ``length``: (...,) int."""
+    steps = jnp.asarray(t)[..., None] + start + jnp.arange(horizon)
+    last = jnp.asarray(length)[..., None] - 1
+    return jnp.clip(steps, 0, last), steps > last
+
+
+def window_index(t: jax.Array, frames: int) -> jax.Array:
+    """The observation frames ``t - frames + 1 .. t`` (..., frames), clamped at 0 (t = 0 repeats)."""
+    return jnp.maximum(jnp.asarray(t)[..., None] - (frames - 1) + jnp.arange(frames), 0)
+
+
+def stored_depth(image_u8: jax.Array) -> jax.Array:
+    """Stored uint8 depth -> float32 in [0, 1], what the encoders take (they quantise and map it)."""
+    return image_u8.astype(jnp.float32) / 255.0
+
+
+# ------------------------------------------------------------------------------ device data
+
+
+@struct.dataclass
+class PolicyData:
+    """A method's training episodes on the device (E episodes, horizon T), normalised."""
+
+    frames: jax.Array  # (M, 2) int32 (episode, step) of every active step
+    length: jax.Array  # (E,) int32
+    image: jax.Array  # (E, T, H, W) uint8
+    proprio: jax.Array  # (E, T, P) float32, normalised
+    action: jax.Array  # (E, T, A) float32, normalised
+    touch: jax.Array | None  # (E, T, 2, F) float32, or None without touch
+    instruction_ids: jax.Array | None  # (L,) int32 (3D-TLA)
+    instruction_mask: jax.Array | None  # (L,) int32
+
+
+def policy_data(demos: TaskDemos, episodes: np.ndarray, normalizers: dict[str, Normalizer], touch: np.ndarray | None = None,
+                instruction: tuple[np.ndarray, np.ndarray] | None = None) -> PolicyData:
+    """``episodes`` of ``demos`` as :class:`PolicyData`; ``touch`` (E_all, T, 2, F) is sliced alike."""
+    length = demos.length[episodes]
+    return PolicyData(
+        frames=jnp.asarray(frame_table(length)),
+        length=jnp.asarray(length),
+        image=jnp.asarray(np.asarray(demos.image[episodes])),
+        proprio=jnp.asarray(normalizers["proprio"].encode(np.asarray(demos.proprio[episodes], np.float32))),
+        action=jnp.asarray(normalizers["action"].encode(np.asarray(demos.action[episodes], np.float32))),
+        touch=None if touch is None else jnp.asarray(np.asarray(touch, np.float32)[episodes]),
+        instruction_ids=None if instruction is None else jnp.asarray(instruction[0], jnp.int32),
+        instruction_mask=None if instruction is None else jnp.asarray(instruction[1], jnp.int32),
+    )
+
+
+def sample_frames(data: PolicyData, key: jax.Array, batch: int) -> tuple[jax.Array, jax.Array]:
+    """(episode (B,), step (B,)) drawn uniformly over the active steps."""
+    rows = data.frames[jax.random.randint(key, (batch,), 0, data.frames.shape[0])]
+    return rows[:, 0], rows[:, 1]
+
+
+def _obs(data: PolicyData, rows: jax.Array, steps: jax.Array) -> dict:
+    """The observation dict of the policies (``tla.py``) at ``data[rows, steps]``: image in [0, 1],
+    proprio, and touch when the data has it."""
+    obs = {"image": stored_depth(data.image[rows, steps]), "proprio": data.proprio[rows, steps]}
+    if data.touch is not None:
+        obs["touch"] = data.touch[rows, steps]
+    return obs
+
+
+def tla_batch(data: PolicyData, e: jax.Array, t: jax.Array, horizon: int) -> tuple[dict, jax.Array]:
+    """3D-TLA's frame t and its chunk from t: (obs: image (B, H, W), proprio (B, P), touch (B, 2, F),
+    instruction_ids and _mask (B, L); actions (B, horizon, A))."""
+    steps, _ = chunk_index(t, data.length[e], horizon)
+    b = e.shape[0]
+    obs = _obs(data, e, t)
+    obs["instruction_ids"] = jnp.broadcast_to(data.instruction_ids, (b, data.instruction_ids.shape[0]))
+    obs["instruction_mask"] = jnp.broadcast_to(data.instruction_mask, (b, data.instruction_mask.shape[0]))
+    return obs, data.action[e[:, None], steps]
+
+
+def dp_batch(data: PolicyData, e: jax.Array, t: jax.Array, obs_horizon: int, horizon: int) -> tuple[dict, jax.Array]:
+    """DP's frames (t-1, t) and its chunk from t-1: (obs: image (B, To, H, W), proprio (B, To, P),
+    touch (B, To, 2, F); actions (B, horizon, A))."""
+    frames = window_index(t, obs_horizon)
+    steps, _ = chunk_index(t, data.length[e], horizon, start=-(obs_horizon - 1))
+    return _obs(data, e[:, None], frames), data.action[e[:, None], steps]
+
+
+def act_batch(data: PolicyData, e: jax.Array, t: jax.Array, chunk: int) -> tuple[dict, jax.Array, jax.Array]:
+    """ACT's frame t and its chunk from t: (obs: image (B, H, W), proprio (B, P), touch (B, 2, F);
+    actions (B, chunk, A); is_pad (B, chunk))."""
+    steps, is_pad = chunk_index(t, data.length[e], chunk)
+    return _obs(data, e, t), data.action[e[:, None], steps], is_pad
+
+
+# ------------------------------------------------------------------------------ touch features
+
+
+def rest_lattice(profile: str = "dmtac") -> np.ndarray:
+    """(N, 3) rest marker positions (mm) of the pads' sensor profile."""
+    return np.asarray(get_profile(profile).marker_rest(), np.float32)
+
+
+def touch_features(encoder_workdir: str | Path, markers: np.ndarray, profile: str = "dmtac", batch: int = 512) -> np.ndarray:
+    """Frozen FG-CLTP features (..., 2, F) float32 of pad markers (..., 2, N, 3) mm, e.g. (E, T, 2, F)."""
+    from fgcltp_jax.models.fgcltp import FGCLTP
+    from fgcltp_jax.train.runs import restore
+
+    model, params, config = restore(encoder_workdir)
+    if "tactile" not in config.model.modalities:
+        raise ValueError(f"{encoder_workdir} is a {config.model.variant!r} run: it has no point tower to encode markers")
+    lattice = Lattice.from_rest(rest_lattice(profile))
+    kernel = cloud_kernel(bool(config.model.displacement_channels))
+    n = lattice.num_markers
+    if markers.shape[-2:] != (n, 3) or markers.shape[-3] != NUM_PADS:
+        raise ValueError(f"markers must be (..., {NUM_PADS}, {n}, 3) for profile {profile!r}, got {markers.shape}")
+
+    @jax.jit
+    def encode(params, m):
+        points = kernel(lattice.rest, m, jnp.ones(m.shape[:2], bool), jnp.zeros(m.shape[0]), lattice.anchors,
+                        lattice.box_lo, lattice.box_hi)
+        return model.apply({"params": params}, {"points": points}, method=FGCLTP.encode)
+
+    flat = np.asarray(markers).reshape(-1, n, 3)
+    out = []
+    for i in range(0, flat.shape[0], batch):
+        part = np.asarray(flat[i:i + batch], np.float32)
+        # A short last batch is padded, so that one compile serves every batch.
+        padded = np.concatenate([part, np.repeat(part[-1:], batch - len(part), 0)]) if len(part) < batch else part
+        out.append(np.asarray(encode(params, padded))[: len(part)])
+    features = np.concatenate(out).reshape(*markers.shape[:-2], -1)
+    if not np.isfinite(features).all():
+        raise ValueError(f"non-finite touch features from {encoder_workdir}")
+    return features
+
+
+def _encoder_stamp(encoder_workdir: Path) -> dict:
+    from fgcltp_jax.train.checkpoints import Checkpointer
+
+    checkpointer = Checkpointer(encoder_workdir / "checkpoints", create=False)
+    try:
+        step = checkpointer.latest_step()
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint in {encoder_workdir / 'checkpoints'}: train the encoder first")
+        return {"step": int(step), "config": checkpointer.restore_record(step)["config"]}
+    finally:
+        checkpointer.close()
+
+
+class TouchCache:
+    """Touch features on disk, one ``.npy`` per (encoder run at its latest step, demo folder)."""
+
+    def __init__(self, directory: str | Path):
+        self.directory = Path(directory)
+
+    def path(self, encoder_workdir: str | Path, demos: TaskDemos) -> Path:
+        encoder = Path(encoder_workdir).resolve()
+        key = {"encoder": str(encoder), **_encoder_stamp(encoder), "demos": str(demos.root.resolve()), "manifest": demos.manifest}
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        return self.directory / f"{demos.task}-{digest}.npy"
+
+    def get(self, encoder_workdir: str | Path, demos: TaskDemos) -> np.ndarray:
+        """(E, T, 2, F) float32: read from the cache, else computed and written atomically."""
+        path = self.path(encoder_workdir, demos)
+        if path.exists():
+            features = np.load(path)
+            if features.shape[:3] != demos.markers.shape[:3]:
+                raise ValueError(f"{path} holds {features.shape}, the demos need {demos.markers.shape[:3]} + (F,)")
+            return features
+        features = touch_features(encoder_workdir, demos.markers, profile=demos.manifest.get("profile", "dmtac"))
+        with atomic_path(path) as tmp:
+            np.save(tmp, features)
+        return features
+
+
+__all__ = [
+    "TRAIN_SEEDS", "VAL_SEEDS", "METHODS", "NORMALIZER_KIND", "TaskDemos", "load_task_demos", "split_episodes",
+    "active_rows", "fit_normalizers", "normalizers_to_json", "normalizers_from_json", "frame_table", "chunk_index",
+    "window_index", "stored_depth", "PolicyData", "policy_data", "sample_frames", "tla_batch", "dp_batch", "act_batch",
+    "rest_lattice", "touch_features", "TouchCache",
+]

@@ -1,0 +1,487 @@
+"""Training 3D-TLA, DP and ACT (and DP+T, ACT+T) on a task's demonstrations, all seeds in one program.
+
+The N seeds of a method train as one vmapped, jitted step: params, optimizer state, EMA and the data
+key carry a leading seed axis (each seed its own init and batch order), the episodes live on the device
+(``data.PolicyData``) and each step gathers its batch from its seed's key. The host only calls the step
+and, every ``log_every`` steps, reads the losses back.
+
+What trains (freezing is ``train.optim`` rules over the tree ``{"params": ..., ["lora": ...]}``):
+
+* 3D-TLA stage 1: the depth encoder, touch and state projectors and the action expert (with its action
+  and time MLPs); MiniLM's embedding block and layers are frozen; FG-CLTP is not in the tree at all
+  (its features are inputs). Stage 2 starts from stage 1's checkpoint and adds LoRA on the MiniLM
+  kernels (``policy.lora``, merged before apply); LoRA and the stage-1 set train, base weights stay.
+* DP / DP+T: everything, with an EMA of the weights that inference uses.
+* ACT / ACT+T: everything; loss = L1 over non-padded steps + ``kl_weight`` KL.
+
+Each seed's run folder ``OUT/runs/<task>/<method>/seed<k>/`` (3D-TLA: ``.../stage<s>/``) holds
+``config.json``, ``normalizer.json``, ``metrics.jsonl`` and ``checkpoints/``; a rerun resumes there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from fgcltp_jax import cli
+from fgcltp_jax.io_utils import atomic_path
+from fgcltp_jax.policy import act_loss, diffusion, flow, lora
+from fgcltp_jax.policy.act import ACT, ACTConfig
+from fgcltp_jax.policy.data import (
+    METHODS, NORMALIZER_KIND, PolicyData, TaskDemos, act_batch, dp_batch, fit_normalizers, normalizers_from_json,
+    normalizers_to_json, policy_data, sample_frames, split_episodes, tla_batch,
+)
+from fgcltp_jax.policy.dp import DiffusionPolicy, DPConfig
+from fgcltp_jax.policy.normalize import Normalizer
+from fgcltp_jax.policy.tla import TLA, TLAConfig, with_minilm
+from fgcltp_jax.train.checkpoints import Checkpointer
+from fgcltp_jax.train.metrics import MetricsWriter
+from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, count_params, make_optimizer, trainable_mask
+
+TLA_FROZEN = (r"params/language/.*", r"params/transformer/backbone/.*")
+"""MiniLM's embedding block and base layers: frozen in both 3D-TLA stages."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyTrainConfig:
+    """One method's training; :func:`preset` gives the issue's settings per method and size."""
+
+    method: str = "tla"
+    task: str = "insert_tube"
+    seeds: tuple[int, ...] = (0, 1, 2)
+    stage: int = 1
+    """3D-TLA: 1 (backbone frozen) or 2 (LoRA on the backbone, from stage 1); 1 for the others."""
+    steps: int = 5_000
+    batch_size: int = 64
+    peak_lr: float = 1e-4
+    warmup_steps: int = 500
+    end_lr_ratio: float = 0.1
+    """Cosine floor as a fraction of ``peak_lr``; with no warm-up, 1.0 is a constant rate."""
+    b1: float = 0.9
+    b2: float = 0.95
+    eps: float = 1e-8
+    weight_decay: float = 1e-10
+    grad_clip: float | None = 1.0
+    ema: bool = False
+    kl_weight: float = 10.0
+    lora_rank: int = 16
+    lora_alpha: float = 16.0
+    pretrained_text: bool = True
+    """3D-TLA: start language and backbone from the installed MiniLM (else random: tiny sizes)."""
+    tla: TLAConfig = TLAConfig()
+    dp: DPConfig = DPConfig()
+    act: ACTConfig = ACTConfig()
+    log_every: int = 50
+    checkpoint_every: int = 1_000
+    keep_checkpoints: int = 2
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose from {METHODS}")
+        if self.stage not in ((1, 2) if self.method == "tla" else (1,)):
+            raise ValueError(f"{self.method} has no stage {self.stage}")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must be distinct and at least one, got {self.seeds}")
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError(f"steps and batch_size must be positive, got {self.steps}, {self.batch_size}")
+
+    @property
+    def family(self) -> str:
+        return self.method.removesuffix("_t")
+
+    @property
+    def use_touch(self) -> bool:
+        return self.tla.use_touch if self.method == "tla" else self.method.endswith("_t")
+
+    def model_config(self, touch_dim: int | None = None):
+        """The network's config, touch switched by the method and its width taken from the features."""
+        if self.family == "tla":
+            return self.tla if touch_dim is None else dataclasses.replace(self.tla, touch_dim=touch_dim)
+        return dataclasses.replace(self.dp if self.family == "dp" else self.act, use_touch=self.use_touch)
+
+
+def _tiny_models() -> dict:
+    trunk = (8, 8, 16)
+    return dict(
+        tla=TLAConfig.tiny(), pretrained_text=False,
+        dp=DPConfig(keypoints=8, image_features=16, touch_features=8, down_dims=(16, 32, 32), step_embed_dim=16, trunk_channels=trunk),
+        act=ACTConfig(width=32, heads=2, ff_dim=64, encoder_layers=1, decoder_layers=1, vae_layers=1, latent_dim=4, trunk_channels=trunk),
+    )
+
+
+def preset(method: str, stage: int = 1, size: str = "full", **changes) -> PolicyTrainConfig:
+    """The issue's settings of ``method`` (``size``: ``full``, or ``cpu-small``: tiny networks, few steps)."""
+    family = method.removesuffix("_t")
+    if family == "tla":
+        base = dict(stage=stage) if stage == 1 else dict(stage=2, steps=20_000, warmup_steps=1_000, peak_lr=2.5e-5)
+    elif family == "dp":
+        base = dict(steps=50_000, b1=0.95, b2=0.999, weight_decay=1e-6, end_lr_ratio=0.0, grad_clip=None, ema=True)
+    elif family == "act":
+        base = dict(steps=40_000, batch_size=8, peak_lr=1e-5, warmup_steps=0, end_lr_ratio=1.0, b2=0.999, weight_decay=1e-4, grad_clip=10.0)
+    else:
+        raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
+    if size == "cpu-small":
+        base.update(_tiny_models(), steps=300 if stage == 1 else 100, warmup_steps=0 if family == "act" else 20,
+                    batch_size=8 if family == "act" else 16, log_every=10, checkpoint_every=100)
+    elif size != "full":
+        raise ValueError(f"unknown size {size!r}; choose from ('full', 'cpu-small')")
+    return PolicyTrainConfig(method=method, **{**base, **changes})
+
+
+def optimizer_config(config: PolicyTrainConfig) -> OptimizerConfig:
+    warmup = min(config.warmup_steps, config.steps - 1)
+    schedule = ScheduleConfig(peak_lr=config.peak_lr, warmup_steps=warmup, total_steps=config.steps, end_lr_ratio=config.end_lr_ratio)
+    return OptimizerConfig(schedule=schedule, weight_decay=config.weight_decay, b1=config.b1, b2=config.b2, eps=config.eps,
+                           grad_clip_norm=config.grad_clip, frozen_rules=TLA_FROZEN if config.family == "tla" else ())
+
+
+def run_dir(out: str | Path, config: PolicyTrainConfig, seed: int) -> Path:
+    path = Path(out) / "runs" / config.task / config.method / f"seed{seed}"
+    return path / f"stage{config.stage}" if config.method == "tla" else path
+
+
+def make_model(config: PolicyTrainConfig, touch_dim: int | None = None):
+    c = config.model_config(touch_dim)
+    return {"tla": TLA, "dp": DiffusionPolicy, "act": ACT}[config.family](c)
+
+
+def instruction_tokens(text: str, config: TLAConfig, tokenizer=None) -> tuple[np.ndarray, np.ndarray]:
+    """(ids (L,), mask (L,)) int32 of the instruction, L = ``config.instruction_length``."""
+    if tokenizer is None:
+        from fgcltp_jax.text.tokenizer import TextTokenizer
+
+        tokenizer = TextTokenizer.from_pretrained()
+    enc = tokenizer.encode_batch([text], max_length=config.instruction_length)
+    ids, mask = enc["input_ids"][0], enc["attention_mask"][0]
+    if ids.max() >= config.vocab_size + config.num_numeric:
+        raise ValueError(f"token id {ids.max()} is past the TLA vocabulary ({config.vocab_size} + {config.num_numeric})")
+    return ids, mask
+
+
+# ------------------------------------------------------------------------------ parameters
+
+
+def merged(config: PolicyTrainConfig, tree: dict) -> dict:
+    """The network params of a tree ``{"params", ["lora"]}``: LoRA, if any, merged into the backbone."""
+    params = tree["params"]
+    if "lora" not in tree:
+        return params
+    transformer = params["transformer"]
+    backbone = lora.merge(transformer["backbone"], tree["lora"], config.lora_alpha, config.lora_rank)
+    return {**params, "transformer": {**transformer, "backbone": backbone}}
+
+
+def inference_params(config: PolicyTrainConfig, state: dict) -> dict:
+    """The network params to act with from one seed's train state: DP's EMA, 3D-TLA's LoRA merged."""
+    return merged(config, state["ema"] if config.ema else state["params"])
+
+
+def trainable_count(config: PolicyTrainConfig, tree: dict) -> int:
+    """Scalars that train in ``tree`` (``{"params", ["lora"]}``) under this config's freezing rules."""
+    return count_params(tree, trainable_mask(tree, optimizer_config(config)))
+
+
+def _example_inputs(config: PolicyTrainConfig, data: PolicyData) -> tuple:
+    """One-sample inputs for ``init`` from the data's shapes."""
+    e, t = jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32)
+    c = config.model_config()
+    if config.family == "dp":
+        obs, actions = dp_batch(data, e, t, c.obs_horizon, c.horizon)
+        return obs, actions, jnp.zeros(1, jnp.int32)
+    return (act_batch(data, e, t, c.chunk)[0],)
+
+
+def _stage1_params(config: PolicyTrainConfig, out: Path, seed: int) -> dict:
+    """The finished stage-1 TLA params of ``seed``."""
+    stage1 = dataclasses.replace(config, stage=1)
+    directory = run_dir(out, stage1, seed) / "checkpoints"
+    checkpointer = Checkpointer(directory, create=False)
+    try:
+        step = checkpointer.latest_step()
+        if step is None:
+            raise FileNotFoundError(f"no stage-1 checkpoint in {directory}: train stage 1 first")
+        state, record = checkpointer.restore(step)
+    finally:
+        checkpointer.close()
+    _check_record(record, stage1, directory)
+    if step != record["config"]["steps"]:
+        raise ValueError(f"{directory} stopped at step {step} of {record['config']['steps']}: finish stage 1 first")
+    return state["params"]["params"]
+
+
+def _touch_dim(data: PolicyData) -> int | None:
+    return None if data.touch is None else data.touch.shape[-1]
+
+
+def _static(config: PolicyTrainConfig) -> PolicyTrainConfig:
+    """``config`` with the fields that do not change the compiled programs normalised, so that runs
+    differing only in them (other seeds, logging, checkpoints) share one compile."""
+    return dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), log_every=1, checkpoint_every=1, keep_checkpoints=1)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _init_params(config: PolicyTrainConfig, keys: jax.Array, data: PolicyData) -> dict:
+    """Network params (S, ...) from keys (S, 2)."""
+    model = make_model(config, _touch_dim(data))
+    if config.family == "tla":
+        return jax.vmap(model.init_params)(keys)
+    inputs = _example_inputs(config, data)
+    return jax.vmap(lambda k: model.init(k, *inputs)["params"])(keys)
+
+
+def _init_trees(config: PolicyTrainConfig, data: PolicyData, out: Path) -> dict:
+    """``{"params": (S, ...), ["lora": (S, ...)]}``, one init per seed."""
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in config.seeds])
+    if config.family == "tla" and config.stage == 2:
+        stacked = [_stage1_params(config, out, s) for s in config.seeds]
+        params = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *stacked)
+        lora_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
+        adapters = jax.vmap(lambda k, b: lora.init(k, b, config.lora_rank))(lora_keys, params["transformer"]["backbone"])
+        return {"params": params, "lora": adapters}
+    params = _init_params(_static(config), keys, data)
+    if config.family == "tla" and config.pretrained_text:
+        from fgcltp_jax.models.text_minilm import load_minilm
+
+        one = with_minilm(jax.tree.map(lambda x: x[0], params), load_minilm()[1])
+        seeds = len(config.seeds)
+        shared = jax.tree.map(lambda x: jnp.broadcast_to(x, (seeds,) + x.shape), (one["language"], one["transformer"]["backbone"]))
+        params = {**params, "language": shared[0], "transformer": {**params["transformer"], "backbone": shared[1]}}
+    return {"params": params}
+
+
+# ------------------------------------------------------------------------------ the step
+
+
+def loss_fn(config: PolicyTrainConfig, model, tree: dict, data: PolicyData, key: jax.Array) -> tuple[jax.Array, dict]:
+    """One seed's scalar loss and metrics on a batch drawn from ``data`` with ``key``."""
+    k_frames, k_noise, k_time, k_drop = jax.random.split(key, 4)
+    b = config.batch_size
+    e, t = sample_frames(data, k_frames, b)
+    c = model.config
+    if config.family == "tla":
+        obs, actions = tla_batch(data, e, t, c.horizon)
+        noise = jax.random.normal(k_noise, actions.shape)
+        time = flow.sample_time(k_time, (b,))
+        x_t, _ = flow.interpolate(noise, actions, time)
+        v = model.velocity(merged(config, tree), obs, x_t, time)
+        loss = flow.flow_loss(v, noise, actions)
+        return loss, {"loss": loss}
+    if config.family == "dp":
+        obs, actions = dp_batch(data, e, t, c.obs_horizon, c.horizon)
+        noise = jax.random.normal(k_noise, actions.shape)
+        steps = diffusion.sample_timesteps(k_time, (b,))
+        eps = model.apply({"params": tree["params"]}, obs, diffusion.add_noise(actions, noise, steps), steps)
+        loss = diffusion.epsilon_loss(eps, noise)
+        return loss, {"loss": loss}
+    obs, actions, is_pad = act_batch(data, e, t, c.chunk)
+    pred, mu, logvar = model.apply({"params": tree["params"]}, obs, actions, is_pad, deterministic=False,
+                                   rngs={"latent": k_noise, "dropout": k_drop})
+    l1 = act_loss.l1_chunk_loss(pred, actions, is_pad)
+    kl = act_loss.kl_divergence(mu, logvar)
+    loss = l1 + config.kl_weight * kl
+    return loss, {"loss": loss, "l1": l1, "kl": kl}
+
+
+def _one_step(config: PolicyTrainConfig, state: dict, data: PolicyData) -> tuple[dict, dict]:
+    """One seed's optimizer step; model and optimizer are rebuilt from the (static) config and the
+    tree's paths, so the compiled step depends on nothing else."""
+    model = make_model(config, _touch_dim(data))
+    opt_config = optimizer_config(config)
+    optimizer = make_optimizer(opt_config, state["params"])
+    trainable = trainable_mask(state["params"], opt_config)
+    key, sub = jax.random.split(state["key"])
+
+    def loss_of(tree):
+        # Frozen leaves behind stop_gradient: XLA then skips their weight gradients (known zeros).
+        tree = jax.tree.map(lambda x, train: x if train else jax.lax.stop_gradient(x), tree, trainable)
+        return loss_fn(config, model, tree, data, sub)
+
+    grads, metrics = jax.grad(loss_of, has_aux=True)(state["params"])
+    updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
+    params = optax.apply_updates(state["params"], updates)
+    new = {"step": state["step"] + 1, "params": params, "opt_state": opt_state, "key": key}
+    if "ema" in state:
+        new["ema"] = diffusion.ema_update(state["ema"], params, state["step"])
+    return new, {**metrics, "grad_norm": optax.tree.norm(grads)}
+
+
+@functools.partial(jax.jit, static_argnums=0, donate_argnums=1)
+def train_step(config: PolicyTrainConfig, state: dict, data: PolicyData) -> tuple[dict, dict]:
+    """Every seed's step at once: ``state`` (S, ...) -> (state, metrics (S,)); the data is shared."""
+    return jax.vmap(functools.partial(_one_step, config), in_axes=(0, None))(state, data)
+
+
+# ------------------------------------------------------------------------------ run folders
+
+
+def _record(config: PolicyTrainConfig) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+
+
+def _check_record(record: dict, config: PolicyTrainConfig, where: Path) -> None:
+    held = (record.get("method"), record.get("stage"))
+    if held != (config.method, config.stage):
+        raise ValueError(f"{where} holds a {held[0]} (stage {held[1]}) checkpoint, not {config.method} (stage {config.stage})")
+
+
+def _prepare(directory: Path, config: PolicyTrainConfig, normalizers: dict[str, Normalizer], start: int) -> MetricsWriter:
+    """Write config and normalisers, keep the metrics up to ``start``; a folder of another method is refused."""
+    path = directory / "config.json"
+    if path.exists():
+        _check_record(json.loads(path.read_text()), config, directory)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps({"method": config.method, "stage": config.stage, "config": _record(config)}, indent=1))
+    with atomic_path(directory / "normalizer.json") as tmp:
+        tmp.write_text(normalizers_to_json(normalizers))
+    metrics = directory / "metrics.jsonl"
+    if metrics.exists():  # lines past the checkpoint resumed from would be logged twice
+        kept = [line for line in metrics.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= start]
+        with atomic_path(metrics) as tmp:
+            tmp.write_text("".join(line + "\n" for line in kept))
+    return MetricsWriter(directory, tensorboard=False)
+
+
+def _resume(checkpointers: list[Checkpointer], state: dict, config: PolicyTrainConfig) -> tuple[dict, int]:
+    """The seeds' state at their latest common checkpoint, or ``state`` at step 0 when none has one."""
+    held = [set(c.all_steps()) for c in checkpointers]
+    if not any(held):
+        return state, 0
+    common = set.intersection(*held)
+    if not common:
+        raise ValueError(f"the seeds {config.seeds} share no checkpoint step ({[sorted(h) for h in held]}): rerun with the seeds they were trained with")
+    step = max(common)
+    restored = []
+    for i, c in enumerate(checkpointers):
+        _check_record(c.restore_record(step), config, c.directory)
+        restored.append(c.restore(step, jax.tree.map(lambda x: x[i], state))[0])
+    return jax.tree.map(lambda *x: jnp.stack(x), *restored), step
+
+
+def _last_logged(directory: Path) -> dict:
+    lines = (directory / "metrics.jsonl").read_text().splitlines()
+    return {k: v for k, v in json.loads(lines[-1]).items() if k not in ("step", "split", "time")} if lines else {}
+
+
+def check_finite(losses: np.ndarray, first_step: int, seeds: tuple[int, ...]) -> None:
+    """Raise naming the first step (and seed) whose loss is not finite; ``losses`` (K, S) from ``first_step``."""
+    bad = ~np.isfinite(losses)
+    if bad.any():
+        k, s = np.argwhere(bad)[0]
+        raise FloatingPointError(f"non-finite loss {losses[k, s]} at step {first_step + k} (seed {seeds[s]}): the run stops here")
+
+
+@dataclasses.dataclass
+class TrainResult:
+    params: list[dict]  # per seed, the inference params (EMA for DP, LoRA merged for 3D-TLA)
+    metrics: list[dict]  # per seed, the last logged metrics
+    state: dict  # the stacked train state (S, ...)
+    normalizers: dict[str, Normalizer]
+    trainable: int  # scalars trained per seed
+    step: int
+
+
+def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarray | None, out: str | Path, *,
+                tokenizer=None, stop_after: int | None = None) -> TrainResult:
+    """Train (or resume) every seed of ``config`` on ``demos``' training episodes; ``features``
+    (E, T, 2, F) are the frozen touch features (``data.TouchCache``), unused without touch.
+
+    ``stop_after``: leave after this many steps of this call without a checkpoint, as a preemption would."""
+    if demos.task != config.task:
+        raise ValueError(f"the demonstrations are of task {demos.task!r}, the config trains {config.task!r}")
+    out = Path(out)
+    train_idx, _ = split_episodes(demos.seeds)
+    normalizers = fit_normalizers(demos, train_idx, NORMALIZER_KIND[config.method])
+    touch = None
+    if config.use_touch:
+        if features is None or features.shape[:3] != (*demos.action.shape[:2], 2):
+            raise ValueError(f"{config.method} needs touch features (E, T, 2, F) for actions {demos.action.shape}")
+        touch = features
+    instruction = instruction_tokens(demos.instruction, config.tla, tokenizer) if config.family == "tla" else None
+    data = policy_data(demos, train_idx, normalizers, touch, instruction)
+
+    trees = _init_trees(config, data, out)
+    one_tree = jax.tree.map(lambda x: x[0], trees)
+    optimizer, trainable = make_optimizer(optimizer_config(config), one_tree), trainable_count(config, one_tree)
+    state = {
+        "step": jnp.zeros(len(config.seeds), jnp.int32), "params": trees, "opt_state": jax.vmap(optimizer.init)(trees),
+        "key": jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 100 + config.stage) for s in config.seeds]),
+    }
+    if config.ema:
+        state["ema"] = jax.tree.map(jnp.copy, trees)
+
+    dirs = [run_dir(out, config, s) for s in config.seeds]
+    for d in dirs:  # refuse another method's folder before touching anything
+        if (d / "config.json").exists():
+            _check_record(json.loads((d / "config.json").read_text()), config, d)
+    checkpointers = [Checkpointer(d / "checkpoints", keep=config.keep_checkpoints) for d in dirs]
+    writers = []
+    last = [{} for _ in config.seeds]
+    try:
+        state, start = _resume(checkpointers, state, config)
+        writers = [_prepare(d, config, normalizers, start) for d in dirs]
+        last = [_last_logged(d) for d in dirs]
+        static = _static(config)
+        pending, first = [], start + 1
+        for step in range(start + 1, config.steps + 1):
+            if stop_after is not None and step - start > stop_after:
+                break
+            state, metrics = train_step(static, state, data)
+            pending.append(metrics)
+            save = step % config.checkpoint_every == 0 or step == config.steps
+            if save or step % config.log_every == 0:
+                values = jax.device_get(pending)
+                check_finite(np.stack([v["loss"] for v in values]), first, config.seeds)
+                for i, writer in enumerate(writers):
+                    last[i] = {k: float(np.mean([v[k][i] for v in values])) for k in values[0]}
+                    writer.write(step, last[i])
+                pending, first = [], step + 1
+            if save:
+                record = {"method": config.method, "stage": config.stage, "step": step, "config": _record(config),
+                          "normalizers": json.loads(normalizers_to_json(normalizers))}
+                for i, c in enumerate(checkpointers):
+                    c.save(step, jax.tree.map(lambda x: x[i], state), {**record, "seed": config.seeds[i]}, {"loss": last[i]["loss"]})
+    finally:
+        for c in checkpointers:
+            c.close()
+        for w in writers:
+            w.close()
+    per_seed = [jax.tree.map(lambda x: x[i], state) for i in range(len(config.seeds))]
+    return TrainResult(
+        params=[inference_params(config, s) for s in per_seed], metrics=last, state=state, normalizers=normalizers,
+        trainable=trainable, step=int(state["step"][0]),
+    )
+
+
+def load_policy(directory: str | Path, method: str | None = None) -> tuple[Any, dict, dict[str, Normalizer], PolicyTrainConfig]:
+    """``(model, inference params, normalisers, config)`` of one seed's run folder at its latest
+    checkpoint; ``method`` given and different from the checkpoint's is an error."""
+    directory = Path(directory)
+    checkpointer = Checkpointer(directory / "checkpoints", create=False)
+    try:
+        step = checkpointer.latest_step()
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint in {directory / 'checkpoints'}")
+        state, record = checkpointer.restore(step)
+    finally:
+        checkpointer.close()
+    config = cli.from_dict(PolicyTrainConfig, record["config"])
+    if method is not None and method != record["method"]:
+        raise ValueError(f"{directory} holds a {record['method']} checkpoint, not {method}")
+    params = inference_params(config, state)
+    touch_dim = params["touch"]["ln_in"]["scale"].shape[-1] if config.family == "tla" and config.use_touch else None
+    normalizers = normalizers_from_json(json.dumps(record["normalizers"]))
+    return make_model(config, touch_dim), params, normalizers, config
+
+
+__all__ = [
+    "TLA_FROZEN", "PolicyTrainConfig", "preset", "optimizer_config", "run_dir", "make_model", "instruction_tokens",
+    "merged", "inference_params", "trainable_count", "loss_fn", "train_step", "check_finite", "TrainResult", "train_seeds", "load_policy",
+]
