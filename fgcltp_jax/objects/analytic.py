@@ -20,6 +20,13 @@ def _grid(profile: SensorProfile, center):
     return xx - center[0], yy - center[1]
 
 
+def _positive(**sizes) -> None:
+    """Sizes must be > 0 mm: a negative radius would put the surface inside the gel, not on it."""
+    for name, value in sizes.items():
+        if not value > 0:  # also refuses NaN
+            raise ValueError(f"{name} must be > 0 mm, got {value}")
+
+
 def _along_across(dx, dy, angle):
     c, s = np.cos(angle), np.sin(angle)
     return c * dx + s * dy, -s * dx + c * dy
@@ -27,6 +34,7 @@ def _along_across(dx, dy, angle):
 
 def sphere(profile: SensorProfile, radius: float, center=(0.0, 0.0)) -> np.ndarray:
     """The cap of a sphere whose lowest point touches the face at ``center``."""
+    _positive(radius=radius)
     dx, dy = _grid(profile, center)
     r2 = dx * dx + dy * dy
     inside = r2 < radius * radius
@@ -35,6 +43,7 @@ def sphere(profile: SensorProfile, radius: float, center=(0.0, 0.0)) -> np.ndarr
 
 def cylinder(profile: SensorProfile, radius: float, angle: float = 0.0, center=(0.0, 0.0), length: float = np.inf) -> np.ndarray:
     """A cylinder lying on the face, its axis through ``center`` at ``angle`` from +x, of finite ``length``."""
+    _positive(radius=radius, length=length)
     along, across = _along_across(*_grid(profile, center), angle)
     inside = (np.abs(across) < radius) & (np.abs(along) <= 0.5 * length)
     h = radius - np.sqrt(np.maximum(radius * radius - across * across, 0.0))
@@ -43,6 +52,9 @@ def cylinder(profile: SensorProfile, radius: float, angle: float = 0.0, center=(
 
 def capsule(profile: SensorProfile, radius: float, length: float, angle: float = 0.0, center=(0.0, 0.0)) -> np.ndarray:
     """A capsule (a cylinder of ``length`` with hemispherical ends) lying on the face at ``angle``."""
+    _positive(radius=radius)
+    if not length >= 0:  # length 0 is a sphere
+        raise ValueError(f"length must be >= 0 mm, got {length}")
     return np.asarray(capsule_over(grid_points(profile), radius, length, angle, jnp.asarray(center, jnp.float32)))
 
 
@@ -75,6 +87,9 @@ def box_edge(profile: SensorProfile, angle: float = 0.0, offset: float = 0.0, ti
     the side of positive ``across``. The edge is rounded with ``edge_radius`` (a real edge is never
     perfectly sharp, and a sharp one would put a singular pressure on one grid line).
     """
+    _positive(edge_radius=edge_radius)
+    if not 0 <= tilt < np.pi / 2:  # a negative tilt turns the face down into the gel
+        raise ValueError(f"tilt must lie in [0, pi/2) rad, got {tilt}")
     _, across = _along_across(*_grid(profile, (0.0, 0.0)), angle)
     across = across - offset
     slope = np.tan(tilt)
@@ -89,6 +104,7 @@ def box_edge(profile: SensorProfile, angle: float = 0.0, offset: float = 0.0, ti
 
 def flat_punch(profile: SensorProfile, radius: float, center=(0.0, 0.0)) -> np.ndarray:
     """A flat-ended cylindrical punch of ``radius`` standing on the face."""
+    _positive(radius=radius)
     dx, dy = _grid(profile, center)
     return np.where(dx * dx + dy * dy <= radius * radius, 0.0, NO_SURFACE).astype(np.float32)
 

@@ -67,6 +67,15 @@ def posed(profile: SensorProfile, height: jax.Array, motion: Motion) -> jax.Arra
     return sample(profile, height, source, outside=NO_SURFACE)
 
 
+def deepest_indentation(profile: SensorProfile, height: jax.Array, motion: Motion) -> jax.Array:
+    """() mm: how deep the rigid object reaches into the undeformed gel in one frame, the press depth
+    minus the lowest posed surface under the face (surface from beyond the face included, which a
+    slide or twist brings in). Where the object touches, the gel surface follows it, so this is the
+    indentation the sensor realises. The one rule for the gel bound (``model.check_inputs``) and the
+    commanded-depth bound of the touch planner. Pure; vmap it over frames."""
+    return motion.depth - jnp.min(posed(profile, height, motion))
+
+
 def splat(profile: SensorProfile, points: jax.Array, valid: jax.Array, margin: int = 0) -> jax.Array:
     """Height field (ny + 2m, nx + 2m) of a surface point cloud given in the sensor frame (P, 3).
 

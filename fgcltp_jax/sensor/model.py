@@ -122,6 +122,35 @@ def check_inputs(profile: SensorProfile, height, motion: Motion) -> None:
             f"height fields have batch shape {lead}, but motion has leading shape {motion.lead_shape}: "
             "its leading axes must start with the height fields' batch axes"
         )
+    # The object may not pass through the gel into the rigid backing: bound what each frame realises.
+    reach = _deepest_indentation(profile, heightfield.clean(h), motion)
+    if reach.size and reach.max() > profile.thickness:
+        at = np.unravel_index(int(np.argmax(reach)), reach.shape)
+        worst, press = float(reach[at]), float(np.broadcast_to(depth, reach.shape)[at])
+        where = f"at {tuple(int(i) for i in at)} of the batch and frame axes: " if at else ""
+        raise ValueError(
+            f"{where}indentation {worst:.4g} mm is beyond the {profile.thickness} mm gel of {profile.name!r}: the press "
+            f"depth ({press:.4g} mm) minus the lowest surface under the face ({press - worst:.4g} mm) must be at most "
+            "the gel thickness (the object would pass through the gel into its backing)"
+        )
+
+
+@functools.lru_cache(maxsize=16)
+def _reach_fn(profile: SensorProfile):
+    per_frame = jax.vmap(lambda h, m: heightfield.deepest_indentation(profile, h, m), in_axes=(None, 0))
+    return jax.jit(jax.vmap(per_frame))
+
+
+def _deepest_indentation(profile: SensorProfile, h: np.ndarray, motion: Motion) -> np.ndarray:
+    """(*B, *T) ``heightfield.deepest_indentation`` of every frame (host side, for ``check_inputs``)."""
+    lead, shape = h.shape[:-2], motion.lead_shape
+    b, t = int(np.prod(lead)), int(np.prod(shape[len(lead):]))
+    fields = {
+        name: np.broadcast_to(np.asarray(getattr(motion, name), np.float32), shape + tail).reshape((b, t) + tail)
+        for name, tail in (("depth", ()), ("slide", (2,)), ("twist", ()), ("twist_center", (2,)))
+    }
+    reach = _reach_fn(profile)(h.reshape((b,) + h.shape[-2:]).astype(np.float32), Motion(**fields))
+    return np.asarray(reach).reshape(shape)
 
 
 def default_chunk() -> int | None:
