@@ -78,3 +78,21 @@ def test_analytic_shapes_refuse_impossible_sizes(make, match):
 def test_analytic_shapes_still_accept_their_limits():
     np.testing.assert_allclose(analytic.capsule(GS2, 3.0, 0.0), analytic.sphere(GS2, 3.0), atol=1e-5)  # no length: a sphere
     assert analytic.box_edge(GS2, tilt=0.0).min() >= 0.0
+
+
+# ------------------------------------------------------------------------------- degenerate motions
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: sensor.press_slide(1.0, (1.0, 0.0), frames=4, press_frames=4),
+        lambda: sensor.press_twist(1.0, 0.1, frames=4, press_frames=4),
+        lambda: sensor.press_slide(1.0, (1.0, 0.0), frames=4, press_frames=0),
+        lambda: sensor.press(1.0, frames=0),
+    ],
+)
+def test_sequences_without_room_for_their_motion_are_refused(make):
+    with pytest.raises(ValueError, match="frames"):
+        make()
+    assert sensor.press_slide(1.0, (1.0, 0.0), frames=2, press_frames=1).lead_shape == (2,)

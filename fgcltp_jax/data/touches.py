@@ -24,7 +24,7 @@ import numpy as np
 
 from fgcltp_jax.objects import surface
 from fgcltp_jax.objects.library import TactileObject
-from fgcltp_jax.sensor.motion import Motion
+from fgcltp_jax.sensor.motion import Motion, check_sequence
 from fgcltp_jax.sensor.profiles import SensorProfile
 
 PRIMITIVES: tuple[str, ...] = ("press", "slide", "twist")
@@ -43,8 +43,7 @@ class TouchConfig:
     points: int = 49152  # surface samples per touch (about 3.5 a height-field cell for gelstereo2)
 
     def __post_init__(self):
-        if not 1 <= self.press_frames < self.frames:
-            raise ValueError(f"need 1 <= press_frames < frames, got {self.press_frames} and {self.frames}")
+        check_sequence(self.frames, self.press_frames)
         if min(self.primitive_weights) < 0 or sum(self.primitive_weights) <= 0:
             raise ValueError(f"primitive_weights must be >= 0 and not all 0, got {self.primitive_weights}")
         if not 0 < self.depth_range[0] <= self.depth_range[1]:

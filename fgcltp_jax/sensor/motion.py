@@ -41,13 +41,28 @@ class Motion:
         return tuple(self.depth.shape)
 
 
+def check_sequence(frames: int, press_frames: int | None = None) -> None:
+    """ValueError unless a sequence has a frame to press in and, with ``press_frames``, at least one
+    frame after the press for the slide or twist (else the motion asked for would be dropped)."""
+    if press_frames is None:
+        if not frames >= 1:
+            raise ValueError(f"a press needs frames >= 1, got {frames}")
+    elif not 1 <= press_frames < frames:
+        raise ValueError(
+            f"need 1 <= press_frames < frames (the frames after the press carry the slide or twist), "
+            f"got press_frames={press_frames} and frames={frames}"
+        )
+
+
 def press(depth: float, frames: int = 8) -> Motion:
     """Press from first contact to ``depth`` mm in ``frames`` equal steps (the last frame at ``depth``)."""
+    check_sequence(frames)
     return Motion.make(depth=np.linspace(depth / frames, depth, frames))
 
 
 def press_slide(depth: float, slide: tuple[float, float], frames: int = 8, press_frames: int = 4) -> Motion:
     """Press to ``depth``, then slide by ``slide`` (mm) over the remaining frames."""
+    check_sequence(frames, press_frames)
     ramp = np.linspace(1.0 / press_frames, 1.0, press_frames)
     travel = np.linspace(1.0 / (frames - press_frames), 1.0, frames - press_frames)
     depth_seq = np.concatenate([depth * ramp, np.full(frames - press_frames, depth)])
@@ -59,6 +74,7 @@ def press_twist(
     depth: float, twist: float, frames: int = 8, press_frames: int = 4, center: tuple[float, float] = (0.0, 0.0)
 ) -> Motion:
     """Press to ``depth``, then twist by ``twist`` radians about ``center`` over the remaining frames."""
+    check_sequence(frames, press_frames)
     ramp = np.linspace(1.0 / press_frames, 1.0, press_frames)
     turn = np.linspace(1.0 / (frames - press_frames), 1.0, frames - press_frames)
     depth_seq = np.concatenate([depth * ramp, np.full(frames - press_frames, depth)])
