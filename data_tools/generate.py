@@ -49,7 +49,9 @@ def run(args: GenerateArgs) -> list[Path]:
             dataset = generate(config, root, progress=progress)
             bar.update(len(dataset) - bar.n)
         seconds = time.perf_counter() - start
-        print(f"{name}: {len(dataset)} samples in {dataset.num_finished_shards} shards at {root} ({seconds:.1f} s)")
+        redrawn = int(dataset.info_totals().get("redrawn_poses", 0))
+        print(f"{name}: {len(dataset)} samples in {dataset.num_finished_shards} shards at {root} ({seconds:.1f} s; "
+              f"{redrawn} poses drawn again as too deep)")
         roots.append(root)
     return roots
 

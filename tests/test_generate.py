@@ -9,7 +9,7 @@ import pytest
 
 from fgcltp_jax.data import generate as gen
 from fgcltp_jax.data import store
-from fgcltp_jax.data.touches import TouchConfig
+from fgcltp_jax.data.touches import TouchConfig, depth_tolerance
 
 TINY = gen.GeneratorConfig(num_samples=48, touches_per_shard=4, touch=TouchConfig(points=16_384))
 
@@ -43,6 +43,16 @@ def test_samples_fields_and_labels(tiny):
     assert (ds.field("depth") >= 0).all() and (ds.field("area") <= 1).all()
     assert ds.metadata["config"]["num_samples"] == 48 and len(ds.metadata["objects"]) == 136
     ds.verify()
+
+
+def test_no_frame_deeper_than_commanded_and_the_redraws_counted(tiny):
+    _, ds = tiny
+    realised = ds.field("depth_map").astype(np.float32).reshape(len(ds), -1).max(axis=1)
+    float16 = 2e-3  # the depth map is stored as float16
+    assert (realised <= ds.field("motion_depth") + depth_tolerance(gen.get_profile(TINY.profile)) + float16).all()
+    assert ds.metadata["generator_version"] == gen.GENERATOR_VERSION == 3
+    assert [sorted(info) for info in ds.shard_info] == [["redrawn_poses"]] * TINY.num_shards
+    assert ds.info_totals()["redrawn_poses"] == sum(info["redrawn_poses"] for info in ds.shard_info)
 
 
 def test_same_seed_same_bytes_and_resume(tiny, tmp_path):

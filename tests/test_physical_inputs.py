@@ -1,13 +1,20 @@
 """Physically impossible inputs are refused or flagged, never turned into plausible-looking readings."""
 
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from fgcltp_jax import sensor
+from fgcltp_jax.data import generate as gen
+from fgcltp_jax.data.touches import TouchConfig, depth_tolerance, plan_touch
 from fgcltp_jax.objects import analytic
 from fgcltp_jax.sensor import heightfield
 
 GS2 = sensor.get_profile("gelstereo2")
+YCB = Path(__file__).resolve().parents[2] / "shared" / "meshes" / "ycb"
 
 
 def tilted_plane(profile, margin, slope):
@@ -96,3 +103,57 @@ def test_sequences_without_room_for_their_motion_are_refused(make):
     with pytest.raises(ValueError, match="frames"):
         make()
     assert sensor.press_slide(1.0, (1.0, 0.0), frames=2, press_frames=1).lead_shape == (2,)
+
+
+# ------------------------------------------------------------------------------- touches no deeper than commanded
+
+
+def object_set(name):
+    if name == "library":
+        return None
+    if not YCB.is_dir() or not any(YCB.glob("*.stl")):
+        pytest.skip(f"no YCB meshes under {YCB}")
+    return str(YCB)
+
+
+def realised_over_every_object(folder, per_object, seed=0):
+    """(commanded, realised) depths (touches, frames) of ``per_object`` slides and twists of every
+    object, planned as the generator plans them, and how many poses were drawn again."""
+    config = gen.GeneratorConfig(mesh_folder=folder, touch=TouchConfig(points=16_384, primitive_weights=(0.0, 1.0, 1.0)))
+    objects = gen.load_objects(config)
+    planned = []
+    for obj_id, obj in enumerate(objects):
+        for k in range(per_object):
+            rng = np.random.default_rng([seed, obj_id, k])
+            planned.append((obj_id, plan_touch(obj, GS2, config.touch, rng), 0, rng))
+    planned, heights, redrawn = gen._planned_heights(config, planned)
+    motions = jax.tree.map(lambda *x: np.stack(x), *[p[1].motion for p in planned])
+    # Measured here from the posed height fields themselves, not by the planner's helpers.
+    lowest = jax.jit(jax.vmap(jax.vmap(lambda h, m: jnp.min(heightfield.posed(GS2, h, m)), in_axes=(None, 0))))(heights, motions)
+    return np.asarray(motions.depth), np.asarray(motions.depth) - np.asarray(lowest), redrawn
+
+
+def check_no_touch_too_deep(folder, per_object):
+    commanded, realised, redrawn = realised_over_every_object(folder, per_object)
+    excess = realised - commanded
+    worst = np.unravel_index(np.argmax(excess), excess.shape)
+    assert excess.max() <= depth_tolerance(GS2), f"touch {worst}: {realised[worst]:.3f} mm realised at {commanded[worst]:.3f} commanded"
+    assert realised.max() < GS2.thickness
+    return redrawn
+
+
+@pytest.mark.parametrize("objects", ["library", "ycb"])
+def test_no_touch_indents_deeper_than_commanded(objects):
+    redrawn = check_no_touch_too_deep(object_set(objects), per_object=2)
+    assert redrawn > 0  # the sample has poses that dragged low surface under the face, and redrew them
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("objects", ["library", "ycb"])
+def test_no_touch_indents_deeper_than_commanded_many(objects):
+    check_no_touch_too_deep(object_set(objects), per_object=8)
+
+
+def test_the_tolerance_leaves_the_gel_untouched():
+    for profile in sensor.PROFILES.values():
+        assert profile.max_depth + depth_tolerance(profile) < profile.thickness, profile.name

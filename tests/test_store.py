@@ -308,3 +308,12 @@ def test_cli(ds_root):
         capture_output=True, text=True, check=False,
     )
     assert out.returncode == 1 and "label.npy" in out.stderr
+
+
+def test_shard_info_is_kept_and_summed(tmp_path):
+    ds = write(tmp_path / "ds", lambda i: (make_shard(i), {"redrawn": i, "note": "x"}))
+    assert ds.shard_info == [{"redrawn": 0, "note": "x"}, {"redrawn": 1, "note": "x"}, {"redrawn": 2, "note": "x"}]
+    assert ds.info_totals() == {"redrawn": 3}
+    assert write(tmp_path / "plain").shard_info == [{}, {}, {}]
+    with pytest.raises(ValueError, match="info must be a dict"):
+        write(tmp_path / "bad", lambda i: (make_shard(i), 3))

@@ -19,13 +19,14 @@ import numpy as np
 
 from fgcltp_jax.data import labels as label_rules
 from fgcltp_jax.data import store, vocab
-from fgcltp_jax.data.touches import PRIMITIVES, TouchConfig, plan_touch, surface_in_sensor_frame
+from fgcltp_jax.data.touches import PRIMITIVES, TouchConfig, plan_touch, realised_depth, surface_in_sensor_frame, too_deep
 from fgcltp_jax.objects import surface
 from fgcltp_jax.objects.library import TactileObject, build_library
 from fgcltp_jax.sensor import heightfield, model, real_proxy
 from fgcltp_jax.sensor.profiles import SensorProfile, get_profile
 
-GENERATOR_VERSION = 2  # 2: surface points drawn in JAX (objects.surface), stratified
+GENERATOR_VERSION = 3  # 2: surface points drawn in JAX (objects.surface), stratified; 3: too-deep poses redrawn
+MAX_DRAWS = 100  # poses tried per touch before giving up on an object (a press never goes too deep)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,15 +130,31 @@ def _device_table(mesh_folder: str | None) -> surface.SurfaceTable:
 
 
 @functools.lru_cache(maxsize=8)
-def _simulate_fn(profile: SensorProfile, touch: TouchConfig, proxy: bool = False):
-    """Jitted: B planned touches -> their readings and labels, (B, T, ...), in the stored dtypes
-    (converted on the device: the images come back as uint8, a quarter of the float32 bytes)."""
+def _heights_fn(profile: SensorProfile, touch: TouchConfig):
+    """Jitted: B planned touches -> their height fields (B, rows, cols), margin included, and the
+    indentation each frame realises over them (B, T), which the planner checks against the command."""
     margin = touch.margin_cells(profile)
     radius = touch.sample_radius(profile)
 
     def one_touch(table, obj, contact, frame, offset, seed, motions):
         points = surface_in_sensor_frame(table, obj, contact, frame, offset, seed, radius, touch.points)
         height = heightfield.splat(profile, points, jnp.ones(points.shape[0], bool), margin)
+        return height, realised_depth(profile, height, motions)
+
+    def run(table, obj, contact, frame, offset, seed, motions):
+        chunk = model.default_chunk()
+        touches = None if chunk is None else max(1, chunk // motions.depth.shape[1])
+        return model.chunked(lambda a: one_touch(table, *a), (obj, contact, frame, offset, seed, motions), touches)
+
+    return jax.jit(run)
+
+
+@functools.lru_cache(maxsize=8)
+def _simulate_fn(profile: SensorProfile, touch: TouchConfig, proxy: bool = False):
+    """Jitted: B touches' height fields and motions -> their readings and labels, (B, T, ...), in the
+    stored dtypes (converted on the device: the images come back as uint8, a quarter of the float32 bytes)."""
+
+    def one_touch(height, motions):
         readings = jax.vmap(lambda m: model.sense(profile, height, m))(motions)
         labels = jax.vmap(lambda r: label_rules.compute(profile, r.marker_displacement, r.contact_mask, r.wrench))(readings)
         return readings, labels
@@ -146,11 +163,11 @@ def _simulate_fn(profile: SensorProfile, touch: TouchConfig, proxy: bool = False
         seen = jax.vmap(lambda r, k: real_proxy.perturb(profile, r, k))(readings, keys)
         return readings.replace(markers=seen.markers, image=seen.image, wrench=seen.wrench)
 
-    def run(table, obj, contact, frame, offset, seed, motions, keys):
+    def run(heights, motions, keys):
         # As many touches per vectorised chunk as the sensor's default chunk has frames.
         chunk = model.default_chunk()
         touches = None if chunk is None else max(1, chunk // motions.depth.shape[1])
-        readings, labels = model.chunked(lambda a: one_touch(table, *a), (obj, contact, frame, offset, seed, motions), touches)
+        readings, labels = model.chunked(lambda a: one_touch(*a), (heights, motions), touches)
         if proxy:
             readings = jax.vmap(perturbed)(readings, keys)
         out = {
@@ -168,7 +185,8 @@ def _simulate_fn(profile: SensorProfile, touch: TouchConfig, proxy: bool = False
 
 
 def _plan(config: GeneratorConfig, shard: int, touch: int):
-    """Touch ``touch`` of shard ``shard``: (object id, plan, split), from its own seeded generator."""
+    """Touch ``touch`` of shard ``shard``: (object id, plan, split, generator), from its own seeded
+    generator (kept: a pose that goes too deep is drawn again from it, ``_planned_heights``)."""
     objects = load_objects(config)
     rng = np.random.default_rng([config.seed, shard, touch])
     obj_id = int(rng.integers(len(objects)))
@@ -177,7 +195,53 @@ def _plan(config: GeneratorConfig, shard: int, touch: int):
         is_test = obj_id in set(test_objects(config, len(objects)).tolist())
     else:
         is_test = _touch_in_test(config, shard * config.touches_per_shard + touch)
-    return obj_id, plan, int(is_test)
+    return obj_id, plan, int(is_test), rng
+
+
+def _planned_heights(config: GeneratorConfig, planned: list) -> tuple[list, jax.Array, int]:
+    """The touches of ``planned`` with every too-deep pose drawn again (same object, same split, the
+    touch's own generator, so a shard stays a function of (config, index)), their height fields on
+    the device, and how many poses were drawn again."""
+    profile = get_profile(config.profile)
+    objects = load_objects(config)
+    heights_of = _heights_fn(profile, config.touch)
+    table = _device_table(config.mesh_folder)
+    planned = list(planned)
+
+    def measure(rows):
+        plans = [planned[i][1] for i in rows]
+        motions = jax.tree.map(lambda *x: np.stack(x), *[p.motion for p in plans])
+        heights, realised = heights_of(
+            table, np.array([planned[i][0] for i in rows], np.int32), np.stack([p.contact for p in plans]),
+            np.stack([p.frame for p in plans]), np.stack([p.contact_offset for p in plans]),
+            np.array([p.sample_seed for p in plans], np.uint32), motions,
+        )
+        return heights, too_deep(profile, realised, motions.depth)
+
+    def remeasure(rows):
+        # Redraws are few: measured in batches of one fixed size, so that a single extra shape compiles.
+        size = max(1, len(planned) // 8)
+        parts = [rows[i : i + size] for i in range(0, len(rows), size)]
+        results = [measure(part + part[:1] * (size - len(part))) for part in parts]
+        heights = jnp.concatenate([h[: len(part)] for (h, _), part in zip(results, parts)])
+        bad = np.concatenate([b[: len(part)] for (_, b), part in zip(results, parts)])
+        return heights, [r for r, b in zip(rows, bad) if b]
+
+    heights, bad = measure(list(range(len(planned))))
+    bad = [int(i) for i in np.flatnonzero(bad)]
+    redrawn = 0
+    for _ in range(MAX_DRAWS):
+        if not bad:
+            return planned, heights, redrawn
+        for i in bad:
+            obj_id, _, split, rng = planned[i]
+            planned[i] = (obj_id, plan_touch(objects[obj_id], profile, config.touch, rng), split, rng)
+        redrawn += len(bad)
+        fresh, still = remeasure(bad)
+        heights = heights.at[np.asarray(bad)].set(fresh)
+        bad = still
+    names = sorted({objects[planned[i][0]].name for i in bad})
+    raise RuntimeError(f"no pose within the commanded depth in {MAX_DRAWS} draws for {', '.join(names)}: check the mesh and config.touch")
 
 
 _GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
@@ -209,34 +273,27 @@ class _Dispatched:
     planned: list
     motions: object
     device: dict
+    redrawn: int  # poses drawn again because they would have indented deeper than commanded
 
 
 def _dispatch(config: GeneratorConfig, index: int) -> _Dispatched:
     """Plan shard ``index`` on the host and queue its simulation; returns before the device is done."""
     profile = get_profile(config.profile)
     touches = _shard_size(config, index)[1]
-    planned = [_plan(config, index, t) for t in range(touches)]
-    plans = [p[1] for p in planned]
-    motions = jax.tree.map(lambda *x: np.stack(x), *[p.motion for p in plans])
+    # Waits for the height fields (behind the previous shard on the device) to check the depths.
+    planned, heights, redrawn = _planned_heights(config, [_plan(config, index, t) for t in range(touches)])
+    motions = jax.tree.map(lambda *x: np.stack(x), *[p[1].motion for p in planned])
     simulate = _simulate_fn(profile, config.touch, config.real_proxy)
     # The proxy's noise has its own seed stream, apart from the touches'.
     frames = config.touch.frames
     keys = jax.random.split(jax.random.fold_in(jax.random.key(config.seed ^ 0x5EA1), index), touches * frames).reshape(touches, frames)
-    device = simulate(
-        _device_table(config.mesh_folder),
-        np.array([p[0] for p in planned], np.int32),
-        np.stack([p.contact for p in plans]),
-        np.stack([p.frame for p in plans]),
-        np.stack([p.contact_offset for p in plans]),
-        np.array([p.sample_seed for p in plans], np.uint32),
-        motions,
-        keys,
-    )
-    return _Dispatched(index, planned, motions, device)
+    device = simulate(heights, motions, keys)
+    return _Dispatched(index, planned, motions, device, redrawn)
 
 
-def _collect(config: GeneratorConfig, objects: tuple[TactileObject, ...], job: _Dispatched) -> dict[str, np.ndarray]:
-    """Wait for a dispatched shard and flatten it to one row per frame, with the per-touch fields."""
+def _collect(config: GeneratorConfig, objects: tuple[TactileObject, ...], job: _Dispatched) -> tuple[dict[str, np.ndarray], dict]:
+    """Wait for a dispatched shard and flatten it to one row per frame, with the per-touch fields;
+    and the shard's counts for its manifest entry (``store.write_dataset``)."""
     profile = get_profile(config.profile)
     frames = config.touch.frames
     count, touches = _shard_size(config, job.index)
@@ -265,11 +322,13 @@ def _collect(config: GeneratorConfig, objects: tuple[TactileObject, ...], job: _
         "motion_twist": flat(job.motions.twist),
     }
     # Dtypes come from the one field list (``fields``), so the schema is written once.
-    return {spec.name: np.asarray(raw[spec.name]).astype(spec.dtype) for spec in fields(profile)}
+    arrays = {spec.name: np.asarray(raw[spec.name]).astype(spec.dtype) for spec in fields(profile)}
+    return arrays, {"redrawn_poses": job.redrawn}
 
 
-def make_shard(config: GeneratorConfig, objects: tuple[TactileObject, ...], index: int) -> dict[str, np.ndarray]:
-    """Shard ``index``: its touches, simulated and labelled, flattened to one row per frame."""
+def make_shard(config: GeneratorConfig, objects: tuple[TactileObject, ...], index: int) -> tuple[dict[str, np.ndarray], dict]:
+    """Shard ``index``: its touches, simulated and labelled, flattened to one row per frame, and its
+    counts (``{"redrawn_poses": n}``: poses drawn again because they went deeper than commanded)."""
     return _collect(config, objects, _dispatch(config, index))
 
 
@@ -293,7 +352,8 @@ def metadata(config: GeneratorConfig, objects: tuple[TactileObject, ...]) -> dic
 
 
 def generate(config: GeneratorConfig, root: str | Path, *, progress=None) -> store.Dataset:
-    """Write (or resume) the dataset of ``config`` under ``root``.
+    """Write (or resume) the dataset of ``config`` under ``root``. The poses drawn again per shard are
+    in its manifest entry (``Dataset.shard_info``; ``info_totals()["redrawn_poses"]`` in all).
 
     The next shard is planned and queued on the device before this one is copied back, hashed and
     written, so the host's work overlaps the device's. The bytes are those of ``make_shard``.
@@ -302,7 +362,7 @@ def generate(config: GeneratorConfig, root: str | Path, *, progress=None) -> sto
     profile = get_profile(config.profile)
     queued: dict[int, _Dispatched] = {}
 
-    def shard(i: int) -> dict[str, np.ndarray]:
+    def shard(i: int) -> tuple[dict[str, np.ndarray], dict]:
         job = queued.pop(i, None) or _dispatch(config, i)
         if i + 1 < config.num_shards:
             queued[i + 1] = _dispatch(config, i + 1)

@@ -255,7 +255,9 @@ def write_dataset(
     """Write (or resume writing) a dataset of ``num_shards`` shards; returns it opened.
 
     ``make_shard(i)`` must depend only on ``i``: resuming skips the shards the manifest lists as
-    finished and recomputes the rest. A folder whose manifest describes a different dataset
+    finished and recomputes the rest. It returns the shard's arrays, or ``(arrays, info)`` with a
+    JSON-able dict of counts about how the shard was made (kept in its manifest entry, summed by
+    ``Dataset.info_totals``). A folder whose manifest describes a different dataset
     (metadata, fields or shard count) raises DatasetError instead of mixing two datasets.
     """
     root = Path(root)
@@ -319,8 +321,14 @@ def write_dataset(
     for index in range(num_shards):
         if index in done:
             continue
-        arrays = _validate_shard(index, make_shard(index), fields)
+        made = make_shard(index)
+        arrays, info = made if isinstance(made, tuple) else (made, None)
+        if info is not None and not isinstance(info, dict):
+            raise ValueError(f"make_shard({index}): info must be a dict, got {type(info).__name__}")
+        arrays = _validate_shard(index, arrays, fields)
         entry = _write_shard(shards_dir, index, arrays)
+        if info:
+            entry["info"] = _normalize_json(info)
         del arrays
         shards.append(entry)
         shards.sort(key=lambda s: s["index"])
@@ -438,6 +446,20 @@ class Dataset:
 
     def __len__(self) -> int:
         return self.num_samples
+
+    @property
+    def shard_info(self) -> list[dict]:
+        """Per finished shard, the counts its generator reported (``write_dataset``); {} if none."""
+        return [dict(s.get("info", {})) for s in self._shards]
+
+    def info_totals(self) -> dict[str, float]:
+        """Every numeric count of ``shard_info`` summed over the finished shards."""
+        totals: dict[str, float] = {}
+        for info in self.shard_info:
+            for k, v in info.items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    totals[k] = totals.get(k, 0) + v
+        return totals
 
     def __repr__(self) -> str:
         return (f"Dataset({str(self.root)!r}, samples={self.num_samples}, "

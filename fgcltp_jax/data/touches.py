@@ -12,6 +12,12 @@ The host draws the pose and the motion (numpy, a fraction of a millisecond a tou
 surface sample near the contact (``objects.surface.sample``), its move into the sensor frame
 (``surface_in_sensor_frame``) and the height field (``sensor.heightfield.splat``) are JAX, batched
 over touches on the accelerator.
+
+The commanded depth is measured from first contact under the face at the start, but a slide or twist
+brings in surface from beyond the face, which may lie lower (a tilted flat, the rim of a cup): the
+touch then indents deeper than commanded, even through the gel. So every planned touch is checked
+over its whole travelled window (``realised_depth``: the surface under the face at every frame) and a
+pose that would go deeper than commanded (``too_deep``) is drawn again (``data.generate``).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import numpy as np
 
 from fgcltp_jax.objects import surface
 from fgcltp_jax.objects.library import TactileObject
+from fgcltp_jax.sensor import heightfield
 from fgcltp_jax.sensor.motion import Motion, check_sequence
 from fgcltp_jax.sensor.profiles import SensorProfile
 
@@ -143,6 +150,25 @@ def plan_touch(obj: TactileObject, profile: SensorProfile, config: TouchConfig, 
         contact=point.astype(np.float32), frame=np.stack([ex, ey, approach]).astype(np.float32), sample_seed=sample_seed,
         motion=motion, primitive=primitive, contact_offset=offset.astype(np.float32), approach_tilt_deg=tilt,
     )
+
+
+def depth_tolerance(profile: SensorProfile) -> float:
+    """mm a touch's realised indentation may exceed its commanded depth: a twentieth of a contact
+    cell, finer than the splatted height field resolves the surface (its cells are means of a few
+    samples). Far below the gel's room beyond ``max_depth``, so no accepted touch reaches the backing."""
+    return 0.05 * profile.cell_size
+
+
+def realised_depth(profile: SensorProfile, height: jax.Array, motion: Motion) -> jax.Array:
+    """(frames,) the indentation each frame of a touch realises over its height field (with margin):
+    ``heightfield.deepest_indentation``, the rule ``sensor.check_inputs`` bounds by the gel. Pure."""
+    return jax.vmap(lambda m: heightfield.deepest_indentation(profile, height, m))(motion)
+
+
+def too_deep(profile: SensorProfile, realised, commanded) -> np.ndarray:
+    """Host side: (...,) bool, whether any frame of a touch (last axis) indents deeper than its
+    commanded depth by more than ``depth_tolerance``."""
+    return np.any(np.asarray(realised) > np.asarray(commanded) + depth_tolerance(profile), axis=-1)
 
 
 def surface_in_sensor_frame(table: surface.SurfaceTable, obj, contact, frame, offset, sample_seed, radius: float, n_points: int) -> jax.Array:
