@@ -57,3 +57,15 @@ def test_out_of_range_clamps_and_invalid_raises():
 def test_words():
     assert nt.words("<depth_2.1>") == "depth 2.1 mm"
     assert nt.words("<principal_90>") == "axis 90 degrees"
+
+
+def test_nearest_clamps_a_malformed_or_out_of_range_token():
+    assert nt.nearest("<depth_9.9>") == "<depth_4.0>"
+    assert nt.nearest("<depth_2.10>") == "<depth_2.1>"
+    assert nt.nearest("<DEPTH_-1>") == "<depth_0.0>"
+    assert nt.nearest("<slide_365>") == "<slide_5>"
+    assert nt.nearest("<pos_x_0.47>") == "<pos_x_0.45>"
+    for bad in ("<depth_nan>", "<depth_inf>", "<depth_abc>", "<force_1.0>"):
+        with pytest.raises(ValueError, match=bad.replace(".", r"\.")):
+            nt.nearest(bad)
+    assert nt.span("depth") == "<depth_0.0> to <depth_4.0> by 0.1"

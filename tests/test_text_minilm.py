@@ -81,9 +81,18 @@ def test_numeric_tokens_survive_lower_casing(tok):
     assert tok.numeric_id("<pos_x_0.45>") in lower["input_ids"][0]
 
 
-def test_unknown_numeric_like_token_does_not_crash_but_is_flagged(tok):
-    enc = tok.encode_batch(["a <depth_9.9> press <foo_1>"], 32)
-    assert enc["input_ids"].max() < tok.base_vocab_size  # word pieces only
+def test_unknown_numeric_like_tokens_are_refused_unless_clamped(tok):
+    for text, match in (("a <depth_9.9> press", r"'<depth_9\.9>'.*<depth_0\.0> to <depth_4\.0> by 0\.1"),
+                        ("a <depth_2.10> press", r"'<depth_2\.10>'.*nearest: <depth_2\.1>"),
+                        ("turned <principal_370>", r"<principal_0> to <principal_355> by 5"),
+                        ("pressed <foo_1>", r"'<foo_1>' is not of a numeric kind")):
+        with pytest.raises(ValueError, match=match):
+            tok.encode_batch(["fine <depth_2.1>", text], 32)
+    clamped = tok.encode_batch(["a <DEPTH_9.9> press <depth_2.10> <principal_370>"], 32, clamp_numeric=True)
+    want = [tok.numeric_id(t) for t in ("<depth_4.0>", "<depth_2.1>", "<principal_10>")]
+    assert [i for i in clamped["input_ids"][0].tolist() if i >= tok.base_vocab_size] == want
+    with pytest.raises(ValueError, match="not a finite number"):  # no nearest token to clamp to
+        tok.encode_batch(["<depth_abc> <foo_1>"], 32, clamp_numeric=True)
     assert check_numeric_tokens("a <depth_2.1> press <AREA_0.21>") == ["<depth_2.1>", "<area_0.21>"]
     with pytest.raises(ValueError, match=r"<depth_9\.9>.*<foo_1>"):
         check_numeric_tokens("a <depth_9.9> press <foo_1> and <depth_2.1>")

@@ -126,3 +126,30 @@ def words(tok: str) -> str:
 def kind_tokens(kind: str) -> tuple[str, ...]:
     k = _kind(kind)
     return tuple(f"<{k.name}_{k.format(v)}>" for v in k.values())
+
+
+_OF_A_KIND = re.compile(r"^<(depth|area|principal|slide|pos_x|pos_y)_([^<>\s]+)>$")
+
+
+def span(kind: str) -> str:
+    """The valid tokens of ``kind`` in words, for error messages (``<depth_0.0>`` to ``<depth_4.0>`` by 0.1)."""
+    k = _kind(kind)
+    first, last = kind_tokens(kind)[0], kind_tokens(kind)[-1]
+    return f"{first} to {last} by {k.format(k.step)}" + (" (angles wrap modulo 360)" if k.circular else "")
+
+
+def nearest(tok: str) -> str:
+    """The vocabulary token nearest a ``<kind_value>`` string of one of our kinds (case-insensitive;
+    ``<depth_9.9>`` -> ``<depth_4.0>``, ``<depth_2.10>`` -> ``<depth_2.1>``): the module's rule for
+    out-of-range values. ValueError naming the string when its kind is not ours or its value is not
+    a finite number."""
+    m = _OF_A_KIND.match(tok.lower())
+    if m is None:
+        raise ValueError(f"{tok!r} is not of a numeric kind ({', '.join(KINDS)})")
+    try:
+        v = float(m.group(2))
+    except ValueError:
+        v = math.nan
+    if not math.isfinite(v):
+        raise ValueError(f"{tok!r}: {m.group(2)!r} is not a finite number; {m.group(1)} tokens run {span(m.group(1))}")
+    return token(m.group(1), v)

@@ -7,9 +7,11 @@ lower-casing normaliser, so ``<DEPTH_2.1>`` in upper-case text is the same token
 Their ids are ``base_vocab_size + numeric_tokens.token_index(t)``: exactly the rows of the ``numeric``
 table of ``models.numeric_embedding.NumericExtendedEmbed``.
 
-A ``<...>`` string that is not one of ours (``<depth_9.9>``, a typo) does not crash: it falls apart into
-word pieces. :func:`check_numeric_tokens` turns that silent failure into a ValueError, for code that
-builds descriptions.
+A ``<kind_value>`` string that is not one of ours (``<depth_9.9>``, ``<depth_2.10>``, a typo) would fall
+apart into word pieces silently, so ``encode_batch`` refuses it with a ValueError naming it and its
+kind's range; ``clamp_numeric=True`` maps a value of one of our kinds to the nearest valid token
+instead (``numeric_tokens.nearest``). :func:`check_numeric_tokens` applies the same rule to a text.
+``tokenize`` and ``word_ids`` show the raw tokenization, unchecked.
 """
 
 from __future__ import annotations
@@ -32,18 +34,38 @@ def check_numeric_tokens(text: str) -> list[str]:
 
     Matching is case-insensitive, like the tokenizer (which lower-cases before matching).
     """
+    return _numeric_tokens(text, clamp=False)[1]
+
+
+def _numeric_tokens(text: str, clamp: bool) -> tuple[str, list[str]]:
+    """(text, its numeric tokens): with ``clamp`` every ``<kind_value>`` of one of our kinds becomes the
+    nearest valid token; anything else not in the vocabulary is a ValueError naming it and its range."""
     known = set(numeric_tokens.all_tokens())
-    found, unknown = [], []
+    found, problems, pieces, end = [], [], [], 0
     for m in _NUMERIC_LIKE.finditer(text):
         tok = m.group(0)
-        (found if tok.lower() in known else unknown).append(tok)
-    if unknown:
+        if tok.lower() in known:
+            found.append(tok.lower())
+            continue
+        try:
+            fixed = numeric_tokens.nearest(tok)
+        except ValueError as e:
+            problems.append(str(e))
+            continue
+        if not clamp:
+            kind = numeric_tokens.value(fixed)[0]
+            problems.append(f"{tok!r} is not in the vocabulary: {kind} tokens run {numeric_tokens.span(kind)} (nearest: {fixed})")
+            continue
+        found.append(fixed)
+        pieces += [text[end : m.start()], fixed]
+        end = m.end()
+    if problems:
         raise ValueError(
-            f"unknown numeric token(s) {', '.join(repr(t) for t in unknown)}: not in the vocabulary of "
-            f"data.numeric_tokens (e.g. {numeric_tokens.token('depth', 2.1)}, {numeric_tokens.token('area', 0.21)}); "
-            "build tokens with numeric_tokens.token(kind, value)"
+            "numeric token(s) that would split into word pieces: " + "; ".join(problems)
+            + ". Build tokens with numeric_tokens.token(kind, value), or encode with clamp_numeric=True "
+            "to map values of a numeric kind to the nearest token"
         )
-    return [t.lower() for t in found]
+    return "".join(pieces) + text[end:], found
 
 
 class TextTokenizer:
@@ -103,16 +125,19 @@ class TextTokenizer:
         """Ids of ``text`` without special tokens (used to initialise numeric rows from their words)."""
         return self._tok.encode(text, add_special_tokens=False).ids
 
-    def encode_batch(self, texts, max_length: int = 64) -> dict[str, np.ndarray]:
+    def encode_batch(self, texts, max_length: int = 64, *, clamp_numeric: bool = False) -> dict[str, np.ndarray]:
         """``input_ids`` and ``attention_mask``, int32 (B, max_length): [CLS] text [SEP] then [PAD]s.
 
-        Texts longer than ``max_length`` are cut and keep [SEP] as their last token.
+        Texts longer than ``max_length`` are cut and keep [SEP] as their last token. A ``<kind_value>``
+        not in the numeric vocabulary is a ValueError naming it and its range; ``clamp_numeric``
+        maps one of a numeric kind to the nearest valid token instead (module notes).
         """
         if isinstance(texts, str):
             texts = [texts]
         if max_length < 2:
             raise ValueError("max_length must leave room for [CLS] and [SEP]")
-        encs = self._tok.encode_batch(list(texts))
+        texts = [_numeric_tokens(t, clamp_numeric)[0] for t in texts]
+        encs = self._tok.encode_batch(texts)
         ids = np.full((len(encs), max_length), self.pad_id, dtype=np.int32)
         mask = np.zeros((len(encs), max_length), dtype=np.int32)
         for b, e in enumerate(encs):
