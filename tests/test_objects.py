@@ -312,6 +312,21 @@ def test_loader_errors(tmp_path):
         load_mesh_folder(empty)
 
 
+@pytest.mark.parametrize("ascii_stl", [False, True])
+def test_loader_names_a_truncated_stl(tmp_path, ascii_stl):
+    whole = tmp_path / "whole.stl"
+    mesh = L.get_object("sphere_r4").to_trimesh()
+    if ascii_stl:
+        whole.write_text(trimesh.exchange.stl.export_stl_ascii(mesh))
+    else:
+        mesh.export(str(whole))
+    assert len(load_mesh(whole, units="mm").faces) == len(mesh.faces)
+    half = tmp_path / "half.stl"
+    half.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
+    with pytest.raises(ValueError, match=r"half\.stl: truncated or corrupt"):
+        load_mesh(half, units="mm")
+
+
 def test_loader_folder_tags(tmp_path):
     _write(L.get_object("sphere_r4"), tmp_path / "a.stl")
     _write(L.get_object("hex_nut_M6"), tmp_path / "b.obj")

@@ -15,6 +15,7 @@ Tags come from an optional ``tags.json`` next to the meshes, ``{"file stem": {"s
 from __future__ import annotations
 
 import json
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,28 @@ def _check_tag(path, what, value, vocabulary):
     return value
 
 
+def _stl_damage(path: Path) -> str | None:
+    """Why an STL file is cut short or corrupt, or None. A binary STL states its triangle count
+    (50 bytes each after an 84-byte header) and an ASCII one closes every facet and itself, so a
+    partial copy shows; trimesh would read it as an empty or smaller mesh without a word."""
+    data = path.read_bytes()
+    if len(data) >= 84:
+        count = struct.unpack("<I", data[80:84])[0]
+        if len(data) == 84 + 50 * count:
+            return None
+    if data.lstrip()[:5].lower() == b"solid":  # ASCII (a binary header may also start so: checked above)
+        text = data.decode("ascii", errors="replace").lower()
+        opened, closed = text.count("facet normal"), text.count("endfacet")
+        ends = text.rstrip().split("\n")[-1].lstrip().startswith("endsolid")
+        if opened != closed or not ends:
+            return f"truncated or corrupt ASCII STL ({closed} of {opened} facets complete{'' if ends else ', no closing endsolid'})"
+        return None
+    if len(data) < 84:
+        return f"truncated or corrupt STL ({len(data)} bytes, shorter than the 84-byte binary header)"
+    return (f"truncated or corrupt binary STL: its header declares {count} triangles ({84 + 50 * count} bytes), "
+            f"the file has {len(data)} bytes")
+
+
 def load_mesh(path, *, units: str = "auto", shape_class: str | None = None, texture_class: str | None = None,
               name: str | None = None, category: str = "loaded") -> TactileObject:
     """One mesh file as a TactileObject in mm, centred at its bounding-box centre."""
@@ -45,12 +68,18 @@ def load_mesh(path, *, units: str = "auto", shape_class: str | None = None, text
     shape_class = _check_tag(path, "shape", shape_class or "irregular", SHAPE_CLASSES)
     texture_class = _check_tag(path, "texture", texture_class or "unknown", TEXTURE_CLASSES)
     category = _check_tag(path, "category", category, CATEGORIES)
+    if path.suffix.lower() == ".stl" and path.is_file() and path.stat().st_size > 0:
+        damage = _stl_damage(path)
+        if damage:
+            raise ValueError(f"{path}: {damage}")
     try:
         mesh = trimesh.load(str(path), force="mesh")
     except Exception as e:  # trimesh raises many types for garbage input
-        raise ValueError(f"{path}: unreadable mesh ({type(e).__name__}: {e})") from e
+        raise ValueError(f"{path}: unreadable mesh, truncated or corrupt ({type(e).__name__}: {e})") from e
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.vertices) == 0 or len(mesh.faces) == 0:
-        raise ValueError(f"{path}: empty mesh (no triangles)")
+        size = path.stat().st_size if path.is_file() else 0
+        what = "empty file" if size == 0 else f"none could be read from its {size} bytes: truncated or corrupt?"
+        raise ValueError(f"{path}: no triangles ({what})")
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     if not np.isfinite(vertices).all():
         raise ValueError(f"{path}: mesh has non-finite vertices")
