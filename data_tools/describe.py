@@ -81,11 +81,12 @@ def main(argv=None) -> None:
     tokenizer = loader.tokenizer
     if args.cloud is not None:
         rest, deformed = real_clouds.load_frame(args.cloud, args.rest)
-        points = real_clouds.to_unified(rest, deformed, displacement_channels=config.model.displacement_channels)
+        frame = real_clouds.unify_frame(rest, deformed, displacement_channels=config.model.displacement_channels)
+        points = frame.points
         if "tactile" not in config.model.modalities:
             raise SystemExit(f"variant {config.model.variant!r} has no point tower: it cannot read a marker cloud")
         text, slots = describe_touch(model, params, tokenizer, {"points": points[None].astype(np.float32)}, style)
-        print(f"cloud: {args.cloud} ({rest.shape[0]} markers)")
+        print(f"cloud: {args.cloud} ({rest.shape[0]} markers, {frame.lost} lost, {frame.impossible} of them beyond the gel's reach)")
     else:
         index = 0 if args.index is None else args.index
         if index not in set(loader.indices.tolist()):

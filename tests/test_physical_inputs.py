@@ -157,3 +157,32 @@ def test_no_touch_indents_deeper_than_commanded_many(objects):
 def test_the_tolerance_leaves_the_gel_untouched():
     for profile in sensor.PROFILES.values():
         assert profile.max_depth + depth_tolerance(profile) < profile.thickness, profile.name
+
+
+# ------------------------------------------------------------------------------- real marker clouds
+
+
+def test_a_marker_far_off_the_gel_is_lost_and_counted():
+    from fgcltp_jax.data import real_clouds
+
+    rest = GS2.marker_rest()
+    pressed = rest.copy()
+    pressed[:, 2] -= 0.5 * np.exp(-np.sum(rest[:, :2] ** 2, axis=1) / 20.0)
+    far, nan = pressed.copy(), pressed.copy()
+    far[100] = (1e6, 0.0, 0.0)
+    nan[100] = np.nan
+    frame = real_clouds.unify_frame(rest, far)
+    assert (frame.lost, frame.impossible) == (1, 1)
+    np.testing.assert_array_equal(frame.points, real_clouds.unify_frame(rest, nan).points)  # as if lost
+    with pytest.warns(UserWarning, match="1 marker"):
+        real_clouds.to_unified(rest, far)
+    assert real_clouds.unify_frame(rest, pressed).lost == 0
+    # The reach is the profile's gel: 5 mm into a 3.8 mm gel is impossible, unknown gels are given more room.
+    deep = pressed.copy()
+    deep[200, 2] = -5.0
+    assert real_clouds.unify_frame(rest, deep, profile=GS2).impossible == 1
+    assert real_clouds.unify_frame(rest, deep).impossible == 0
+    everything = np.full_like(rest, 1e6)
+    with pytest.raises(ValueError, match="no marker left"):
+        real_clouds.unify_frame(rest, everything)
+

@@ -9,7 +9,7 @@ file           content
 ``.txt/.csv``  N rows of 3 numbers, whitespace or comma separated (``#`` comments and blank lines skipped)
 Tac3D block    text with blocks under ``---name---`` headers (``3D_Positions``, ``3D_Displacements``,
                ``3D_Forces``, ``3D_ResultantForce``, ``3D_ResultantMoment``), as written by the Tac3D SDK
-               (``/work/shared/real/tac3d/rest_frame_HDL1.txt``); detected by its headers, any suffix
+               (``shared/real/tac3d/rest_frame_HDL1.txt``); detected by its headers, any suffix
 ============== =========================================================================================
 
 * ``load_cloud(path)`` -> (N, 3): the cloud (for a Tac3D file, its current ``3D_Positions``).
@@ -17,7 +17,8 @@ Tac3D block    text with blocks under ``---name---`` headers (``3D_Positions``, 
 * ``load_frame(path, rest=None)`` -> (rest, deformed), each (N, 3): for a Tac3D file the rest is
   ``3D_Positions - 3D_Displacements`` (its reference frame) and the deformed cloud ``3D_Positions``;
   for a plain cloud ``rest`` (a file or an array) must be given, else the cloud is read as a rest frame.
-* ``to_unified(rest, deformed)`` -> (529, 3) unified cloud (``sensor.unified.unify``).
+* ``to_unified(rest, deformed)`` -> (529, 3) unified cloud (``sensor.unified.unify``);
+  ``unify_frame`` -> the same with the count of markers lost and of those dropped as impossible.
 
 Dome-shaped sensors. Tac3D's gel is a dome: at rest its markers sit at z = 7.7-11.1 mm. The unified
 cloud's z is the indentation relative to the *rest surface*, so ``to_unified`` subtracts each marker's
@@ -27,17 +28,26 @@ of the gel). The in-plane layout (x, y) is normalised to [-1, 1] by ``unify`` it
 
 Errors: ValueError, naming the file, for an unreadable or unparsable file, a wrong shape (not (N, 3),
 or fewer than 4 markers), or a cloud with no finite marker. Rows with NaN are kept (lost markers).
+
+Impossible markers. A marker lives in a gel layer bonded to a rigid backing, so a deformed marker
+farther than the gel's reach outside the rest layout's box in x or y, or farther than it from its rest
+height, is a tracking or unit error, not a touch: ``unify_frame`` treats it as lost, like a NaN
+marker, and counts it (``to_unified`` warns). The reach (``gel_reach``) is the sensor profile's gel
+thickness, or without a profile the rest layout's larger extent (lenient: the gel is not known).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
+import warnings
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 
+from fgcltp_jax.sensor.profiles import SensorProfile
 from fgcltp_jax.sensor.unified import UNIFIED_POINTS, unify
 
 _HEADER = re.compile(r"^-{2,}\s*([A-Za-z0-9_]+)\s*-{2,}\s*$")
@@ -154,13 +164,46 @@ def load_frame(path: str | os.PathLike, rest: str | os.PathLike | np.ndarray | N
     return rest_arr, deformed
 
 
-def to_unified(rest: np.ndarray, deformed: np.ndarray, valid: np.ndarray | None = None, displacement_channels: bool = False) -> np.ndarray:
-    """The unified cloud (529, 3) (or (529, 6) with displacement channels, as the loader builds them)
-    of one frame; each marker's rest z is subtracted first (dome-shaped sensors, module notes)."""
+@dataclasses.dataclass(frozen=True)
+class UnifiedFrame:
+    points: np.ndarray  # (529, 3), or (529, 6) with displacement channels
+    lost: int  # markers treated as lost: NaN, not in ``valid``, or impossible
+    impossible: int  # of those, markers beyond the gel's reach (module notes)
+
+
+def gel_reach(rest: np.ndarray, profile: SensorProfile | None = None) -> float:
+    """mm a deformed marker may lie outside its rest layout's box, or from its rest height (module notes)."""
+    if profile is not None:
+        return float(profile.thickness)
+    finite = rest[np.all(np.isfinite(rest), axis=1)]
+    return float((finite[:, :2].max(axis=0) - finite[:, :2].min(axis=0)).max())
+
+
+def impossible_markers(rest: np.ndarray, deformed: np.ndarray, reach: float) -> np.ndarray:
+    """(N,) bool: finite deformed markers beyond ``reach`` of the gel (module notes)."""
+    finite = np.all(np.isfinite(rest), axis=1)
+    lo, hi = rest[finite, :2].min(axis=0) - reach, rest[finite, :2].max(axis=0) + reach
+    with np.errstate(invalid="ignore"):
+        off_face = np.any((deformed[:, :2] < lo) | (deformed[:, :2] > hi), axis=1)
+        off_height = np.abs(deformed[:, 2] - rest[:, 2]) > reach
+    return (off_face | off_height) & np.all(np.isfinite(deformed), axis=1)
+
+
+def unify_frame(rest: np.ndarray, deformed: np.ndarray, valid: np.ndarray | None = None, displacement_channels: bool = False,
+                profile: SensorProfile | None = None) -> UnifiedFrame:
+    """The unified cloud of one frame, each marker's rest z subtracted first (dome-shaped sensors),
+    impossible markers treated as lost (module notes); ``profile``: the sensor's, if known."""
     rest = _check(rest, "rest cloud")
     deformed = _check(deformed, "deformed cloud")
     if rest.shape != deformed.shape:
         raise ValueError(f"rest {rest.shape} and deformed {deformed.shape} clouds differ in shape")
+    impossible = impossible_markers(rest, deformed, gel_reach(rest, profile))
+    deformed = np.where(impossible[:, None], np.nan, deformed)
+    ok = np.all(np.isfinite(deformed), axis=1) & np.all(np.isfinite(rest), axis=1)
+    if valid is not None:
+        ok &= np.asarray(valid, bool)
+    if not ok.any():
+        raise ValueError(f"no marker left to unify ({int(impossible.sum())} of {len(rest)} beyond the gel's reach)")
     z0 = rest[:, 2:3]
     flat_rest = np.concatenate([rest[:, :2], np.zeros_like(z0)], axis=1)
     flat_deformed = np.concatenate([deformed[:, :2], deformed[:, 2:3] - z0], axis=1)
@@ -172,4 +215,14 @@ def to_unified(rest: np.ndarray, deformed: np.ndarray, valid: np.ndarray | None 
         from fgcltp_jax.sensor.unified import DISPLACEMENT_UNIT_MM
 
         points = np.concatenate([points, np.asarray(cloud.displacement) / DISPLACEMENT_UNIT_MM], axis=-1)
-    return points
+    return UnifiedFrame(points=points, lost=int((~ok).sum()), impossible=int(impossible.sum()))
+
+
+def to_unified(rest: np.ndarray, deformed: np.ndarray, valid: np.ndarray | None = None, displacement_channels: bool = False,
+               profile: SensorProfile | None = None) -> np.ndarray:
+    """The unified cloud (529, 3) (or (529, 6) with displacement channels, as the loader builds them)
+    of one frame (``unify_frame``); warns when markers were dropped as impossible."""
+    frame = unify_frame(rest, deformed, valid, displacement_channels, profile)
+    if frame.impossible:
+        warnings.warn(f"{frame.impossible} marker(s) beyond the gel's reach treated as lost ({frame.lost} lost in all)", stacklevel=2)
+    return frame.points
