@@ -50,6 +50,9 @@ def test_nan_action_holds_and_exploded_state_is_caught(insert_env, insert_step):
     held = insert_step(state, jnp.full(ACTION_DIM, jnp.nan))
     assert not bool(held.unstable)
     assert np.allclose(held.action, state.action)
+    # A zero 6D rotation names no rotation: it holds the last one (it used to become the identity).
+    flat = insert_step(state, state.action.at[3:9].set(0.0))
+    np.testing.assert_allclose(flat.data.mocap_quat, state.data.mocap_quat, atol=1e-6)
     broken = state.replace(data=state.data.replace(qvel=state.data.qvel.at[0].set(jnp.nan)))
     after = insert_step(broken, state.action)
     assert bool(after.unstable) and bool(after.done) and not bool(after.success)

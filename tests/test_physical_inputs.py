@@ -186,3 +186,23 @@ def test_a_marker_far_off_the_gel_is_lost_and_counted():
     with pytest.raises(ValueError, match="no marker left"):
         real_clouds.unify_frame(rest, everything)
 
+
+# ------------------------------------------------------------------------------- scene actions
+
+
+def test_a_degenerate_6d_rotation_is_invalid_and_holds_the_last_rotation():
+    from fgcltp_jax.envs import rotations
+    from fgcltp_jax.envs.base import action_valid, sanitize_action
+
+    identity = np.array([1.0, 0, 0, 0, 1, 0])
+    assert bool(rotations.sixd_valid(identity)) and bool(rotations.sixd_valid(3.0 * identity + 0.2))
+    for bad in (np.zeros(6), np.array([1.0, 0, 0, 2, 0, 0]), np.array([0.0, 0, 0, 0, 1, 0]), np.array([np.nan, 0, 0, 0, 1, 0])):
+        assert not bool(rotations.sixd_valid(bad)), bad
+    last = jnp.asarray(np.concatenate([[0.1, 0.2, 0.3], rotations.matrix_to_6d(rotations.axis_angle([0, 0, 1], 0.5)), [0.7]]), jnp.float32)
+    zero_rotation = last.at[3:9].set(0.0).at[0].set(0.15)
+    applied = np.asarray(sanitize_action(zero_rotation, last))
+    np.testing.assert_allclose(applied[3:9], last[3:9])  # held, not the identity
+    assert applied[0] == pytest.approx(0.15)  # the rest of the action still applies
+    np.testing.assert_allclose(np.asarray(sanitize_action(last.at[1].set(jnp.nan), last)), last)  # NaN holds, as before
+    assert not bool(action_valid(zero_rotation)) and not bool(action_valid(last.at[9].set(jnp.inf))) and bool(action_valid(last))
+

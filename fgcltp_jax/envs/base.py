@@ -98,6 +98,18 @@ class State:
     unstable: jax.Array  # bool: NaN or exploding state seen (the data is frozen at the last good step)
 
 
+def action_valid(action: jax.Array) -> jax.Array:
+    """() bool: every entry finite and the 6D rotation not degenerate (``rotations.sixd_valid``)."""
+    return jnp.isfinite(action).all() & rotations.sixd_valid(action[3:9])
+
+
+def sanitize_action(action: jax.Array, last: jax.Array) -> jax.Array:
+    """What a step applies: a NaN or inf entry holds the last target's, and a degenerate 6D rotation
+    (a zero half, parallel halves) holds the last rotation, since it names none. ``last`` is valid."""
+    action = jnp.where(jnp.isfinite(action), action, last)
+    return action.at[3:9].set(jnp.where(rotations.sixd_valid(action[3:9]), action[3:9], last[3:9]))
+
+
 def _blank_reading(profile: SensorProfile):
     """Zero pad readings of the right shapes, for scenes built with ``tactile=False``."""
     from fgcltp_jax.sensor.markers import rest_positions
@@ -317,7 +329,7 @@ class TactileEnv:
         }
 
     def step(self, state: State, action: jax.Array) -> State:
-        action = jnp.where(jnp.isfinite(action), action, state.action)  # a NaN action holds the last target
+        action = sanitize_action(action, state.action)
         grip = jnp.clip(action[9], 0.0, 1.0)
         action = action.at[9].set(grip)
         m = self._model_for(state.params)

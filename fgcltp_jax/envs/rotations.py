@@ -3,7 +3,8 @@
 The 6D rotation (Zhou et al., CVPR 2019) is the first two *columns* of the rotation matrix,
 concatenated: ``r6 = [R[:, 0], R[:, 1]]``. It maps back by Gram-Schmidt: normalise the first column,
 remove its part from the second and normalise, and take their cross product as the third column. Any
-6-vector whose two halves are not parallel maps to a rotation, so a policy may output raw numbers.
+6-vector whose two halves are not parallel maps to a rotation, so a policy may output raw numbers;
+``sixd_valid`` says which do not (a zero half, parallel halves), and the scenes treat those as invalid.
 Quaternions are MuJoCo's ``(w, x, y, z)``.
 """
 
@@ -12,6 +13,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 _EPS = 1e-8
+# Below this sine between the two halves their cross direction is float32 rounding, not a choice.
+_MIN_SINE = 1e-4
 
 
 def matrix_to_6d(rotation: jnp.ndarray) -> jnp.ndarray:
@@ -27,6 +30,15 @@ def sixd_to_matrix(r6: jnp.ndarray) -> jnp.ndarray:
     c2 = b / jnp.maximum(jnp.linalg.norm(b, axis=-1, keepdims=True), _EPS)
     c3 = jnp.cross(c1, c2)
     return jnp.stack([c1, c2, c3], axis=-1)
+
+
+def sixd_valid(r6: jnp.ndarray) -> jnp.ndarray:
+    """(..., 6) -> (...) bool: finite, with a non-zero first half and a second half not parallel to
+    it, so that ``sixd_to_matrix`` gives the rotation asked for (not an arbitrary one, or a non-rotation)."""
+    a, b = r6[..., :3], r6[..., 3:]
+    na, nb = jnp.linalg.norm(a, axis=-1), jnp.linalg.norm(b, axis=-1)
+    sine = jnp.linalg.norm(jnp.cross(a, b), axis=-1) / jnp.maximum(na * nb, _EPS * _EPS)
+    return jnp.isfinite(r6).all(axis=-1) & (na > _EPS) & (nb > _EPS) & (sine > _MIN_SINE)
 
 
 def quat_to_matrix(q: jnp.ndarray) -> jnp.ndarray:
