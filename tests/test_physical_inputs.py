@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import struct
 
 from fgcltp_jax import sensor
 from fgcltp_jax.data import generate as gen
@@ -206,3 +207,60 @@ def test_a_degenerate_6d_rotation_is_invalid_and_holds_the_last_rotation():
     np.testing.assert_allclose(np.asarray(sanitize_action(last.at[1].set(jnp.nan), last)), last)  # NaN holds, as before
     assert not bool(action_valid(zero_rotation)) and not bool(action_valid(last.at[9].set(jnp.inf))) and bool(action_valid(last))
 
+
+@struct.dataclass
+class _StandInState:
+    obs: dict
+    t: jax.Array
+    done: jax.Array
+    success: jax.Array
+    unstable: jax.Array
+    metrics: dict
+
+
+class _Always:
+    """A stand-in scene (no MJX, so the test is fast): every episode succeeds at its third step."""
+
+    horizon = 6
+
+    class task:
+        name = "always"
+
+    def reset(self, key):
+        false = jnp.zeros((), bool)
+        return _StandInState(obs={}, t=jnp.zeros((), jnp.int32), done=false, success=false, unstable=false, metrics={"x": jnp.zeros(())})
+
+    def step(self, state, action):
+        t = state.t + 1
+        return state.replace(t=t, done=t >= 3, success=t >= 3)
+
+
+class _Sloppy:
+    """A NaN action at step 1, a degenerate rotation at step 2, NaN again once the episode is over."""
+
+    def __init__(self, sloppy: bool):
+        self.sloppy = sloppy
+
+    def init(self, state):
+        return jnp.zeros((), jnp.int32)
+
+    def act(self, carry, obs, state, rng):
+        good = jnp.asarray([0.0, 0, 0.1, 1, 0, 0, 0, 1, 0, 1])
+        if not self.sloppy:
+            return carry, good
+        action = jnp.where(state.t == 1, good.at[0].set(jnp.nan), good)
+        action = jnp.where(state.t == 2, good.at[3:9].set(0.0), action)
+        return carry, jnp.where(state.done, jnp.full_like(good, jnp.nan), action)
+
+
+def test_the_harness_counts_invalid_actions_and_flags_their_episodes():
+    from fgcltp_jax.envs import evaluate
+
+    ev = evaluate.evaluate(_Always(), _Sloppy(True), seeds=[10, 11])
+    np.testing.assert_array_equal(ev.invalid_actions, [2, 2])  # those after the episode ended don't count
+    assert ev.flagged_seeds == [10, 11]
+    assert not ev.success.any() and ev.success_rate == 0.0  # the scene said success; a flagged episode is not one
+    summary = ev.summary()
+    assert summary["invalid_actions"] == 4 and summary["flagged_seeds"] == [10, 11]
+    clean = evaluate.evaluate(_Always(), _Sloppy(False), seeds=[10, 11])
+    assert clean.success.all() and clean.summary()["invalid_actions"] == 0 and clean.flagged_seeds == []

@@ -4,6 +4,10 @@ A policy is two pure functions: ``init(state) -> carry`` and ``act(carry, obs, s
 (carry, action)``. ``state`` is passed for privileged experts only; a learned policy reads ``obs``
 alone. Worlds that are done (success held, horizon reached, unstable) are frozen: their state and
 carry stop changing, so one scan of the horizon serves episodes of every length.
+
+A policy's invalid actions (a NaN or inf entry, a degenerate 6D rotation: ``base.action_valid``) are
+held by the scene (``base.sanitize_action``) and counted per episode; an episode with any is flagged
+and never counts as a success, so a policy that emits NaN cannot look healthy.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fgcltp_jax.envs.base import State, TactileEnv
+from fgcltp_jax.envs.base import State, TactileEnv, action_valid
 
 
 class Policy(Protocol):
@@ -41,38 +45,58 @@ def _freeze(done, old, new):
 
 def rollout(env: TactileEnv, policy: Policy, keys: jax.Array, horizon: int | None = None, record: bool = False):
     """Run ``policy`` from ``env.reset(key)`` for each key (B,). Returns the final states and, with
-    ``record``, per-step (T, B, ...) observations before each action, the actions, the done mask and
-    the metrics after each step (a jitted caller that keeps only part of the trace pays for no more)."""
+    ``record``, per-step (T, B, ...) observations before each action, the actions, whether each was
+    valid, the done mask and the metrics after each step (a jitted caller that keeps only part of the
+    trace pays for no more)."""
+    states, trace, _ = _run(env, policy, keys, horizon, record)
+    return states, trace
+
+
+def _run(env: TactileEnv, policy: Policy, keys: jax.Array, horizon: int | None, record: bool):
+    """``rollout``, and the invalid actions each world received while its episode ran (B,) int32."""
     horizon = env.horizon if horizon is None else horizon
     reset_keys, act_keys = jax.vmap(lambda k: jnp.stack(jax.random.split(k)))(keys).transpose(1, 0)
     states = jax.vmap(env.reset)(reset_keys)
     carry = jax.vmap(policy.init)(states)
 
     def body(c, t):
-        states, carry = c
+        states, carry, invalid = c
         keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
         new_carry, actions = jax.vmap(policy.act)(carry, states.obs, states, keys)
         new = jax.vmap(env.step)(states, actions)
+        valid = jax.vmap(action_valid)(actions)
+        invalid = invalid + (~states.done & ~valid).astype(jnp.int32)
         out = None
         if record:
             out = {
-                "obs": states.obs, "action": actions, "active": ~states.done,
+                "obs": states.obs, "action": actions, "valid_action": valid, "active": ~states.done,
                 "force": states.metrics["force"], "qpos": states.data.qpos, "metrics": new.metrics,
             }
-        return (_freeze(states.done, states, new), _freeze(states.done, carry, new_carry)), out
+        return (_freeze(states.done, states, new), _freeze(states.done, carry, new_carry), invalid), out
 
-    (states, _), trace = jax.lax.scan(body, (states, carry), jnp.arange(horizon))
-    return states, trace
+    invalid = jnp.zeros(keys.shape[0], jnp.int32)
+    (states, _, invalid), trace = jax.lax.scan(body, (states, carry, invalid), jnp.arange(horizon))
+    return states, trace, invalid
 
 
 @dataclasses.dataclass
 class Evaluation:
     task: str
     seeds: list[int]
-    success: np.ndarray  # (B,) bool
+    success: np.ndarray  # (B,) bool; neither unstable nor flagged
     unstable: np.ndarray  # (B,) bool; unstable episodes count as failures
     steps: np.ndarray  # (B,) control steps taken
     metrics: dict  # final per-episode task metrics, (B, ...)
+    invalid_actions: np.ndarray  # (B,) int: actions the scene had to hold (NaN, inf, degenerate rotation)
+
+    @property
+    def flagged(self) -> np.ndarray:
+        """(B,) bool: the policy emitted an invalid action; such an episode counts as a failure."""
+        return self.invalid_actions > 0
+
+    @property
+    def flagged_seeds(self) -> list[int]:
+        return [s for s, f in zip(self.seeds, self.flagged) if f]
 
     @property
     def success_rate(self) -> float:
@@ -92,6 +116,7 @@ class Evaluation:
         return {
             "task": self.task, "episodes": len(self.seeds), "success_rate": self.success_rate,
             "wilson_95": [lo, hi], "unstable_seeds": self.unstable_seeds, "mean_steps": float(self.steps.mean()),
+            "invalid_actions": int(self.invalid_actions.sum()), "flagged_seeds": self.flagged_seeds,
             "mean_metrics": scalars,
         }
 
@@ -102,10 +127,14 @@ def evaluate(env: TactileEnv, policy: Policy, seeds: Sequence[int], horizon: int
     if not seeds:
         raise ValueError("evaluate needs at least one seed")
     keys = jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
-    run = lambda k: rollout(env, policy, k, horizon)[0]  # noqa: E731
-    states = (jax.jit(run) if jit else run)(keys)
-    unstable = np.asarray(states.unstable)
+
+    def run(k):
+        states, _, invalid = _run(env, policy, k, horizon, False)
+        return states, invalid
+
+    states, invalid = (jax.jit(run) if jit else run)(keys)
+    unstable, invalid = np.asarray(states.unstable), np.asarray(invalid)
     return Evaluation(
-        task=env.task.name, seeds=seeds, success=np.asarray(states.success) & ~unstable, unstable=unstable,
-        steps=np.asarray(states.t), metrics={k: np.asarray(v) for k, v in states.metrics.items()},
+        task=env.task.name, seeds=seeds, success=np.asarray(states.success) & ~unstable & (invalid == 0), unstable=unstable,
+        steps=np.asarray(states.t), metrics={k: np.asarray(v) for k, v in states.metrics.items()}, invalid_actions=invalid,
     )
