@@ -24,7 +24,7 @@ def read_record(workdir: str | Path) -> dict:
 
     from fgcltp_jax.train.checkpoints import Checkpointer
 
-    ckpt = Checkpointer(Path(workdir) / "checkpoints")
+    ckpt = Checkpointer(Path(workdir) / "checkpoints", create=False)
     try:
         step = ckpt.latest_step()
         if step is None:

@@ -264,3 +264,14 @@ def test_the_harness_counts_invalid_actions_and_flags_their_episodes():
     assert summary["invalid_actions"] == 4 and summary["flagged_seeds"] == [10, 11]
     clean = evaluate.evaluate(_Always(), _Sloppy(False), seeds=[10, 11])
     assert clean.success.all() and clean.summary()["invalid_actions"] == 0 and clean.flagged_seeds == []
+
+
+# ------------------------------------------------------------------------------- reading a workdir
+
+
+def test_describing_an_untrained_workdir_leaves_it_as_it_was(tmp_path):
+    from data_tools.describe import read_record
+
+    with pytest.raises(FileNotFoundError, match="train the run first"):
+        read_record(tmp_path)
+    assert list(tmp_path.iterdir()) == []  # no empty checkpoints/ folder left behind

@@ -32,7 +32,7 @@ def trained(config: loop.PretrainConfig, data: str | None = None):
     loader = loop.loader_for(dataclasses.replace(config, data=data or config.data, loader_workers=0, batch_size=2))
     first = next(iter(loader.epoch(0)))
     model, _, state = loop.build(dataclasses.replace(config, pretrained_text=False), first)
-    checkpointer = Checkpointer(f"{config.workdir}/checkpoints")
+    checkpointer = Checkpointer(f"{config.workdir}/checkpoints", create=False)
     step = checkpointer.latest_step()
     if step is None:
         raise FileNotFoundError(f"no checkpoint in {config.workdir}/checkpoints: train the run first")

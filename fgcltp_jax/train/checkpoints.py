@@ -15,7 +15,11 @@ from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
 
 class Checkpointer:
-    def __init__(self, directory: str | Path, *, keep: int = 3, best_metric: str = "loss", async_save: bool = True):
+    """``create=False`` for readers: a missing folder then stays missing (no checkpoints, latest None)
+    instead of being made empty, which would look like a started run."""
+
+    def __init__(self, directory: str | Path, *, keep: int = 3, best_metric: str = "loss", async_save: bool = True,
+                 create: bool = True):
         self.directory = Path(directory).absolute()
         self.best_metric = best_metric
         policy = pp.AnyPreservationPolicy(
@@ -25,7 +29,7 @@ class Checkpointer:
                 pp.BestN(get_metric_fn=lambda metrics: -float(metrics[best_metric]), n=1),
             ]
         )
-        options = ocp.CheckpointManagerOptions(preservation_policy=policy, enable_async_checkpointing=async_save, create=True)
+        options = ocp.CheckpointManagerOptions(preservation_policy=policy, enable_async_checkpointing=async_save, create=create)
         self.manager = ocp.CheckpointManager(self.directory, options=options)
 
     def save(self, step: int, state: Any, record: dict, metrics: dict | None = None) -> None:

@@ -206,7 +206,7 @@ def finished(config: PretrainConfig) -> bool:
     loader = loader_for(dataclasses.replace(config, loader_workers=0))
     total = _total_steps(config, len(loader))
     loader.close()
-    checkpointer = Checkpointer(directory, keep=config.keep_checkpoints)
+    checkpointer = Checkpointer(directory, keep=config.keep_checkpoints, create=False)
     try:
         return checkpointer.latest_step() == total
     finally:
