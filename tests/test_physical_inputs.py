@@ -143,9 +143,9 @@ def check_no_touch_too_deep(folder, per_object):
     return redrawn
 
 
-@pytest.mark.parametrize("objects", ["library", "ycb"])
-def test_no_touch_indents_deeper_than_commanded(objects):
-    redrawn = check_no_touch_too_deep(object_set(objects), per_object=2)
+@pytest.mark.parametrize("objects, per_object", [("library", 1), ("ycb", 4)])
+def test_no_touch_indents_deeper_than_commanded(objects, per_object):
+    redrawn = check_no_touch_too_deep(object_set(objects), per_object)
     assert redrawn > 0  # the sample has poses that dragged low surface under the face, and redrew them
 
 
