@@ -209,6 +209,7 @@ class ExpertLayer(nn.Module):
         self.norm_2 = nn.LayerNorm(epsilon=c.layer_norm_eps, use_scale=False, use_bias=False)
 
     def _mod(self, c: jax.Array) -> list[jax.Array]:
+        # Called by both halves of the block; under jit the repeated product is computed once.
         return jnp.split(self.modulation(c), 6, axis=-1)
 
     def qkv(self, x: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -286,11 +287,11 @@ class MixtureTransformer(nn.Module):
         h = xs.shape[1]
         input_mask = jnp.concatenate([prefix_mask.astype(bool), jnp.ones((b, h), bool)], axis=1)
         mask = make_attn_mask(input_mask, suffix_ar_mask(p, h))
+        cat = lambda a, s: jnp.concatenate([a, s], axis=1)  # noqa: E731
         xp = prefix
         for i in range(self.text.num_layers):
             bl, el = self.backbone.layer(i), self.expert.layer(i)
             (qp, kp, vp), (qs, ks, vs) = bl.qkv(xp), el.qkv(xs, c)
-            cat = lambda a, s: jnp.concatenate([a, s], axis=1)  # noqa: E731
             ctx = attention(cat(qp, qs), cat(kp, ks), cat(vp, vs), mask)
             xp, xs = bl.post(xp, ctx[:, :p]), el.post(xs, ctx[:, p:], c)
         return xp, self.expert.head(xs, c)
