@@ -272,8 +272,9 @@ def _encoder_stamp(encoder_workdir: Path) -> dict:
 class TouchCache:
     """Touch features on disk, one ``.npy`` per (encoder run at its latest step, demo folder)."""
 
-    def __init__(self, directory: str | Path):
+    def __init__(self, directory: str | Path, batch: int = 512):
         self.directory = Path(directory)
+        self.batch = batch  # pad clouds per encoder call
 
     def path(self, encoder_workdir: str | Path, demos: TaskDemos) -> Path:
         encoder = Path(encoder_workdir).resolve()
@@ -289,7 +290,7 @@ class TouchCache:
             if features.shape[:3] != demos.markers.shape[:3]:
                 raise ValueError(f"{path} holds {features.shape}, the demos need {demos.markers.shape[:3]} + (F,)")
             return features
-        features = touch_features(encoder_workdir, demos.markers, profile=demos.manifest.get("profile", "dmtac"))
+        features = touch_features(encoder_workdir, demos.markers, profile=demos.manifest.get("profile", "dmtac"), batch=self.batch)
         with atomic_path(path) as tmp:
             np.save(tmp, features)
         return features

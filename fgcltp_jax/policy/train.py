@@ -189,16 +189,6 @@ def trainable_count(config: PolicyTrainConfig, tree: dict) -> int:
     return count_params(tree, trainable_mask(tree, optimizer_config(config)))
 
 
-def _example_inputs(config: PolicyTrainConfig, data: PolicyData) -> tuple:
-    """One-sample inputs for ``init`` from the data's shapes."""
-    e, t = jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32)
-    c = config.model_config()
-    if config.family == "dp":
-        obs, actions = dp_batch(data, e, t, c.obs_horizon, c.horizon)
-        return obs, actions, jnp.zeros(1, jnp.int32)
-    return (act_batch(data, e, t, c.chunk)[0],)
-
-
 def _stage1_params(config: PolicyTrainConfig, out: Path, seed: int) -> dict:
     """The finished stage-1 TLA params of ``seed``."""
     stage1 = dataclasses.replace(config, stage=1)
@@ -227,14 +217,18 @@ def _static(config: PolicyTrainConfig) -> PolicyTrainConfig:
     return dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), log_every=1, checkpoint_every=1, keep_checkpoints=1)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _init_params(config: PolicyTrainConfig, keys: jax.Array, data: PolicyData) -> dict:
-    """Network params (S, ...) from keys (S, 2)."""
-    model = make_model(config, _touch_dim(data))
-    if config.family == "tla":
-        return jax.vmap(model.init_params)(keys)
-    inputs = _example_inputs(config, data)
-    return jax.vmap(lambda k: model.init(k, *inputs)["params"])(keys)
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _init_params(family: str, model_config, key: jax.Array, data: PolicyData) -> dict:
+    """One seed's network params; static on the network alone, so that one compile serves every
+    run of the same network, whatever its seeds or schedule."""
+    if family == "tla":
+        return TLA(model_config).init_params(key)
+    model = (DiffusionPolicy if family == "dp" else ACT)(model_config)
+    e = t = jnp.zeros(1, jnp.int32)
+    if family == "dp":
+        obs, actions = dp_batch(data, e, t, model_config.obs_horizon, model_config.horizon)
+        return model.init(key, obs, actions, jnp.zeros(1, jnp.int32))["params"]
+    return model.init(key, act_batch(data, e, t, model_config.chunk)[0])["params"]
 
 
 def _init_trees(config: PolicyTrainConfig, data: PolicyData, out: Path) -> dict:
@@ -246,7 +240,10 @@ def _init_trees(config: PolicyTrainConfig, data: PolicyData, out: Path) -> dict:
         lora_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
         adapters = jax.vmap(lambda k, b: lora.init(k, b, config.lora_rank))(lora_keys, params["transformer"]["backbone"])
         return {"params": params, "lora": adapters}
-    params = _init_params(_static(config), keys, data)
+    network = config.model_config(_touch_dim(data))
+    # Init runs per seed, unbatched, so its keys need not be vmap-invariant: rbg compiles far faster.
+    init_keys = [jax.random.key(s, impl="rbg") for s in config.seeds]
+    params = jax.tree.map(lambda *x: jnp.stack(x), *[_init_params(config.family, network, k, data) for k in init_keys])
     if config.family == "tla" and config.pretrained_text:
         from fgcltp_jax.models.text_minilm import load_minilm
 
@@ -396,7 +393,10 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
     ``stop_after``: leave after this many steps of this call without a checkpoint, as a preemption would."""
     if demos.task != config.task:
         raise ValueError(f"the demonstrations are of task {demos.task!r}, the config trains {config.task!r}")
-    out = Path(out)
+    dirs = [run_dir(out, config, s) for s in config.seeds]
+    for d in dirs:  # refuse another method's folder before anything is built or written
+        if (d / "config.json").exists():
+            _check_record(json.loads((d / "config.json").read_text()), config, d)
     train_idx, _ = split_episodes(demos.seeds)
     normalizers = fit_normalizers(demos, train_idx, NORMALIZER_KIND[config.method])
     touch = None
@@ -407,7 +407,7 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
     instruction = instruction_tokens(demos.instruction, config.tla, tokenizer) if config.family == "tla" else None
     data = policy_data(demos, train_idx, normalizers, touch, instruction)
 
-    trees = _init_trees(config, data, out)
+    trees = _init_trees(config, data, Path(out))
     one_tree = jax.tree.map(lambda x: x[0], trees)
     optimizer, trainable = make_optimizer(optimizer_config(config), one_tree), trainable_count(config, one_tree)
     state = {
@@ -417,10 +417,6 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
     if config.ema:
         state["ema"] = jax.tree.map(jnp.copy, trees)
 
-    dirs = [run_dir(out, config, s) for s in config.seeds]
-    for d in dirs:  # refuse another method's folder before touching anything
-        if (d / "config.json").exists():
-            _check_record(json.loads((d / "config.json").read_text()), config, d)
     checkpointers = [Checkpointer(d / "checkpoints", keep=config.keep_checkpoints) for d in dirs]
     writers = []
     last = [{} for _ in config.seeds]
