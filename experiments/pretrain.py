@@ -6,7 +6,8 @@ PRESET: ``cpu-small`` (tiny towers, a few minutes on a 2-core CPU; generates its
 the folder is missing) or ``gpu-full`` (the 100k dataset, base towers, bf16: paper scale). Every field
 of ``PretrainConfig`` is a flag. Rerunning the same command resumes from the last checkpoint; Ctrl-C
 saves one first. ``JAX_COMPILATION_CACHE_DIR=outputs/jax_cache`` (JAX's own setting) keeps the compiled
-step for the next run.
+step for the next run. A corrupt or other-version dataset stops the run with one line naming the
+problem (exit status 1).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import dataclasses
 from pathlib import Path
 
 from fgcltp_jax.cli import parse_with_presets
+from fgcltp_jax.data.store import DatasetError
 from fgcltp_jax.train.loop import PretrainConfig, train
 from fgcltp_jax.train.model import ModelConfig
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig
@@ -60,7 +62,10 @@ def ensure_data(config: PretrainConfig, num_samples: int = 1536) -> None:
 def main(argv: list[str] | None = None) -> None:
     config = parse_with_presets(PretrainConfig, PRESETS, "cpu-small", argv, __doc__)
     ensure_data(config)
-    result = train(config)
+    try:
+        result = train(config)
+    except DatasetError as err:
+        raise SystemExit(f"error: {err}") from None
     result.pop("params", None)
     print({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()})
 

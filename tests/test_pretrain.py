@@ -12,40 +12,17 @@ import jax
 import numpy as np
 import pytest
 
-from fgcltp_jax.data import generate as gen
-from fgcltp_jax.data.touches import TouchConfig
-from fgcltp_jax.models.text_minilm import MiniLMConfig
 from fgcltp_jax.train.loop import PretrainConfig, finished, train
 from fgcltp_jax.train.metrics import read_metrics
-from fgcltp_jax.train.model import ModelConfig
-from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig
+from tests.conftest import tiny_config, tiny_text_config  # tiny_config: also for the scripts below and other modules
 
 REPO = Path(__file__).resolve().parents[1]
-TINY_TEXT = MiniLMConfig(hidden_size=32, num_layers=1, num_heads=2, intermediate_size=64, max_position=64)
+TINY_TEXT = tiny_text_config()
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pretrain") / "data"
-    gen.generate(gen.GeneratorConfig(num_samples=96, touches_per_shard=8, touch=TouchConfig(points=16_384)), root)
-    return root
-
-
-def tiny_config(data, workdir, **changes) -> PretrainConfig:
-    config = PretrainConfig(
-        data=str(data),
-        workdir=str(workdir),
-        model=ModelConfig(point_preset="tiny", image_preset="tiny", embed_dim=32, text=TINY_TEXT),
-        optimizer=OptimizerConfig(schedule=ScheduleConfig(peak_lr=1e-3, warmup_steps=6)),
-        batch_size=16,
-        epochs=20,
-        pretrained_text=False,
-        paraphrases=False,
-        log_every=1,
-        checkpoint_every=4,
-        progress=False,
-    )
-    return dataclasses.replace(config, **changes)
+def dataset(pretrain_data):
+    return pretrain_data
 
 
 def flat(params):

@@ -330,6 +330,7 @@ class TactileLoader:
 
     def __init__(self, dataset_or_root: Dataset | str | os.PathLike, config: LoaderConfig = LoaderConfig(), tokenizer=None):
         self.dataset = dataset_or_root if isinstance(dataset_or_root, Dataset) else open_dataset(dataset_or_root)
+        self.dataset.verify(cached=True)  # nothing corrupt trains: every file's sha256, once (data.store)
         self.config = config
         ds = self.dataset
         names = {f.name for f in ds.fields}

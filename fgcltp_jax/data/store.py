@@ -12,7 +12,12 @@ size per file) is the single source of truth for which shards are finished. A se
 only on ``i``, so a resumed dataset equals an uninterrupted one byte for byte. Nothing in the
 manifest depends on time or machine, so the same generator gives the same bytes.
 
-Command line: ``python -m fgcltp_jax.data.store verify ROOT``.
+Reading checks what can be checked: ``open_dataset`` refuses data of another generator version than
+this code's (``check_generator_version``), and ``Dataset.verify(cached=True)``, which the training
+loader calls, hashes each file once and remembers it in ``ROOT/.verified.json`` (a cache, not part of
+the dataset; deleting it only costs a re-hash).
+
+Command line: ``python -m fgcltp_jax.data.store verify ROOT [--allow-version-mismatch]``.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import re
 import shutil
 import sys
 import tempfile
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -45,6 +51,10 @@ _TMP_PREFIX = ".tmp-"
 _FIELD_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
 _HASH_CHUNK = 1 << 20
 _SHARD_CACHE = 16  # memory maps kept open; bounded so thousands of shards don't exhaust file handles
+STAMP_NAME = ".verified.json"
+ALLOW_VERSION_MISMATCH_ENV = "FGCLTP_ALLOW_VERSION_MISMATCH"
+# Files this process found intact: absolute path -> the stat identity and sha256 it was checked at.
+_VERIFIED: dict[str, dict[str, Any]] = {}
 
 
 class DatasetError(ValueError):
@@ -112,6 +122,43 @@ def _sha256_file(path: Path) -> str:
         while chunk := f.read(_HASH_CHUNK):
             h.update(chunk)
     return h.hexdigest()
+
+
+def _file_identity(path: Path) -> dict[str, Any]:
+    """What a stamp trusts a checked file by. Any write changes mtime or ctime, and a copy (even one that
+    keeps mtime) has a new inode and ctime, so a stamp never vouches for bytes it did not hash."""
+    st = path.stat()
+    return {"bytes": st.st_size, "mtime_ns": st.st_mtime_ns, "ctime_ns": st.st_ctime_ns, "inode": st.st_ino}
+
+
+def _file_problem(path: Path, want: dict[str, Any]) -> str | None:
+    """What is wrong with ``path`` against its manifest entry, or None: the one check of a file's bytes
+    (``Dataset.verify``, stamped or not)."""
+    if not path.is_file():
+        return f"{path}: file missing"
+    size = path.stat().st_size
+    if size != int(want["bytes"]):
+        return f"{path}: {size} bytes, manifest says {want['bytes']}"
+    if _sha256_file(path) != want["sha256"]:
+        return f"{path}: sha256 differs from the manifest (corrupt)"
+    return None
+
+
+def _read_stamp(root: Path) -> dict[str, Any]:
+    """The folder's record of files found intact; unreadable counts as empty (it only saves hashing)."""
+    try:
+        files = json.loads((root / STAMP_NAME).read_text(encoding="utf-8")).get("files", {})
+    except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+        return {}
+    return files if isinstance(files, dict) else {}
+
+
+def _write_stamp(root: Path, files: dict[str, Any]) -> None:
+    try:
+        with atomic_path(root / STAMP_NAME) as tmp:
+            tmp.write_text(_dumps({"files": files}), encoding="utf-8")
+    except OSError:  # a read-only dataset folder: this process still remembers what it checked
+        pass
 
 
 def _read_npy_header(path: Path) -> tuple[tuple[int, ...], bool, np.dtype]:
@@ -514,27 +561,73 @@ class Dataset:
                 parts[nm].append(arrays[nm][lo:hi])
         return {nm: np.concatenate(v, axis=0) for nm, v in parts.items()}
 
-    def verify(self) -> None:
-        """Hash every listed file against the manifest; raise naming the first bad file and the count."""
+    def verify(self, *, cached: bool = False) -> None:
+        """Hash every listed file against the manifest; raise naming the first bad file and the count.
+
+        With ``cached`` (the training loader's way) a file found intact before, by this process or by
+        any earlier one (``ROOT/.verified.json``), is not hashed again while its size, mtime, ctime and
+        inode are unchanged, and newly checked intact files are added to the stamp (kept in memory
+        only where the folder is read-only). A stamp cannot see corruption that leaves a file's stat
+        alone (bit rot on the disk): without ``cached`` (``data_tools.verify``) every byte is hashed.
+        """
         bad: list[str] = []
+        stamp = _read_stamp(self.root) if cached else {}
+        trusted: dict[str, Any] = {}
         for pos, entry in enumerate(self._shards):
             for spec in self.fields:
                 path = self._path(pos, spec.name)
                 want = entry["files"][spec.name]
-                if not path.is_file():
-                    bad.append(f"{path}: file missing")
-                elif path.stat().st_size != int(want["bytes"]):
-                    bad.append(f"{path}: {path.stat().st_size} bytes, manifest says {want['bytes']}")
-                elif _sha256_file(path) != want["sha256"]:
-                    bad.append(f"{path}: sha256 differs from the manifest (corrupt)")
+                if cached and path.is_file():
+                    rel, key = str(path.relative_to(self.root)), str(path.absolute())
+                    seen = {"sha256": want["sha256"], **_file_identity(path)}
+                    if stamp.get(rel) == seen or _VERIFIED.get(key) == seen:
+                        trusted[rel] = _VERIFIED[key] = seen
+                        continue
+                problem = _file_problem(path, want)
+                if problem is not None:
+                    bad.append(problem)
+                elif cached:  # identity taken before hashing: a write during the hash changes it
+                    trusted[rel] = _VERIFIED[key] = seen
+        if cached and trusted != stamp:
+            _write_stamp(self.root, trusted)
         if bad:
             more = f" ({len(bad)} bad files in all)" if len(bad) > 1 else " (1 bad file)"
             raise DatasetError(bad[0] + more)
 
 
-def open_dataset(root: str | os.PathLike) -> Dataset:
-    """Open a dataset folder (alias of ``Dataset(root)``)."""
-    return Dataset(root)
+def version_mismatch_allowed() -> bool:
+    """Whether ``FGCLTP_ALLOW_VERSION_MISMATCH`` (any value but empty or 0) lets old data be read."""
+    return os.environ.get(ALLOW_VERSION_MISMATCH_ENV, "") not in ("", "0")
+
+
+def check_generator_version(dataset: Dataset, *, allow_version_mismatch: bool = False) -> None:
+    """Refuse a dataset written by another ``data.generate.GENERATOR_VERSION`` than this code's: its
+    samples follow rules this code no longer makes. ``allow_version_mismatch`` (or the environment
+    variable ``FGCLTP_ALLOW_VERSION_MISMATCH=1``) reads it on purpose, with a warning. A folder without
+    a ``generator_version`` was not written by ``data.generate`` (a plain store) and is not checked."""
+    found = dataset.metadata.get("generator_version") if isinstance(dataset.metadata, dict) else None
+    if found is None:
+        return
+    from fgcltp_jax.data.generate import GENERATOR_VERSION  # here, not at the top: generate imports this module
+
+    if found == GENERATOR_VERSION:
+        return
+    message = (f"{dataset.root / MANIFEST_NAME}: written by generator_version {found!r}, but this code generates "
+               f"version {GENERATOR_VERSION}")
+    if allow_version_mismatch or version_mismatch_allowed():
+        warnings.warn(message + "; read anyway (version mismatch allowed)", stacklevel=2)
+        return
+    raise DatasetError(
+        message + ". Regenerate it into a new folder, or read it on purpose with allow_version_mismatch=True, "
+        f"{ALLOW_VERSION_MISMATCH_ENV}=1 or data_tools.verify --allow-version-mismatch"
+    )
+
+
+def open_dataset(root: str | os.PathLike, *, allow_version_mismatch: bool = False) -> Dataset:
+    """Open a dataset folder to read it: ``Dataset(root)`` and ``check_generator_version``."""
+    dataset = Dataset(root)
+    check_generator_version(dataset, allow_version_mismatch=allow_version_mismatch)
+    return dataset
 
 
 # ------------------------------------------------------------------------------------------------ CLI
@@ -545,11 +638,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     p_verify = sub.add_parser("verify", help="check every file of a dataset against its manifest")
     p_verify.add_argument("root")
+    p_verify.add_argument("--allow-version-mismatch", action="store_true",
+                          help="accept data of another generator version than this code's (warns)")
     args = parser.parse_args(argv)
     try:
         ds = Dataset(args.root)
         print(f"{ds.root}: {ds.num_samples} samples, {ds.num_finished_shards}/{ds.num_shards} shards"
               f"{'' if ds.complete else ' (incomplete)'}")
+        check_generator_version(ds, allow_version_mismatch=args.allow_version_mismatch)
         for f in ds.fields:
             print(f"  {f.name}: shape {f.shape} dtype {f.dtype}")
         ds.verify()
