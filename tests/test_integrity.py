@@ -1,5 +1,5 @@
-"""Nothing corrupt trains silently: corrupt shards and data of another generator version each stop
-with an error that names the problem."""
+"""Nothing corrupt trains silently: damaged checkpoints, corrupt shards and data of another generator
+version each stop with an error that names the problem."""
 
 import json
 import os
@@ -8,11 +8,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from fgcltp_jax.data import store
 from fgcltp_jax.data.generate import GENERATOR_VERSION
 from fgcltp_jax.data.loader import LoaderConfig, TactileLoader
+from fgcltp_jax.train.checkpoints import Checkpointer, CorruptCheckpointError, state_checksum
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -24,6 +28,10 @@ def flip(path: Path, count: int, at: float = 0.5) -> None:
     for i in range(start, start + count):
         data[i] ^= 0xFF
     path.write_bytes(bytes(data))
+
+
+def largest_file(folder: Path) -> Path:
+    return max((p for p in folder.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
 
 
 # ----------------------------------------------------------------------------------------- datasets
@@ -99,3 +107,114 @@ def test_another_generator_version_is_refused_unless_allowed(data_copy, monkeypa
     allowed = subprocess.run([*run, "--allow-version-mismatch"], capture_output=True, text=True, cwd=REPO)
     assert refused.returncode == 1 and "generator_version" in refused.stderr, refused.stderr[-2000:]
     assert allowed.returncode == 0 and allowed.stdout.strip().endswith("ok"), allowed.stderr[-2000:]
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+
+
+def small_state(seed: int = 0):
+    """A train state as the loop's, small. Random values: zstd cannot shrink them, so they fill a data file."""
+    from fgcltp_jax.train.loop import TrainState
+
+    rng = np.random.default_rng(seed)
+    params = {"w": jnp.asarray(rng.standard_normal((256, 256)), jnp.float32), "b": jnp.zeros(7, jnp.bfloat16)}
+    return TrainState(step=jnp.asarray(seed, jnp.int32), params=params, opt_state=({"mu": jnp.ones(3)},))
+
+
+def save(directory: Path, states: dict) -> None:
+    with Checkpointer(directory) as ckpt:
+        for step, state in states.items():
+            ckpt.save(step, state, {"step": step}, {"loss": 1.0 / step})
+
+
+def same(a, b) -> bool:
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    """Checkpoints of steps 1 and 2 (read only: tests damage copies)."""
+    directory = tmp_path_factory.mktemp("ckpt") / "checkpoints"
+    save(directory, {1: small_state(1), 2: small_state(2)})
+    return directory
+
+
+@pytest.fixture
+def ckpt_dir(saved, tmp_path):
+    directory = tmp_path / "checkpoints"
+    shutil.copytree(saved, directory)
+    return directory
+
+
+def test_checksum_is_written_after_the_save_and_covers_every_leaf(ckpt_dir):
+    assert json.loads((ckpt_dir / "2.checksum.json").read_text())["sha256"] == state_checksum(small_state(2))
+    state = small_state(2)
+    assert state_checksum(state) == state_checksum(jax.device_get(state))
+    w = state.params["w"]
+    changed = state.replace(params={**state.params, "w": w.at[3, 4].add(1e-3)})
+    reshaped = state.replace(params={**state.params, "w": w.reshape(128, 512)})
+    assert len({state_checksum(state), state_checksum(changed), state_checksum(reshaped)}) == 3
+    with Checkpointer(ckpt_dir) as ckpt:
+        step, restored, record = ckpt.restore_latest(small_state(0))
+    assert step == 2 and same(restored, small_state(2)) and record["step"] == 2
+
+
+DAMAGE = {
+    "flipped array bytes": (lambda d: flip(largest_file(d / "2" / "state"), 256), r"checkpoints/2\): its arrays differ from the checksum in 2\.checksum\.json"),
+    "truncated array file": (lambda d: largest_file(d / "2" / "state").write_bytes(b"\0" * 100), r"2/state\): unreadable"),
+    "deleted _METADATA": (lambda d: (d / "2" / "state" / "_METADATA").unlink(), r"2/state\): unreadable"),
+    "corrupt record JSON": (lambda d: (d / "2" / "record" / "metadata").write_text("{not json"), r"2/record\): unreadable \(JSONDecodeError"),
+    "missing checksum": (lambda d: (d / "2.checksum.json").unlink(), r"2\.checksum\.json\): checksum file missing"),
+    "corrupt checksum": (lambda d: (d / "2.checksum.json").write_text("{"), r"2\.checksum\.json\): checksum file unreadable"),
+}
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_a_damaged_checkpoint_is_an_error_or_falls_back_to_the_last_good(ckpt_dir, damage):
+    hurt, message = DAMAGE[damage]
+    hurt(ckpt_dir)
+    with Checkpointer(ckpt_dir) as ckpt, pytest.raises(CorruptCheckpointError, match=r"checkpoint step 2 \(.*" + message + r".*--resume-from-last-good") as err:
+        ckpt.restore_latest(small_state(0))
+    assert err.value.step == 2
+    with Checkpointer(ckpt_dir) as ckpt:
+        step, restored, _ = ckpt.restore_latest(small_state(0), fall_back=True)
+        assert step == 1 and same(restored, small_state(1))
+        assert ckpt.all_steps() == [1] and (ckpt_dir.parent / "checkpoints.corrupt" / "2").is_dir()
+        ckpt.save(2, small_state(3), {"step": 2}, {"loss": 0.5})  # the step moved aside can be saved again
+    with Checkpointer(ckpt_dir) as ckpt:
+        assert same(ckpt.restore(2, small_state(0))[0], small_state(3))
+
+
+def test_no_good_checkpoint_left_is_an_error(ckpt_dir):
+    for step in (1, 2):
+        (ckpt_dir / f"{step}.checksum.json").write_text(json.dumps({"sha256": "0" * 64}))
+    with Checkpointer(ckpt_dir) as ckpt, pytest.raises(CorruptCheckpointError, match="no good checkpoint left"):
+        ckpt.restore_latest(small_state(0), fall_back=True)
+
+
+def test_non_finite_or_legacy_checkpoints(tmp_path):
+    for leaf in ("w", "b"):  # float32 and bfloat16
+        nan = small_state(1)
+        nan = nan.replace(params={**nan.params, leaf: nan.params[leaf].at[0].set(jnp.nan)})
+        save(tmp_path / leaf, {1: nan})
+        with Checkpointer(tmp_path / leaf) as ckpt, pytest.raises(CorruptCheckpointError, match=rf"step 1 .*non-finite values in \.params\['{leaf}'\]"):
+            ckpt.restore(1, small_state(0))
+    # Saved before checksums were kept: no checksum_file in the record. Restored, with a warning.
+    save(tmp_path / "old", {1: small_state(1)})
+    record = tmp_path / "old" / "1" / "record" / "metadata"
+    record.write_text(json.dumps({"step": 1}))
+    (tmp_path / "old" / "1.checksum.json").unlink()
+    with Checkpointer(tmp_path / "old") as ckpt, pytest.warns(UserWarning, match="no checksum"):
+        assert same(ckpt.restore(1, small_state(0))[0], small_state(1))
+
+
+# ------------------------------------------------------------------------------ the pretraining flag
+
+
+def test_the_pretrain_cli_has_the_fall_back_flag():
+    from experiments.pretrain import PRESETS
+    from fgcltp_jax.cli import parse_with_presets
+    from fgcltp_jax.train.loop import PretrainConfig
+
+    assert not parse_with_presets(PretrainConfig, PRESETS, "cpu-small", []).resume_from_last_good
+    assert parse_with_presets(PretrainConfig, PRESETS, "cpu-small", ["--resume-from-last-good"]).resume_from_last_good

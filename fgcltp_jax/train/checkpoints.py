@@ -3,21 +3,96 @@
 A checkpoint holds the train state (step, params, optimizer state) and a small JSON record (the
 config it was trained with and the metrics at that step). ``latest`` / ``restore`` let a job
 restart from its work folder without being told.
+
+Nothing damaged is restored silently. Each checkpoint has a checksum of its arrays beside its step
+folder, ``DIR/STEP.checksum.json`` (``state_checksum``: sha256 over every leaf's key path, dtype, shape
+and bytes), written once the asynchronous save has finished. ``restore`` recomputes it from what it
+read and raises ``CorruptCheckpointError``, naming the step and the file or folder, for an unreadable
+checkpoint, a missing or different checksum, or non-finite arrays. ``restore_latest(fall_back=True)``
+moves such a checkpoint aside (``DIR.corrupt/STEP``, so the run can save that step again) and takes
+the newest good one. A checkpoint saved before checksums were kept (its record has no
+``checksum_file``) is restored with a warning, its arrays checked finite only.
 """
 
 from __future__ import annotations
 
+import gc
+import hashlib
+import json
+import os
+import shutil
+import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
+
+from fgcltp_jax.io_utils import atomic_path
+
+CHECKSUM_SUFFIX = ".checksum.json"
+FALL_BACK_HINT = ("restore_latest(fall_back=True) (the pretraining flag --resume-from-last-good) resumes from the "
+                  "newest good checkpoint instead")
+
+
+class CorruptCheckpointError(RuntimeError):
+    """A checkpoint that cannot be trusted: unreadable, or not the arrays its checksum was taken of."""
+
+    def __init__(self, step: int | None, path: str | os.PathLike, problem: str):
+        self.step, self.path, self.problem = step, Path(path), problem
+        where = f"checkpoint step {step}" if step is not None else "checkpoints"
+        super().__init__(f"{where} ({self.path}): {problem}")
+
+
+def state_checksum(tree: Any) -> str:
+    """sha256 over every leaf's key path, dtype, shape and bytes, in the tree's flatten order (device
+    arrays are fetched to the host first; a replicated multi-process array from its local copy)."""
+    digest = hashlib.sha256()
+    leaves, _ = jax.tree_util.tree_flatten_with_path(jax.device_get(tree))
+    for path, leaf in leaves:
+        arr = np.ascontiguousarray(leaf)
+        digest.update(f"{jax.tree_util.keystr(path)}|{arr.dtype.name}|{arr.shape}\n".encode())
+        digest.update(arr.reshape(-1).view(np.uint8))
+    return digest.hexdigest()
+
+
+def _first_nonfinite(tree: Any) -> str | None:
+    """Key path of the first floating leaf holding a NaN or infinity, or None."""
+    for path, leaf in jax.tree_util.tree_flatten_with_path(jax.device_get(tree))[0]:
+        arr = np.asarray(leaf)
+        if jnp.issubdtype(arr.dtype, jnp.inexact) and not np.all(np.isfinite(arr)):  # jnp's knows bfloat16
+            return jax.tree_util.keystr(path)
+    return None
+
+
+def _short(err: BaseException, limit: int = 160) -> str:
+    """The error's type and first line, cut short (tensorstore's run to pages)."""
+    lines = str(err).strip().splitlines()
+    line = lines[0] if lines else ""
+    return f"{type(err).__name__}: {line if len(line) <= limit else line[:limit] + '...'}"
+
+
+def _collect_quietly() -> None:
+    """A failed orbax read leaves the array reads it had started suspended; when the garbage collector
+    closes them later, each prints an "Exception ignored" traceback over the real error. Close them
+    now, without the noise."""
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda _: None
+    try:
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
 
 
 class Checkpointer:
     def __init__(self, directory: str | Path, *, keep: int = 3, best_metric: str = "loss", async_save: bool = True):
         self.directory = Path(directory).absolute()
         self.best_metric = best_metric
+        self._pending: dict[int, str] = {}  # step -> checksum, until its save has finished
         policy = pp.AnyPreservationPolicy(
             [
                 pp.LatestN(n=keep),
@@ -28,12 +103,36 @@ class Checkpointer:
         options = ocp.CheckpointManagerOptions(preservation_policy=policy, enable_async_checkpointing=async_save, create=True)
         self.manager = ocp.CheckpointManager(self.directory, options=options)
 
+    def checksum_path(self, step: int) -> Path:
+        return self.directory / f"{int(step)}{CHECKSUM_SUFFIX}"
+
     def save(self, step: int, state: Any, record: dict, metrics: dict | None = None) -> None:
+        # Taken from the arrays handed to orbax, before the caller's next step can donate them.
+        checksum = state_checksum(state)
+        record = {**record, "checksum_file": self.checksum_path(step).name}
         args = ocp.args.Composite(state=ocp.args.StandardSave(state), record=ocp.args.JsonSave(record))
         clean = {k: float(v) for k, v in (metrics or {}).items()}
         if self.best_metric not in clean:
             clean = None
-        self.manager.save(step, args=args, metrics=clean)
+        if self.manager.save(step, args=args, metrics=clean):
+            self._write_checksums(finished=set(self._pending))  # orbax waited for the previous save to finish
+            self._pending[int(step)] = checksum
+
+    def _write_checksums(self, finished: set[int]) -> None:
+        """Write the checksums of the finished saves; drop those of steps the preservation policy deleted."""
+        for step in sorted(finished):
+            checksum = self._pending.pop(step)
+            if jax.process_index() == 0 and (self.directory / str(step)).is_dir():
+                with atomic_path(self.checksum_path(step)) as tmp:
+                    with open(tmp, "w", encoding="utf-8") as f:
+                        json.dump({"step": step, "sha256": checksum}, f)
+                        f.flush()
+                        os.fsync(f.fileno())
+        if jax.process_index() == 0:
+            for path in self.directory.glob(f"*{CHECKSUM_SUFFIX}"):
+                stem = path.name[: -len(CHECKSUM_SUFFIX)]
+                if stem.isdigit() and int(stem) not in self._pending and not (self.directory / stem).is_dir():
+                    path.unlink(missing_ok=True)
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
@@ -42,14 +141,92 @@ class Checkpointer:
         return list(self.manager.all_steps())
 
     def restore(self, step: int, abstract_state: Any) -> tuple[Any, dict]:
-        restored = self.manager.restore(
-            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), record=ocp.args.JsonRestore())
-        )
-        return restored["state"], restored["record"]
+        """The state and record of ``step``, checked against its checksum (``CorruptCheckpointError`` if not)."""
+        folder = self.directory / str(step)
+        # One item at a time, so that an error names the part that is damaged.
+        items = {"record": ocp.args.JsonRestore(), "state": ocp.args.StandardRestore(abstract_state)}
+        restored, problem = {}, None
+        for name, item in items.items():
+            try:
+                restored[name] = self.manager.restore(step, args=ocp.args.Composite(**{name: item}))[name]
+            except Exception as err:  # noqa: BLE001 - orbax and tensorstore raise many kinds for damaged files
+                problem = (name, f"unreadable ({_short(err)})")
+                break
+        if problem is not None:  # raised here, not in the handler, so that orbax's leftovers can go first
+            _collect_quietly()
+            raise CorruptCheckpointError(step, folder / problem[0], problem[1])
+        state, record = restored["state"], restored["record"]
+        host = jax.device_get(state)
+        if not isinstance(record, dict):
+            raise CorruptCheckpointError(step, folder / "record", "the record is not a JSON object")
+        if "checksum_file" not in record:
+            warnings.warn(f"checkpoint step {step} ({folder}) has no checksum (saved before checksums were kept); "
+                          "restored unverified", stacklevel=2)
+        else:
+            path = self.checksum_path(step)
+            try:
+                want = json.loads(path.read_text(encoding="utf-8"))["sha256"]
+            except FileNotFoundError:
+                raise CorruptCheckpointError(step, path, "checksum file missing (the save did not finish, or it was deleted)") from None
+            except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as err:
+                raise CorruptCheckpointError(step, path, f"checksum file unreadable ({_short(err)})") from None
+            if state_checksum(host) != want:
+                raise CorruptCheckpointError(step, folder, f"its arrays differ from the checksum in {path.name} (damaged files)")
+        leaf = _first_nonfinite(host)
+        if leaf is not None:
+            raise CorruptCheckpointError(step, folder, f"non-finite values in {leaf}")
+        return state, record
+
+    def restore_latest(self, abstract_state: Any, *, fall_back: bool = False) -> tuple[int, Any, dict] | None:
+        """(step, state, record) of the newest checkpoint, verified; None when there is none.
+
+        A corrupt newest checkpoint raises ``CorruptCheckpointError``; with ``fall_back`` it is moved to
+        ``DIR.corrupt/`` and the next older one is tried, until a good one (none good: the error)."""
+        quarantined = []
+        for step in sorted(self.all_steps(), reverse=True):
+            try:
+                state, record = self.restore(step, abstract_state)
+            except CorruptCheckpointError as err:
+                if not fall_back:
+                    raise CorruptCheckpointError(err.step, err.path, f"{err.problem}. {FALL_BACK_HINT}") from None
+                quarantined.append(self.quarantine(step))
+                print(f"{err}: moved to {quarantined[-1]}; trying the previous checkpoint", flush=True)
+                continue
+            return step, state, record
+        if quarantined:
+            raise CorruptCheckpointError(None, self.directory, f"no good checkpoint left (the corrupt ones are in "
+                                                               f"{quarantined[0].parent}); remove the work folder to start over")
+        return None
+
+    def quarantine(self, step: int) -> Path:
+        """Move checkpoint ``step`` (and its checksum) to ``DIR.corrupt/``; returns where it went."""
+        self.wait()
+        target_dir = self.directory.with_name(self.directory.name + ".corrupt")
+        target, n = target_dir / str(step), 1
+        while target.exists():
+            target, n = target_dir / f"{step}-{n}", n + 1
+        if jax.process_index() == 0:
+            target_dir.mkdir(parents=True, exist_ok=True)
+            shutil.move(self.directory / str(step), target)
+            if self.checksum_path(step).exists():
+                shutil.move(self.checksum_path(step), target_dir / f"{target.name}{CHECKSUM_SUFFIX}")
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices(f"checkpoint quarantine {step}")
+        self.manager.reload()
+        return target
 
     def wait(self) -> None:
         self.manager.wait_until_finished()
+        self._write_checksums(finished=set(self._pending))
 
     def close(self) -> None:
-        self.manager.wait_until_finished()
+        self.wait()
         self.manager.close()
+
+    def __enter__(self) -> Checkpointer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -3,6 +3,8 @@
 ``train(config)`` starts or resumes the run in ``config.workdir``: it restores the latest checkpoint
 when there is one and continues at the same step of the same epoch (the loader's order is a pure
 function of (seed, epoch), so a resumed run sees exactly the batches the uninterrupted one would).
+A corrupt latest checkpoint stops it (``checkpoints.CorruptCheckpointError``) unless
+``resume_from_last_good``.
 """
 
 from __future__ import annotations
@@ -60,6 +62,9 @@ class PretrainConfig:
     log_every: int = 10
     checkpoint_every: int = 100
     keep_checkpoints: int = 3
+    resume_from_last_good: bool = False
+    """When the latest checkpoint is corrupt, move it to WORKDIR/checkpoints.corrupt and resume from the
+    newest good one (otherwise the run stops with CorruptCheckpointError)."""
     progress: bool = True
     coordinator_address: str | None = None
     """Multi-host: jax.distributed coordinator host:port (with num_processes and process_id)."""
@@ -233,9 +238,14 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     first = next(iter(loader.epoch(0)))
     model, optimizer, state = build(config, first)
     checkpointer = Checkpointer(workdir / "checkpoints", keep=config.keep_checkpoints)
-    start = checkpointer.latest_step()
-    if start is not None:
-        state, _ = checkpointer.restore(start, state)
+    try:
+        restored = checkpointer.restore_latest(state, fall_back=config.resume_from_last_good)
+    except BaseException:  # close orbax's and the loader's threads, or they outlive the error noisily
+        checkpointer.close()
+        loader.close()
+        raise
+    if restored is not None:
+        state = restored[1]
     start = int(state.step)
     state = jax.device_put(state, sharding.replicated(mesh))
     step_fn = make_train_step(model, optimizer, config, mesh)
