@@ -6,9 +6,9 @@ PRESET: ``cpu-small`` (tiny towers, a few minutes on a 2-core CPU; generates its
 the folder is missing) or ``gpu-full`` (the 100k dataset, base towers, bf16: paper scale). Every field
 of ``PretrainConfig`` is a flag. Rerunning the same command resumes from the last checkpoint; Ctrl-C
 saves one first. ``JAX_COMPILATION_CACHE_DIR=outputs/jax_cache`` (JAX's own setting) keeps the compiled
-step for the next run. A corrupt checkpoint and a corrupt or other-version dataset stop the run with
-one line naming the problem (exit status 1); ``--resume-from-last-good`` resumes past a corrupt
-checkpoint from the newest good one.
+step for the next run. A corrupt checkpoint, a corrupt or other-version dataset and a non-finite loss
+stop the run with one line naming the problem (exit status 1); ``--resume-from-last-good`` resumes
+past a corrupt checkpoint from the newest good one.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from pathlib import Path
 from fgcltp_jax.cli import parse_with_presets
 from fgcltp_jax.data.store import DatasetError
 from fgcltp_jax.train.checkpoints import CorruptCheckpointError
+from fgcltp_jax.train.guards import NonFiniteLossError
 from fgcltp_jax.train.loop import PretrainConfig, train
 from fgcltp_jax.train.model import ModelConfig
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> None:
     ensure_data(config)
     try:
         result = train(config)
-    except (CorruptCheckpointError, DatasetError) as err:
+    except (CorruptCheckpointError, DatasetError, NonFiniteLossError) as err:
         raise SystemExit(f"error: {err}") from None
     result.pop("params", None)
     print({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()})

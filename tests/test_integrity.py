@@ -1,6 +1,7 @@
-"""Nothing corrupt trains silently: damaged checkpoints, corrupt shards and data of another generator
-version each stop with an error that names the problem."""
+"""Nothing corrupt trains silently: damaged checkpoints, non-finite losses, corrupt shards and data of
+another generator version each stop with an error that names the problem."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -17,6 +18,8 @@ from fgcltp_jax.data import store
 from fgcltp_jax.data.generate import GENERATOR_VERSION
 from fgcltp_jax.data.loader import LoaderConfig, TactileLoader
 from fgcltp_jax.train.checkpoints import Checkpointer, CorruptCheckpointError, state_checksum
+from fgcltp_jax.train.guards import NonFiniteLossError, check_finite
+from tests.conftest import tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -208,7 +211,16 @@ def test_non_finite_or_legacy_checkpoints(tmp_path):
         assert same(ckpt.restore(1, small_state(0))[0], small_state(1))
 
 
-# ------------------------------------------------------------------------------ the pretraining flag
+# ------------------------------------------------------------------------------- guards and the loop
+
+
+def test_check_finite_names_the_step_and_the_metric():
+    check_finite({"loss": jnp.float32(1.5), "grad_norm": jnp.float32(0.1), "acc": jnp.nan}, 3)  # only the guarded ones
+    with pytest.raises(NonFiniteLossError, match=r"step 7: non-finite loss nan"):
+        check_finite({"loss": jnp.float32(jnp.nan), "grad_norm": jnp.float32(1.0)}, 7)
+    with pytest.raises(NonFiniteLossError, match=r"step 9: non-finite grad norm inf") as err:
+        check_finite({"loss": 1.0, "grad_norm": np.inf}, 9)
+    assert err.value.step == 9 and set(err.value.values) == {"grad_norm"}
 
 
 def test_the_pretrain_cli_has_the_fall_back_flag():
@@ -218,3 +230,44 @@ def test_the_pretrain_cli_has_the_fall_back_flag():
 
     assert not parse_with_presets(PretrainConfig, PRESETS, "cpu-small", []).resume_from_last_good
     assert parse_with_presets(PretrainConfig, PRESETS, "cpu-small", ["--resume-from-last-good"]).resume_from_last_good
+
+
+def test_a_nan_run_stops_unsaved_then_resumes_past_a_damaged_checkpoint(pretrain_data, tmp_path, monkeypatch):
+    """The failures of a real run in order: the loss goes NaN (the run stops, and nothing after the
+    last good checkpoint is saved), then that checkpoint is damaged (a plain resume refuses it) and
+    --resume-from-last-good resumes from the one before."""
+    from fgcltp_jax.train import loop
+    from fgcltp_jax.train.metrics import read_metrics
+
+    real = loop.make_train_step
+
+    def poisoned(*args, **kwargs):
+        step_fn, calls = real(*args, **kwargs), []
+
+        def run(state, batch):
+            calls.append(1)
+            if len(calls) == 5:  # step 5 sees a NaN cloud: its loss, its gradients and every later state go NaN
+                batch = {**batch, "points": batch["points"] * jnp.nan}
+            return step_fn(state, batch)
+
+        return run
+
+    # No log point before step 100: step 5 is caught by the check after the next step's dispatch.
+    config = tiny_config(pretrain_data, tmp_path / "run", max_steps=6, checkpoint_every=2, log_every=100)
+    with monkeypatch.context() as patch:
+        patch.setattr(loop, "make_train_step", poisoned)
+        with pytest.raises(NonFiniteLossError, match=r"step 5: non-finite loss nan, grad norm nan"):
+            loop.train(config)
+    checkpoints = tmp_path / "run" / "checkpoints"
+    with Checkpointer(checkpoints) as ckpt:
+        assert ckpt.all_steps() == [2, 4] and (checkpoints / "4.checksum.json").is_file()
+
+    flip(largest_file(checkpoints / "4" / "state"), 256)
+    with pytest.raises(CorruptCheckpointError, match=r"checkpoint step 4 \(.*(differ from the checksum|unreadable)"):
+        loop.train(config)
+    result = loop.train(dataclasses.replace(config, resume_from_last_good=True, log_every=1))
+    assert result["step"] == 6 and np.isfinite(result["loss"])
+    assert [m["step"] for m in read_metrics(tmp_path / "run")] == [3, 4, 5, 6]  # resumed at step 2
+    assert (tmp_path / "run" / "checkpoints.corrupt" / "4").is_dir()
+    with Checkpointer(checkpoints) as ckpt:
+        assert ckpt.all_steps() == [2, 4, 6] and all((checkpoints / f"{s}.checksum.json").is_file() for s in (2, 4, 6))

@@ -4,7 +4,9 @@
 when there is one and continues at the same step of the same epoch (the loader's order is a pure
 function of (seed, epoch), so a resumed run sees exactly the batches the uninterrupted one would).
 A corrupt latest checkpoint stops it (``checkpoints.CorruptCheckpointError``) unless
-``resume_from_last_good``.
+``resume_from_last_good``. Every step's loss and grad norm are checked (``guards.check_finite``) once the
+next step is dispatched, and a step's own before it is logged or saved: a non-finite one stops the run
+with ``NonFiniteLossError`` naming that step, and no state after it is saved.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from fgcltp_jax.data.loader import AugmentConfig, LoaderConfig, TactileLoader
 from fgcltp_jax.models.text_minilm import magnitude_order_loss
 from fgcltp_jax.train import losses, sharding
 from fgcltp_jax.train.checkpoints import Checkpointer
+from fgcltp_jax.train.guards import NonFiniteLossError, check_finite
 from fgcltp_jax.train.interrupt import DeferredInterrupt
 from fgcltp_jax.train.metrics import MetricsWriter
 from fgcltp_jax.train.model import FGCLTP, ModelConfig
@@ -181,7 +184,7 @@ def _record(config: PretrainConfig) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(config), default=str))
 
 
-def _save_on_interrupt(checkpointer: Checkpointer, state: TrainState, config: PretrainConfig, start: int, last: dict) -> None:
+def _save_on_interrupt(checkpointer: Checkpointer, state: TrainState, config: PretrainConfig, start: int, last: dict, step_metrics) -> None:
     """Ctrl-C keeps the work done so far: a checkpoint at the current step, so the next run resumes
     there. A second Ctrl-C can land inside a step (the first only sets ``DeferredInterrupt``'s flag);
     the state passed in was then donated to that step and is gone, and the run resumes from the last
@@ -189,11 +192,15 @@ def _save_on_interrupt(checkpointer: Checkpointer, state: TrainState, config: Pr
     try:
         step = int(state.step)
         if step > start and checkpointer.latest_step() != step:
+            if step_metrics is not None:  # never a checkpoint of a non-finite step
+                check_finite(step_metrics, step)
             print(f"interrupted: saving a checkpoint at step {step}", flush=True)
             metrics = {"loss": last["loss"]} if "loss" in last else None
             checkpointer.save(step, state, {"config": _record(config), "step": step}, metrics)
     except RuntimeError as err:  # a donated (deleted) buffer
         print(f"interrupted inside a step ({err}); resume from checkpoint {checkpointer.latest_step()}", flush=True)
+    except NonFiniteLossError as err:
+        print(f"interrupted: not saved, {err}; resume from checkpoint {checkpointer.latest_step()}", flush=True)
 
 
 def _total_steps(config: PretrainConfig, steps_per_epoch: int) -> int:
@@ -273,11 +280,14 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                 # rendezvous, so there each step is awaited. Elsewhere the previous step is: one
                 # step queues behind the running one, and the device never waits for the host.
                 jax.block_until_ready(metrics if await_each else in_flight)
+                if in_flight is not None:  # the previous step, awaited just now: its exact step, no extra wait
+                    check_finite(in_flight, step)
                 in_flight = metrics
                 step += 1
                 seen += config.batch_size
                 if step % config.log_every == 0 or step == total_steps:
                     metrics = jax.device_get(metrics)
+                    check_finite(metrics, step)
                     rate = seen / max(time.perf_counter() - clock, 1e-9)
                     last = {**{k: float(v) for k, v in metrics.items()}, "samples_per_s": rate, "epoch": epoch}
                     writer.write(step, last)
@@ -285,12 +295,13 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                     bar.set_postfix(loss=f"{last['loss']:.3f}", acc=f"{acc:.2f}", sps=f"{rate:.0f}")
                     clock, seen = time.perf_counter(), 0
                 if step % config.checkpoint_every == 0 or step == total_steps:
+                    check_finite(metrics, step)
                     checkpointer.save(step, state, {"config": _record(config), "step": step}, {"loss": float(metrics["loss"])})
                 bar.update(1)
             if hasattr(batches, "close"):
                 batches.close()
     except KeyboardInterrupt:
-        _save_on_interrupt(checkpointer, state, config, start, last)
+        _save_on_interrupt(checkpointer, state, config, start, last, in_flight)
         raise
     finally:
         stop.restore()
