@@ -1,5 +1,7 @@
 import os
 
+import pytest
+
 # Tests run on the CPU and must not grab a GPU's memory if one is present.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
@@ -31,3 +33,14 @@ def tiny_config(data, workdir, **changes) -> PretrainConfig:
         progress=False,
     )
     return dataclasses.replace(config, **changes)
+
+
+@pytest.fixture(scope="session")
+def pretrain_data(tmp_path_factory):
+    """The pretraining tests' dataset: 96 frames in 2 shards (read only: copy it to damage it)."""
+    from fgcltp_jax.data import generate as gen
+    from fgcltp_jax.data.touches import TouchConfig
+
+    root = tmp_path_factory.mktemp("pretrain") / "data"
+    gen.generate(gen.GeneratorConfig(num_samples=96, touches_per_shard=8, touch=TouchConfig(points=16_384)), root)
+    return root

@@ -12,8 +12,6 @@ import jax
 import numpy as np
 import pytest
 
-from fgcltp_jax.data import generate as gen
-from fgcltp_jax.data.touches import TouchConfig
 from fgcltp_jax.train.loop import PretrainConfig, finished, train
 from tests.conftest import tiny_config
 from fgcltp_jax.train.metrics import read_metrics
@@ -22,10 +20,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pretrain") / "data"
-    gen.generate(gen.GeneratorConfig(num_samples=96, touches_per_shard=8, touch=TouchConfig(points=16_384)), root)
-    return root
+def dataset(pretrain_data):
+    return pretrain_data
 
 
 def flat(params):

@@ -154,6 +154,7 @@ class TactileLoader:
                 "or set captions=False"
             )
         self.dataset = dataset_or_root if isinstance(dataset_or_root, Dataset) else open_dataset(dataset_or_root)
+        self.dataset.verify(cached=True)  # nothing corrupt trains: every file's sha256, once (data.store)
         self.config = config
         self.tokenizer = tokenizer
         ds = self.dataset
