@@ -160,6 +160,10 @@ def test_checksum_is_written_after_the_save_and_covers_every_leaf(ckpt_dir):
     with Checkpointer(ckpt_dir) as ckpt:
         step, restored, record = ckpt.restore_latest(small_state(0))
     assert step == 2 and same(restored, small_state(2)) and record["step"] == 2
+    # Restored without a target (nested dicts, as train.restore reads a run) it checks against the same sum.
+    with Checkpointer(ckpt_dir) as ckpt:
+        raw, _ = ckpt.restore(2)
+    assert state_checksum(raw) == state_checksum(small_state(2))
 
 
 DAMAGE = {

@@ -48,14 +48,24 @@ class CorruptCheckpointError(RuntimeError):
         super().__init__(f"{where} ({self.path}): {problem}")
 
 
+def _key_name(key) -> str:
+    for attr in ("key", "name", "idx"):
+        if hasattr(key, attr):
+            return str(getattr(key, attr))
+    return str(key)
+
+
 def state_checksum(tree: Any) -> str:
-    """sha256 over every leaf's key path, dtype, shape and bytes, in the tree's flatten order (device
-    arrays are fetched to the host first; a replicated multi-process array from its local copy)."""
+    """sha256 over every leaf's key path, dtype, shape and bytes, leaves sorted by their '/'-joined path
+    (device arrays are fetched to the host first; a replicated multi-process array from its local copy).
+    The plain path names make the sum the same for the train state and for the nested dicts orbax gives
+    back when the state is restored without a target."""
     digest = hashlib.sha256()
     leaves, _ = jax.tree_util.tree_flatten_with_path(jax.device_get(tree))
-    for path, leaf in leaves:
+    named = sorted(("/".join(_key_name(k) for k in path), leaf) for path, leaf in leaves)
+    for name, leaf in named:
         arr = np.ascontiguousarray(leaf)
-        digest.update(f"{jax.tree_util.keystr(path)}|{arr.dtype.name}|{arr.shape}\n".encode())
+        digest.update(f"{name}|{arr.dtype.name}|{arr.shape}\n".encode())
         digest.update(arr.reshape(-1).view(np.uint8))
     return digest.hexdigest()
 
