@@ -228,7 +228,7 @@ def test_check_finite_names_the_step_and_the_metric():
 
 
 def test_the_pretrain_cli_has_the_fall_back_flag():
-    from experiments.pretrain import PRESETS
+    from fgcltp_jax.train.presets import PRETRAIN_PRESETS as PRESETS
     from fgcltp_jax.cli import parse_with_presets
     from fgcltp_jax.train.loop import PretrainConfig
 

@@ -270,8 +270,8 @@ def test_the_harness_counts_invalid_actions_and_flags_their_episodes():
 
 
 def test_describing_an_untrained_workdir_leaves_it_as_it_was(tmp_path):
-    from data_tools.describe import read_record
+    from fgcltp_jax.train.runs import config_of
 
     with pytest.raises(FileNotFoundError, match="train the run first"):
-        read_record(tmp_path)
+        config_of(tmp_path)
     assert list(tmp_path.iterdir()) == []  # no empty checkpoints/ folder left behind

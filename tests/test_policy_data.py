@@ -42,7 +42,8 @@ def fake_demos(root: Path, seeds=SEEDS, lengths=LENGTHS, horizon: int = HORIZON,
     action[..., 9] = proprio[..., 9] = 1.0  # the grip never moves: a constant dim
     action[~active] = proprio[~active] = np.nan
     arrays = {
-        "tactile_markers": rest + rng.normal(0, 0.05, (e, horizon, 2) + rest.shape), "tactile_wrench": np.zeros((e, horizon, 2, 6)),
+        "tactile_markers": rest + rng.normal(0, 0.05, (e, horizon, 2) + rest.shape),
+        "tactile_wrench": np.zeros((e, horizon, 2, 6)),
         "image": rng.integers(0, 256, (e, horizon, 16, 16)), "proprio": proprio, "action": action, "active": active,
         "qpos": np.zeros((e, horizon, 10)),
     }
@@ -133,7 +134,8 @@ def test_no_window_or_chunk_crosses_episodes(raw):
     obs, tla_actions = pdata.tla_batch(raw, e, t, 16)
     dp_obs, dp_actions = pdata.dp_batch(raw, e, t, 2, 16)
     act_obs, act_actions, _ = pdata.act_batch(raw, e, t, 100)
-    for values in (tla_actions[..., 0], dp_actions[..., 0], act_actions[..., 0], dp_obs["touch"][..., 0, 0], obs["touch"][..., 0]):
+    gathered = (tla_actions[..., 0], dp_actions[..., 0], act_actions[..., 0], dp_obs["touch"][..., 0, 0], obs["touch"][..., 0])
+    for values in gathered:
         values = np.asarray(values).reshape(len(table), -1)
         assert np.isfinite(values).all()
         assert (values // 1000 == table[:, :1]).all()

@@ -130,10 +130,12 @@ def test_backbone_takes_minilm_weights(params, busy_params):
     np.testing.assert_allclose(np.asarray(ours(mp))[valid], np.asarray(hidden)[valid], atol=1e-5)
 
 
-def test_frozen_rules_freeze_only_the_embedding_block(params):
+def test_frozen_rules_freeze_the_embedding_block_and_the_backbone(params):
     labels = optim.optimizer_labels(params, optim.OptimizerConfig(frozen_rules=tla.FROZEN_RULES))
     assert set(jax.tree_util.tree_leaves(labels["language"])) == {optim.FROZEN}
-    rest = {k: v for k, v in labels.items() if k != "language"}
+    assert set(jax.tree_util.tree_leaves(labels["transformer"]["backbone"])) == {optim.FROZEN}
+    assert set(jax.tree_util.tree_leaves(labels["transformer"]["expert"])) == {optim.TRAIN}
+    rest = {k: v for k, v in labels.items() if k not in ("language", "transformer")}
     assert set(jax.tree_util.tree_leaves(rest)) == {optim.TRAIN}
 
 

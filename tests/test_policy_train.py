@@ -28,7 +28,7 @@ from fgcltp_jax.train.metrics import read_metrics
 TRUNK = (8, 8, 8)
 NETS = {
     "tla": TLAConfig.tiny(layers=1, width=16, heads=2, mlp_dim=32, expert_mlp_dim=32),
-    "dp": DPConfig(keypoints=4, image_features=8, touch_features=4, down_dims=(8, 16), kernel_size=3, groups=4,
+    "dp": DPConfig(horizon=8, keypoints=4, image_features=8, touch_features=4, down_dims=(8,), kernel_size=3, groups=4,
                    step_embed_dim=8, trunk_channels=TRUNK),
     "act": ACTConfig(chunk=8, width=16, heads=2, ff_dim=32, encoder_layers=1, decoder_layers=1, vae_layers=1, latent_dim=4,
                      dropout=0.0, trunk_channels=TRUNK),
@@ -53,7 +53,8 @@ def fake_demos(root: Path, lengths=(12, 9, 7, 5), horizon: int = 12) -> Path:
     e = len(lengths)
     rest = pdata.rest_lattice()
     arrays = {
-        "tactile_markers": rest + rng.normal(0, 0.05, (e, horizon, 2) + rest.shape), "tactile_wrench": np.zeros((e, horizon, 2, 6)),
+        "tactile_markers": rest + rng.normal(0, 0.05, (e, horizon, 2) + rest.shape),
+        "tactile_wrench": np.zeros((e, horizon, 2, 6)),
         "image": rng.integers(0, 256, (e, horizon, 16, 16)), "proprio": rng.normal(0, 1, (e, horizon, 10)),
         "action": np.cumsum(rng.normal(0, 0.1, (e, horizon, 10)), axis=1), "qpos": np.zeros((e, horizon, 10)),
         "active": np.arange(horizon)[None] < np.asarray(lengths)[:, None],
@@ -184,14 +185,18 @@ def test_run_folders_and_another_methods_checkpoint(act_t, demos, out):
 
 
 def test_a_non_finite_loss_stops_the_run_naming_the_step(act_t, demos, features, tmp_path):
-    bad = features.copy()
-    bad[...] = np.nan
-    with pytest.raises(FloatingPointError, match=r"at step 1 \(seed 0\)"):
-        train("act_t", demos, bad, tmp_path)
+    from fgcltp_jax.train.guards import NonFiniteLossError
+
+    with pytest.raises(NonFiniteLossError, match=r"^step 1: non-finite loss nan") as err:
+        train("act_t", demos, np.full_like(features, np.nan), tmp_path)
+    assert err.value.__notes__ == ["seed 0 of (0, 1)"]
     checkpoints = ptrain.run_dir(tmp_path, config("act_t"), 0) / "checkpoints"
     assert not any(p.name.isdigit() for p in checkpoints.iterdir())  # nothing saved after the bad step
-    with pytest.raises(FloatingPointError, match=r"step 12 \(seed 3\)"):
-        ptrain.check_finite(np.array([[1.0, 1.0], [1.0, 1.0], [1.0, np.inf]]), 10, (2, 3))
+    ones = np.ones(2)
+    bad = [{"loss": ones, "grad_norm": ones}, {"loss": ones, "grad_norm": np.array([1.0, np.inf])}]
+    with pytest.raises(NonFiniteLossError, match=r"^step 11: non-finite grad norm inf") as err:
+        ptrain.check_finite(bad, 10, (2, 3))
+    assert err.value.__notes__ == ["seed 3 of (2, 3)"]
 
 
 @pytest.fixture(scope="module")
@@ -203,7 +208,7 @@ def tla2(tla1, demos, features, out):
     return start, one
 
 
-def test_stage2_with_b_zero_starts_exactly_at_stage1(tla1, tla2, demos, features):
+def test_stage2_with_b_zero_starts_exactly_at_stage1(tla1, tla2):
     start, _ = tla2
     a, b = flat(tla1.params[0]), flat(start.params[0])
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
@@ -212,7 +217,8 @@ def test_stage2_with_b_zero_starts_exactly_at_stage1(tla1, tla2, demos, features
     rng = np.random.default_rng(0)
     obs = {"instruction_ids": jnp.asarray([[1, 5, 7, 2] + [0] * (c.instruction_length - 4)] * 2),
            "instruction_mask": jnp.asarray([[1] * 4 + [0] * (c.instruction_length - 4)] * 2),
-           "image": jnp.asarray(rng.uniform(size=(2, 16, 16)), jnp.float32), "touch": jnp.asarray(rng.normal(size=(2, 2, F)), jnp.float32),
+           "image": jnp.asarray(rng.uniform(size=(2, 16, 16)), jnp.float32),
+           "touch": jnp.asarray(rng.normal(size=(2, 2, F)), jnp.float32),
            "proprio": jnp.asarray(rng.normal(size=(2, 10)), jnp.float32)}
     x, t = jnp.asarray(rng.normal(size=(2, c.horizon, 10)), jnp.float32), jnp.array([0.3, 0.9])
     velocity = jax.jit(model.velocity)

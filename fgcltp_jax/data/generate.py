@@ -19,6 +19,7 @@ import numpy as np
 
 from fgcltp_jax.data import labels as label_rules
 from fgcltp_jax.data import store
+from fgcltp_jax.data.version import GENERATOR_VERSION  # noqa: F401  (re-exported)
 from fgcltp_jax.objects import vocab
 from fgcltp_jax.data.touches import PRIMITIVES, TouchConfig, plan_touch, realised_depth, surface_in_sensor_frame, too_deep
 from fgcltp_jax.objects import surface
@@ -26,7 +27,6 @@ from fgcltp_jax.objects.library import TactileObject, build_library
 from fgcltp_jax.sensor import heightfield, model, real_proxy
 from fgcltp_jax.sensor.profiles import SensorProfile, get_profile
 
-GENERATOR_VERSION = 3  # 2: surface points drawn in JAX (objects.surface), stratified; 3: too-deep poses redrawn
 MAX_DRAWS = 100  # poses tried per touch before giving up on an object (a press never goes too deep)
 
 

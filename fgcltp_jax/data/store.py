@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from fgcltp_jax.data.version import GENERATOR_VERSION
 from fgcltp_jax.io_utils import atomic_path
 
 SCHEMA_VERSION = 1
@@ -630,7 +631,6 @@ def check_generator_version(dataset: Dataset, *, allow_version_mismatch: bool = 
     found = dataset.metadata.get("generator_version") if isinstance(dataset.metadata, dict) else None
     if found is None:
         return
-    from fgcltp_jax.data.generate import GENERATOR_VERSION  # here, not at the top: generate imports this module
 
     if found == GENERATOR_VERSION:
         return

@@ -6,8 +6,8 @@ per-method windows and chunks as index arithmetic that runs inside the jitted st
 * Frames (e, t) are drawn uniformly over the active steps of the training episodes.
 * A chunk of H actions starting at step s takes steps s, s+1, ... clamped into [0, L-1] (L: the
   episode's length), so targets past the end repeat the last action; ``is_pad`` marks them (ACT).
-  3D-TLA and ACT start at t; DP starts at its oldest frame, t-1 (Diffusion Policy's sampler), and
-  executes from index 1. DP's frames (t-1, t) are clamped at 0, so t = 0 repeats.
+  3D-TLA and ACT start at t; DP starts at its oldest frame, t-1, as Diffusion Policy's sampler (so a
+  DP rollout executes its chunk from index 1). DP's frames (t-1, t) are clamped at 0, so t = 0 repeats.
 * Every gather indexes one episode's own (T, ...) rows, so no window or chunk crosses episodes.
 * Depth stays uint8 on the device and becomes ``u8 / 255``; the encoders apply
   ``vision.preprocess_depth`` (quantise, then [-1, 1]) themselves.
@@ -90,7 +90,7 @@ def split_episodes(seeds, train=TRAIN_SEEDS, val=VAL_SEEDS) -> tuple[np.ndarray,
     train_idx = np.flatnonzero(np.isin(seeds, np.asarray(train)))
     val_idx = np.flatnonzero(np.isin(seeds, np.asarray(val)))
     if train_idx.size == 0:
-        raise ValueError(f"no episode has a training seed ({train.start}-{train.stop - 1}); seeds are {seeds.tolist()}")
+        raise ValueError(f"no episode has a training seed; the demonstrations' seeds are {seeds.tolist()}")
     return train_idx, val_idx
 
 
@@ -290,7 +290,8 @@ class TouchCache:
             if features.shape[:3] != demos.markers.shape[:3]:
                 raise ValueError(f"{path} holds {features.shape}, the demos need {demos.markers.shape[:3]} + (F,)")
             return features
-        features = touch_features(encoder_workdir, demos.markers, profile=demos.manifest.get("profile", "dmtac"), batch=self.batch)
+        profile = demos.manifest.get("profile", "dmtac")
+        features = touch_features(encoder_workdir, demos.markers, profile=profile, batch=self.batch)
         with atomic_path(path) as tmp:
             np.save(tmp, features)
         return features

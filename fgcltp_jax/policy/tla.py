@@ -42,8 +42,9 @@ from fgcltp_jax.policy.flow import euler_sample
 from fgcltp_jax.policy.vision import DepthEncoder
 from fgcltp_jax.text import numeric_tokens
 
-FROZEN_RULES: tuple[str, ...] = (r"language/.*",)
-"""``train.optim.OptimizerConfig.frozen_rules`` for 3D-TLA: MiniLM's embedding block stays frozen."""
+FROZEN_RULES: tuple[str, ...] = (r"language/.*", r"transformer/backbone/.*")
+"""``train.optim`` frozen rules of 3D-TLA's stage 1 (on the bare params tree): MiniLM's embedding block and
+its layers stay frozen; stage 2 trains the layers only through LoRA."""
 
 NUM_PADS = 2
 

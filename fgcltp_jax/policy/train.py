@@ -41,12 +41,14 @@ from fgcltp_jax.policy.data import (
 )
 from fgcltp_jax.policy.dp import DiffusionPolicy, DPConfig
 from fgcltp_jax.policy.normalize import Normalizer
+from fgcltp_jax.policy import tla as tla_model
 from fgcltp_jax.policy.tla import TLA, TLAConfig, with_minilm
+from fgcltp_jax.train import guards
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.metrics import MetricsWriter
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, count_params, make_optimizer, trainable_mask
 
-TLA_FROZEN = (r"params/language/.*", r"params/transformer/backbone/.*")
+TLA_FROZEN = tuple(f"params/{rule}" for rule in tla_model.FROZEN_RULES)
 """MiniLM's embedding block and base layers: frozen in both 3D-TLA stages."""
 
 
@@ -82,6 +84,9 @@ class PolicyTrainConfig:
     log_every: int = 50
     checkpoint_every: int = 1_000
     keep_checkpoints: int = 2
+    compile_fast: bool = False
+    """Compile with XLA's backend at optimisation level 0: faster to compile, slower to run. For tiny
+    networks on a CPU (cpu-small, tests), where compiling is most of a run."""
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -111,9 +116,12 @@ class PolicyTrainConfig:
 def _tiny_models() -> dict:
     trunk = (8, 8, 16)
     return dict(
-        tla=TLAConfig.tiny(), pretrained_text=False,
-        dp=DPConfig(keypoints=8, image_features=16, touch_features=8, down_dims=(16, 32, 32), step_embed_dim=16, trunk_channels=trunk),
-        act=ACTConfig(width=32, heads=2, ff_dim=64, encoder_layers=1, decoder_layers=1, vae_layers=1, latent_dim=4, trunk_channels=trunk),
+        # The tokenizer's full vocabulary: the instruction's ids come from the real tokenizer.
+        tla=TLAConfig.tiny(vocab_size=TLAConfig().vocab_size, instruction_length=16), pretrained_text=False,
+        dp=DPConfig(keypoints=8, image_features=16, touch_features=8, down_dims=(16, 32, 32), step_embed_dim=16,
+                    trunk_channels=trunk),
+        act=ACTConfig(width=32, heads=2, ff_dim=64, encoder_layers=1, decoder_layers=1, vae_layers=1, latent_dim=4,
+                      trunk_channels=trunk),
     )
 
 
@@ -125,12 +133,13 @@ def preset(method: str, stage: int = 1, size: str = "full", **changes) -> Policy
     elif family == "dp":
         base = dict(steps=50_000, b1=0.95, b2=0.999, weight_decay=1e-6, end_lr_ratio=0.0, grad_clip=None, ema=True)
     elif family == "act":
-        base = dict(steps=40_000, batch_size=8, peak_lr=1e-5, warmup_steps=0, end_lr_ratio=1.0, b2=0.999, weight_decay=1e-4, grad_clip=10.0)
+        base = dict(steps=40_000, batch_size=8, peak_lr=1e-5, warmup_steps=0, end_lr_ratio=1.0, b2=0.999, weight_decay=1e-4,
+                    grad_clip=10.0)
     else:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
     if size == "cpu-small":
         base.update(_tiny_models(), steps=300 if stage == 1 else 100, warmup_steps=0 if family == "act" else 20,
-                    batch_size=8 if family == "act" else 16, log_every=10, checkpoint_every=100)
+                    batch_size=8 if family == "act" else 16, log_every=10, checkpoint_every=100, compile_fast=True)
     elif size != "full":
         raise ValueError(f"unknown size {size!r}; choose from ('full', 'cpu-small')")
     return PolicyTrainConfig(method=method, **{**base, **changes})
@@ -138,7 +147,8 @@ def preset(method: str, stage: int = 1, size: str = "full", **changes) -> Policy
 
 def optimizer_config(config: PolicyTrainConfig) -> OptimizerConfig:
     warmup = min(config.warmup_steps, config.steps - 1)
-    schedule = ScheduleConfig(peak_lr=config.peak_lr, warmup_steps=warmup, total_steps=config.steps, end_lr_ratio=config.end_lr_ratio)
+    schedule = ScheduleConfig(peak_lr=config.peak_lr, warmup_steps=warmup, total_steps=config.steps,
+                              end_lr_ratio=config.end_lr_ratio)
     return OptimizerConfig(schedule=schedule, weight_decay=config.weight_decay, b1=config.b1, b2=config.b2, eps=config.eps,
                            grad_clip_norm=config.grad_clip, frozen_rules=TLA_FROZEN if config.family == "tla" else ())
 
@@ -207,6 +217,16 @@ def _stage1_params(config: PolicyTrainConfig, out: Path, seed: int) -> dict:
     return state["params"]["params"]
 
 
+def stack(trees: list):
+    """Per-seed trees -> one tree with a leading seed axis, stacked on the host (no per-shape compile)."""
+    return jax.tree.map(lambda *x: np.stack([np.asarray(a) for a in x]), *trees)
+
+
+def seed_slice(tree, i: int):
+    """Seed ``i`` of a stacked tree (numpy leaves stay on the host)."""
+    return jax.tree.map(lambda x: np.asarray(x[i]) if isinstance(x, np.ndarray) else x[i], tree)  # 0-d arrays, not numpy scalars
+
+
 def _touch_dim(data: PolicyData) -> int | None:
     return None if data.touch is None else data.touch.shape[-1]
 
@@ -217,8 +237,12 @@ def _static(config: PolicyTrainConfig) -> PolicyTrainConfig:
     return dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), log_every=1, checkpoint_every=1, keep_checkpoints=1)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _init_params(family: str, model_config, key: jax.Array, data: PolicyData) -> dict:
+def _jit(fun, **kwargs) -> dict:
+    """``{compile_fast: jitted fun}``."""
+    return {False: jax.jit(fun, **kwargs), True: jax.jit(fun, compiler_options={"xla_backend_optimization_level": 0}, **kwargs)}
+
+
+def _init_params_one(family: str, model_config, key: jax.Array, data: PolicyData) -> dict:
     """One seed's network params; static on the network alone, so that one compile serves every
     run of the same network, whatever its seeds or schedule."""
     if family == "tla":
@@ -231,25 +255,25 @@ def _init_params(family: str, model_config, key: jax.Array, data: PolicyData) ->
     return model.init(key, act_batch(data, e, t, model_config.chunk)[0])["params"]
 
 
+_init_params = _jit(_init_params_one, static_argnums=(0, 1))
+
+
 def _init_trees(config: PolicyTrainConfig, data: PolicyData, out: Path) -> dict:
     """``{"params": (S, ...), ["lora": (S, ...)]}``, one init per seed."""
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in config.seeds])
     if config.family == "tla" and config.stage == 2:
-        stacked = [_stage1_params(config, out, s) for s in config.seeds]
-        params = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *stacked)
-        lora_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
-        adapters = jax.vmap(lambda k, b: lora.init(k, b, config.lora_rank))(lora_keys, params["transformer"]["backbone"])
-        return {"params": params, "lora": adapters}
+        stage1 = [_stage1_params(config, out, s) for s in config.seeds]
+        adapters = [lora.init(jax.random.fold_in(jax.random.PRNGKey(s), 2), p["transformer"]["backbone"], config.lora_rank)
+                    for s, p in zip(config.seeds, stage1)]
+        return {"params": stack(stage1), "lora": stack(adapters)}
     network = config.model_config(_touch_dim(data))
     # Init runs per seed, unbatched, so its keys need not be vmap-invariant: rbg compiles far faster.
     init_keys = [jax.random.key(s, impl="rbg") for s in config.seeds]
-    params = jax.tree.map(lambda *x: jnp.stack(x), *[_init_params(config.family, network, k, data) for k in init_keys])
+    params = stack([_init_params[config.compile_fast](config.family, network, k, data) for k in init_keys])
     if config.family == "tla" and config.pretrained_text:
         from fgcltp_jax.models.text_minilm import load_minilm
 
-        one = with_minilm(jax.tree.map(lambda x: x[0], params), load_minilm()[1])
-        seeds = len(config.seeds)
-        shared = jax.tree.map(lambda x: jnp.broadcast_to(x, (seeds,) + x.shape), (one["language"], one["transformer"]["backbone"]))
+        one = with_minilm(seed_slice(params, 0), load_minilm()[1])
+        shared = stack([(one["language"], one["transformer"]["backbone"])] * len(config.seeds))
         params = {**params, "language": shared[0], "transformer": {**params["transformer"], "backbone": shared[1]}}
     return {"params": params}
 
@@ -310,10 +334,23 @@ def _one_step(config: PolicyTrainConfig, state: dict, data: PolicyData) -> tuple
     return new, {**metrics, "grad_norm": optax.tree.norm(grads)}
 
 
-@functools.partial(jax.jit, static_argnums=0, donate_argnums=1)
-def train_step(config: PolicyTrainConfig, state: dict, data: PolicyData) -> tuple[dict, dict]:
-    """Every seed's step at once: ``state`` (S, ...) -> (state, metrics (S,)); the data is shared."""
+def _opt_init_all(config: PolicyTrainConfig, trees: dict):
+    """The optimizer state (S, ...) of stacked trees; the optimizer is rebuilt from the tree's paths."""
+    return jax.vmap(make_optimizer(optimizer_config(config), seed_slice(trees, 0)).init)(trees)
+
+
+def _step_all(config: PolicyTrainConfig, state: dict, data: PolicyData) -> tuple[dict, dict]:
     return jax.vmap(functools.partial(_one_step, config), in_axes=(0, None))(state, data)
+
+
+_opt_init = _jit(_opt_init_all, static_argnums=0)
+_train_step = _jit(_step_all, static_argnums=0, donate_argnums=1)
+
+
+def train_step(config: PolicyTrainConfig, state: dict, data: PolicyData) -> tuple[dict, dict]:
+    """Every seed's step at once, jitted: ``state`` (S, ...), donated -> (state, metrics (S,)); the data
+    is shared. ``config`` is static: pass ``_static(config)`` so that runs share compiles."""
+    return _train_step[config.compile_fast](config, state, data)
 
 
 # ------------------------------------------------------------------------------ run folders
@@ -330,11 +367,8 @@ def _check_record(record: dict, config: PolicyTrainConfig, where: Path) -> None:
 
 
 def _prepare(directory: Path, config: PolicyTrainConfig, normalizers: dict[str, Normalizer], start: int) -> MetricsWriter:
-    """Write config and normalisers, keep the metrics up to ``start``; a folder of another method is refused."""
-    path = directory / "config.json"
-    if path.exists():
-        _check_record(json.loads(path.read_text()), config, directory)
-    with atomic_path(path) as tmp:
+    """Write config and normalisers, keep the metrics up to ``start``."""
+    with atomic_path(directory / "config.json") as tmp:
         tmp.write_text(json.dumps({"method": config.method, "stage": config.stage, "config": _record(config)}, indent=1))
     with atomic_path(directory / "normalizer.json") as tmp:
         tmp.write_text(normalizers_to_json(normalizers))
@@ -351,15 +385,27 @@ def _resume(checkpointers: list[Checkpointer], state: dict, config: PolicyTrainC
     held = [set(c.all_steps()) for c in checkpointers]
     if not any(held):
         return state, 0
+    state = jax.device_get(state)  # restore targets on the host: slicing device arrays compiles per shape
     common = set.intersection(*held)
     if not common:
-        raise ValueError(f"the seeds {config.seeds} share no checkpoint step ({[sorted(h) for h in held]}): rerun with the seeds they were trained with")
+        raise ValueError(f"the seeds {config.seeds} share no checkpoint step ({[sorted(h) for h in held]}): "
+                         "rerun with the seeds they were trained with")
     step = max(common)
     restored = []
     for i, c in enumerate(checkpointers):
         _check_record(c.restore_record(step), config, c.directory)
-        restored.append(c.restore(step, jax.tree.map(lambda x: x[i], state))[0])
-    return jax.tree.map(lambda *x: jnp.stack(x), *restored), step
+        restored.append(_from_saved(c.restore(step, _to_saved(seed_slice(state, i)))[0], state))
+    return stack(restored), step
+
+
+def _to_saved(state: dict) -> dict:
+    """The optimizer state as its list of leaves: its NamedTuples would come back as dicts from a
+    checkpoint read without a target (``load_policy``), whose checksum then names other paths."""
+    return {**state, "opt_state": jax.tree.leaves(state["opt_state"])}
+
+
+def _from_saved(saved: dict, like: dict) -> dict:
+    return {**saved, "opt_state": jax.tree.unflatten(jax.tree.structure(seed_slice(like["opt_state"], 0)), saved["opt_state"])}
 
 
 def _last_logged(directory: Path) -> dict:
@@ -367,12 +413,16 @@ def _last_logged(directory: Path) -> dict:
     return {k: v for k, v in json.loads(lines[-1]).items() if k not in ("step", "split", "time")} if lines else {}
 
 
-def check_finite(losses: np.ndarray, first_step: int, seeds: tuple[int, ...]) -> None:
-    """Raise naming the first step (and seed) whose loss is not finite; ``losses`` (K, S) from ``first_step``."""
-    bad = ~np.isfinite(losses)
-    if bad.any():
-        k, s = np.argwhere(bad)[0]
-        raise FloatingPointError(f"non-finite loss {losses[k, s]} at step {first_step + k} (seed {seeds[s]}): the run stops here")
+def check_finite(values: list[dict], first_step: int, seeds: tuple[int, ...]) -> None:
+    """``guards.check_finite`` on every step's metrics (``values[k]``: arrays (S,) of step
+    ``first_step + k``) and every seed; the error names the step, and the seed in a note."""
+    for k, metrics in enumerate(values):
+        for i, seed in enumerate(seeds):
+            try:
+                guards.check_finite({name: metrics[name][i] for name in guards.GUARDED if name in metrics}, first_step + k)
+            except guards.NonFiniteLossError as err:
+                err.add_note(f"seed {seed} of {seeds}")
+                raise
 
 
 @dataclasses.dataclass
@@ -408,20 +458,24 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
     data = policy_data(demos, train_idx, normalizers, touch, instruction)
 
     trees = _init_trees(config, data, Path(out))
-    one_tree = jax.tree.map(lambda x: x[0], trees)
-    optimizer, trainable = make_optimizer(optimizer_config(config), one_tree), trainable_count(config, one_tree)
+    one_tree = seed_slice(trees, 0)
+    trainable = trainable_count(config, one_tree)
     state = {
-        "step": jnp.zeros(len(config.seeds), jnp.int32), "params": trees, "opt_state": jax.vmap(optimizer.init)(trees),
-        "key": jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 100 + config.stage) for s in config.seeds]),
+        "step": np.zeros(len(config.seeds), np.int32), "params": trees,
+        "opt_state": _opt_init[config.compile_fast](_static(config), trees),
+        # Each seed's own batch order, and another in each stage.
+        "key": stack([jax.random.fold_in(jax.random.PRNGKey(s), 100 + config.stage) for s in config.seeds]),
     }
     if config.ema:
-        state["ema"] = jax.tree.map(jnp.copy, trees)
+        state["ema"] = jax.tree.map(np.copy, trees)
 
     checkpointers = [Checkpointer(d / "checkpoints", keep=config.keep_checkpoints) for d in dirs]
     writers = []
     last = [{} for _ in config.seeds]
     try:
         state, start = _resume(checkpointers, state, config)
+        # Committed to one device whether fresh or restored (orbax commits), so both hit one compile.
+        state = jax.device_put(state, jax.devices()[0])
         writers = [_prepare(d, config, normalizers, start) for d in dirs]
         last = [_last_logged(d) for d in dirs]
         static = _static(config)
@@ -434,7 +488,7 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
             save = step % config.checkpoint_every == 0 or step == config.steps
             if save or step % config.log_every == 0:
                 values = jax.device_get(pending)
-                check_finite(np.stack([v["loss"] for v in values]), first, config.seeds)
+                check_finite(values, first, config.seeds)
                 for i, writer in enumerate(writers):
                     last[i] = {k: float(np.mean([v[k][i] for v in values])) for k in values[0]}
                     writer.write(step, last[i])
@@ -442,14 +496,16 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
             if save:
                 record = {"method": config.method, "stage": config.stage, "step": step, "config": _record(config),
                           "normalizers": json.loads(normalizers_to_json(normalizers))}
+                host = jax.device_get(state)
                 for i, c in enumerate(checkpointers):
-                    c.save(step, jax.tree.map(lambda x: x[i], state), {**record, "seed": config.seeds[i]}, {"loss": last[i]["loss"]})
+                    c.save(step, _to_saved(seed_slice(host, i)), {**record, "seed": config.seeds[i]}, {"loss": last[i]["loss"]})
     finally:
         for c in checkpointers:
             c.close()
         for w in writers:
             w.close()
-    per_seed = [jax.tree.map(lambda x: x[i], state) for i in range(len(config.seeds))]
+    host = jax.device_get(state)
+    per_seed = [seed_slice(host, i) for i in range(len(config.seeds))]
     return TrainResult(
         params=[inference_params(config, s) for s in per_seed], metrics=last, state=state, normalizers=normalizers,
         trainable=trainable, step=int(state["step"][0]),
@@ -465,12 +521,13 @@ def load_policy(directory: str | Path, method: str | None = None) -> tuple[Any, 
         step = checkpointer.latest_step()
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {directory / 'checkpoints'}")
+        held = checkpointer.restore_record(step)["method"]
+        if method is not None and method != held:
+            raise ValueError(f"{directory} holds a {held} checkpoint, not {method}")
         state, record = checkpointer.restore(step)
     finally:
         checkpointer.close()
     config = cli.from_dict(PolicyTrainConfig, record["config"])
-    if method is not None and method != record["method"]:
-        raise ValueError(f"{directory} holds a {record['method']} checkpoint, not {method}")
     params = inference_params(config, state)
     touch_dim = params["touch"]["ln_in"]["scale"].shape[-1] if config.family == "tla" and config.use_touch else None
     normalizers = normalizers_from_json(json.dumps(record["normalizers"]))
@@ -478,6 +535,7 @@ def load_policy(directory: str | Path, method: str | None = None) -> tuple[Any, 
 
 
 __all__ = [
-    "TLA_FROZEN", "PolicyTrainConfig", "preset", "optimizer_config", "run_dir", "make_model", "instruction_tokens",
-    "merged", "inference_params", "trainable_count", "loss_fn", "train_step", "check_finite", "TrainResult", "train_seeds", "load_policy",
+    "TLA_FROZEN", "PolicyTrainConfig", "preset", "optimizer_config", "run_dir", "make_model", "instruction_tokens", "stack",
+    "seed_slice", "merged", "inference_params", "trainable_count", "loss_fn", "train_step", "check_finite", "TrainResult",
+    "train_seeds", "load_policy",
 ]
