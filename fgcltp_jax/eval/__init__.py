@@ -19,6 +19,7 @@ first look-up; ``@register`` adds another.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import importlib
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -91,7 +92,7 @@ class Table:
         return cls(stem, title, (*labels, *(c.header for c in columns)), rows)
 
 
-class Evaluator:
+class Evaluator(abc.ABC):
     """Subclass, set ``name`` and ``needs`` (and ``variant`` for one variant's encoder only), write
     ``run``; ``tables`` and ``plots`` get ``{variant: result}`` of the variants evaluated."""
 
@@ -99,8 +100,9 @@ class Evaluator:
     needs: Needs = Needs()
     variant: str | None = None
 
+    @abc.abstractmethod
     def run(self, inputs: Inputs) -> dict:
-        raise NotImplementedError
+        """The evaluation's JSON-able result on ``inputs``."""
 
     def tables(self, results: Mapping[str, dict]) -> list[Table]:
         return []
