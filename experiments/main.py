@@ -6,8 +6,11 @@ It simulates a handful of touches (press, slide, twist; three sensor profiles an
 perturbation), prints their forces and solver statistics, writes a gallery PNG, describes one touch in
 the three caption styles, and then runs the paper's evaluation end to end on its small CPU preset
 (``experiments.paper cpu-small``: data, the four pretrained variants, probes, regression, zero-shot,
-cross-sensor transfer), printing the tables and describing one touch. A few minutes on a 2-core CPU
-(timed in docs/results.md); a second run reuses the finished stages.
+cross-sensor transfer), printing the tables and describing one touch; last, a short policy stage
+(``experiments.policy main``): a tiny 3D-TLA trained on a few insert_tube demonstrations with that
+run's FG-CLTP encoder, evaluated on 16 held-out seeds against the expert and the grasp-blind expert,
+with a trajectory plot. Minutes on a 2-core CPU (timed in docs/results.md); a second run reuses the
+finished stages.
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ class MainConfig:
     """Sensor profiles to show (the first gets every primitive)."""
     paper: bool = True
     """Run the paper's evaluation (``experiments.paper``'s ``fgcltp_jax.eval.study``) after the gallery."""
+    policy: bool = True
+    """Then train and evaluate a tiny 3D-TLA (``experiments.policy main``) with the paper run's encoder."""
 
 
 PRESETS = {"cpu-small": MainConfig()}
@@ -89,6 +94,12 @@ def run(config: MainConfig) -> Path:
 
         print("\nThe paper's evaluation, cpu-small preset:")
         study.run(dataclasses.replace(study.PAPER_PRESETS["cpu-small"], out=config.out_dir / "paper"))
+    if config.policy:
+        from fgcltp_jax.policy import study as policy_study
+
+        print("\nA tiny 3D-TLA on insert_tube (experiments.policy main):")
+        preset = policy_study.POLICY_PRESETS["main"]
+        policy_study.run(dataclasses.replace(preset, out=config.out_dir / "policy", paper_out=config.out_dir / "paper"))
     return path
 
 

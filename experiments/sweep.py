@@ -17,7 +17,7 @@ import typing
 from pathlib import Path
 
 from fgcltp_jax.io_utils import atomic_path
-from fgcltp_jax.train.loop import PretrainConfig, train
+from fgcltp_jax.train.loop import train
 from fgcltp_jax.train.presets import PRETRAIN_PRESETS as PRESETS, ensure_data
 
 

@@ -20,6 +20,7 @@ import pytest
 
 from fgcltp_jax.envs import demos as demo_files
 from fgcltp_jax.policy import data as pdata
+from fgcltp_jax.policy import tactile
 from fgcltp_jax.policy.normalize import KINDS, Normalizer
 from fgcltp_jax.policy.vision import preprocess_depth
 
@@ -35,7 +36,7 @@ def fake_demos(root: Path, seeds=SEEDS, lengths=LENGTHS, horizon: int = HORIZON,
     chunk.mkdir(parents=True)
     e = len(seeds)
     active = np.arange(horizon)[None] < np.asarray(lengths)[:, None]
-    rest = pdata.rest_lattice()
+    rest = tactile.rest_lattice()
     action = rng.normal(0, 1, (e, horizon, 10))
     action[..., 0] = 1000 * np.arange(e)[:, None] + np.arange(horizon)
     proprio = rng.normal(0, 1, (e, horizon, 10))
@@ -191,14 +192,14 @@ def test_cached_touch_features_equal_online_ones(demos, encoder_run, tmp_path, m
     from fgcltp_jax.models.fgcltp import FGCLTP
     from fgcltp_jax.train.runs import restore
 
-    cache = pdata.TouchCache(tmp_path / "cache", batch=64)
+    cache = tactile.TouchCache(tmp_path / "cache", batch=64)
     features = cache.get(encoder_run, demos)
     assert features.shape[:3] == (len(SEEDS), HORIZON, 2) and cache.path(encoder_run, demos).exists()
 
     model, params, config = restore(encoder_run)
     frames = [(0, 0, 0), (0, 11, 1), (3, 2, 0), (4, 7, 1)]
     markers = np.stack([demos.markers[f] for f in frames])
-    clouds = points_from_markers(markers, pdata.rest_lattice(), config.model.displacement_channels)
+    clouds = points_from_markers(markers, tactile.rest_lattice(), config.model.displacement_channels)
     online = jax.jit(lambda p, x: model.apply({"params": p}, {"points": x}, method=FGCLTP.encode))(params, clouds)
     assert not np.allclose(online[0], online[1])  # the features see the markers
     np.testing.assert_allclose(np.stack([features[f] for f in frames]), online, atol=1e-5, rtol=1e-5)
@@ -206,7 +207,7 @@ def test_cached_touch_features_equal_online_ones(demos, encoder_run, tmp_path, m
     def never(*args, **kwargs):
         raise AssertionError("a cached feature array was computed again")
 
-    monkeypatch.setattr(pdata, "touch_features", never)
+    monkeypatch.setattr(tactile, "touch_features", never)
     np.testing.assert_array_equal(cache.get(encoder_run, demos), features)
     other = pdata.load_task_demos(fake_demos(tmp_path / "elsewhere" / "insert_tube"))
     assert cache.path(encoder_run, other) != cache.path(encoder_run, demos)  # keyed by the demo folder too

@@ -2,7 +2,6 @@
 normalisers, LoRA) against direct numpy references."""
 
 import json
-import math
 
 import jax
 import jax.numpy as jnp

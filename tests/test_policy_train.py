@@ -18,6 +18,7 @@ import pytest
 
 from fgcltp_jax.envs import demos as demo_files
 from fgcltp_jax.policy import data as pdata
+from fgcltp_jax.policy import tactile
 from fgcltp_jax.policy import lora
 from fgcltp_jax.policy import train as ptrain
 from fgcltp_jax.policy.act import ACTConfig
@@ -51,7 +52,7 @@ def fake_demos(root: Path, lengths=(12, 9, 7, 5), horizon: int = 12) -> Path:
     rng = np.random.default_rng(0)
     (root / "chunk_00000").mkdir(parents=True)
     e = len(lengths)
-    rest = pdata.rest_lattice()
+    rest = tactile.rest_lattice()
     arrays = {
         "tactile_markers": rest + rng.normal(0, 0.05, (e, horizon, 2) + rest.shape),
         "tactile_wrench": np.zeros((e, horizon, 2, 6)),

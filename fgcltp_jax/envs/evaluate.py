@@ -1,9 +1,16 @@
 """Batched evaluation: any policy over B worlds inside one jitted ``lax.scan``.
 
-A policy is two pure functions: ``init(state) -> carry`` and ``act(carry, obs, state, rng) ->
-(carry, action)``. ``state`` is passed for privileged experts only; a learned policy reads ``obs``
-alone. Worlds that are done (success held, horizon reached, unstable) are frozen: their state and
-carry stop changing, so one scan of the horizon serves episodes of every length.
+A policy is two pure functions of one world, vmapped here: ``init(state) -> carry`` and
+``act(carry, obs, state, rng) -> (carry, action)``; ``state`` is passed for privileged experts only.
+A learned policy is batched instead (:class:`BatchedPolicy`): ``init_batch(obs) -> carry`` and
+``act_batch(carry, obs, t, keys) -> (carry, actions)`` see all B worlds at once and no ``state``, so
+nothing privileged, and ``t`` is the scan's unbatched step: a policy that replans every E steps can
+branch on it with ``lax.cond``, which under ``vmap`` (a batched predicate) would run both branches,
+the model every step. A policy that is a pytree (a ``flax.struct.dataclass``) enters the jitted
+rollout as an argument, so its weights are inputs, not constants, and one compiled program serves
+every checkpoint of a shape. Worlds that are done (success held, horizon reached, unstable) are
+frozen: their state and carry (leading axis B) stop changing, so one scan of the horizon serves
+episodes of every length.
 
 A policy's invalid actions (a NaN or inf entry, a degenerate 6D rotation: ``base.action_valid``) are
 held by the scene (``base.sanitize_action``) and counted per episode; an episode with any is flagged
@@ -13,6 +20,7 @@ and never counts as a success, so a policy that emits NaN cannot look healthy.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Protocol, Sequence
 
 import jax
@@ -26,6 +34,22 @@ class Policy(Protocol):
     def init(self, state: State) -> Any: ...
 
     def act(self, carry: Any, obs: dict, state: State, rng: jax.Array) -> tuple[Any, jax.Array]: ...
+
+
+class BatchedPolicy(Protocol):
+    def init_batch(self, obs: dict) -> Any: ...
+
+    def act_batch(self, carry: Any, obs: dict, t: jax.Array, keys: jax.Array) -> tuple[Any, jax.Array]: ...
+
+
+def is_batched(policy) -> bool:
+    return hasattr(policy, "act_batch") and hasattr(policy, "init_batch")
+
+
+def _is_pytree(policy) -> bool:
+    """True when ``policy`` flattens to arrays (a registered pytree), not to itself."""
+    leaves = jax.tree.leaves(policy)
+    return not (len(leaves) == 1 and leaves[0] is policy) and all(isinstance(x, (jax.Array, np.ndarray)) for x in leaves)
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
@@ -57,12 +81,16 @@ def _run(env: TactileEnv, policy: Policy, keys: jax.Array, horizon: int | None, 
     horizon = env.horizon if horizon is None else horizon
     reset_keys, act_keys = jax.vmap(lambda k: jnp.stack(jax.random.split(k)))(keys).transpose(1, 0)
     states = jax.vmap(env.reset)(reset_keys)
-    carry = jax.vmap(policy.init)(states)
+    batched = is_batched(policy)
+    carry = policy.init_batch(states.obs) if batched else jax.vmap(policy.init)(states)
 
     def body(c, t):
         states, carry, invalid = c
         keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
-        new_carry, actions = jax.vmap(policy.act)(carry, states.obs, states, keys)
+        if batched:
+            new_carry, actions = policy.act_batch(carry, states.obs, t, keys)
+        else:
+            new_carry, actions = jax.vmap(policy.act)(carry, states.obs, states, keys)
         new = jax.vmap(env.step)(states, actions)
         valid = jax.vmap(action_valid)(actions)
         invalid = invalid + (~states.done & ~valid).astype(jnp.int32)
@@ -79,6 +107,30 @@ def _run(env: TactileEnv, policy: Policy, keys: jax.Array, horizon: int | None, 
     return states, trace, invalid
 
 
+def _final(env: TactileEnv, policy, keys: jax.Array, horizon: int | None, paths: bool = False):
+    """Final states, invalid-action counts and, with ``paths``, the hand positions (T, B, 3) and active masks (T, B)."""
+    states, trace, invalid = _run(env, policy, keys, horizon, paths)
+    return states, invalid, (trace["obs"]["proprio"][..., :3], trace["active"]) if paths else None
+
+
+# A pytree policy is an argument (its weights are inputs: one compile per shape); any other policy is
+# part of the program, keyed by its hash. jax.jit's own cache keeps the compiled programs.
+_final_with_weights = jax.jit(_final, static_argnums=(0, 3, 4))
+_final_of_policy = jax.jit(_final, static_argnums=(0, 1, 3, 4))
+
+
+def _final_states(env: TactileEnv, policy, keys: jax.Array, horizon: int | None, jit: bool, paths: bool):
+    if not jit:
+        return _final(env, policy, keys, horizon, paths)
+    if _is_pytree(policy):
+        return _final_with_weights(env, policy, keys, horizon, paths)
+    try:
+        hash(policy)
+    except TypeError:
+        return jax.jit(functools.partial(_final, env, policy, horizon=horizon, paths=paths))(keys)
+    return _final_of_policy(env, policy, keys, horizon, paths)
+
+
 @dataclasses.dataclass
 class Evaluation:
     task: str
@@ -88,6 +140,7 @@ class Evaluation:
     steps: np.ndarray  # (B,) control steps taken
     metrics: dict  # final per-episode task metrics, (B, ...)
     invalid_actions: np.ndarray  # (B,) int: actions the scene had to hold (NaN, inf, degenerate rotation)
+    paths: tuple[np.ndarray, np.ndarray] | None = None  # with ``paths=True``: hand positions (T, B, 3) m, active (T, B)
 
     @property
     def flagged(self) -> np.ndarray:
@@ -121,20 +174,18 @@ class Evaluation:
         }
 
 
-def evaluate(env: TactileEnv, policy: Policy, seeds: Sequence[int], horizon: int | None = None, jit: bool = True) -> Evaluation:
-    """Success and metrics of ``policy`` on the episodes of ``seeds`` (one world each, all at once)."""
+def evaluate(env: TactileEnv, policy: Policy | BatchedPolicy, seeds: Sequence[int], horizon: int | None = None,
+             jit: bool = True, paths: bool = False) -> Evaluation:
+    """Success and metrics of ``policy`` on the episodes of ``seeds`` (one world each, all at once);
+    ``paths`` keeps the hand's trajectory too (``render.trajectory_plot``'s input)."""
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("evaluate needs at least one seed")
     keys = jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
-
-    def run(k):
-        states, _, invalid = _run(env, policy, k, horizon, False)
-        return states, invalid
-
-    states, invalid = (jax.jit(run) if jit else run)(keys)
+    states, invalid, trace = _final_states(env, policy, keys, horizon, jit, paths)
     unstable, invalid = np.asarray(states.unstable), np.asarray(invalid)
     return Evaluation(
         task=env.task.name, seeds=seeds, success=np.asarray(states.success) & ~unstable & (invalid == 0), unstable=unstable,
         steps=np.asarray(states.t), metrics={k: np.asarray(v) for k, v in states.metrics.items()}, invalid_actions=invalid,
+        paths=None if trace is None else (np.asarray(trace[0]), np.asarray(trace[1])),
     )

@@ -11,15 +11,13 @@ per-method windows and chunks as index arithmetic that runs inside the jitted st
 * Every gather indexes one episode's own (T, ...) rows, so no window or chunk crosses episodes.
 * Depth stays uint8 on the device and becomes ``u8 / 255``; the encoders apply
   ``vision.preprocess_depth`` (quantise, then [-1, 1]) themselves.
-* Touch: each pad's markers -> the unified cloud on the profile's rest lattice (with the displacement
-  channels the encoder's run trained with) -> frozen ``FGCLTP.encode``: (E, T, 2, F), computed once per
-  (encoder run, demo folder) and cached (:class:`TouchCache`).
+* Touch: the frozen features (E, T, 2, F) of ``policy.tactile``, computed once per (encoder run, demo
+  folder) and cached.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from pathlib import Path
 
@@ -28,17 +26,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fgcltp_jax.data.augment import Lattice, cloud_kernel
 from fgcltp_jax.envs import demos as demo_files
-from fgcltp_jax.io_utils import atomic_path
 from fgcltp_jax.policy.normalize import Normalizer, fit
-from fgcltp_jax.sensor.profiles import get_profile
 
 TRAIN_SEEDS = range(0, 150)
 VAL_SEEDS = range(150, 166)
 METHODS = ("tla", "dp", "act", "dp_t", "act_t")
 NORMALIZER_KIND = {"tla": "quantile", "dp": "minmax", "dp_t": "minmax", "act": "meanstd", "act_t": "meanstd"}
-NUM_PADS = 2
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -215,91 +209,8 @@ def act_batch(data: PolicyData, e: jax.Array, t: jax.Array, chunk: int) -> tuple
     return _obs(data, e, t), data.action[e[:, None], steps], is_pad
 
 
-# ------------------------------------------------------------------------------ touch features
-
-
-def rest_lattice(profile: str = "dmtac") -> np.ndarray:
-    """(N, 3) rest marker positions (mm) of the pads' sensor profile."""
-    return np.asarray(get_profile(profile).marker_rest(), np.float32)
-
-
-def touch_features(encoder_workdir: str | Path, markers: np.ndarray, profile: str = "dmtac", batch: int = 512) -> np.ndarray:
-    """Frozen FG-CLTP features (..., 2, F) float32 of pad markers (..., 2, N, 3) mm, e.g. (E, T, 2, F)."""
-    from fgcltp_jax.models.fgcltp import FGCLTP
-    from fgcltp_jax.train.runs import restore
-
-    model, params, config = restore(encoder_workdir)
-    if "tactile" not in config.model.modalities:
-        raise ValueError(f"{encoder_workdir} is a {config.model.variant!r} run: it has no point tower to encode markers")
-    lattice = Lattice.from_rest(rest_lattice(profile))
-    kernel = cloud_kernel(bool(config.model.displacement_channels))
-    n = lattice.num_markers
-    if markers.shape[-2:] != (n, 3) or markers.shape[-3] != NUM_PADS:
-        raise ValueError(f"markers must be (..., {NUM_PADS}, {n}, 3) for profile {profile!r}, got {markers.shape}")
-
-    @jax.jit
-    def encode(params, m):
-        points = kernel(lattice.rest, m, jnp.ones(m.shape[:2], bool), jnp.zeros(m.shape[0]), lattice.anchors,
-                        lattice.box_lo, lattice.box_hi)
-        return model.apply({"params": params}, {"points": points}, method=FGCLTP.encode)
-
-    flat = np.asarray(markers).reshape(-1, n, 3)
-    out = []
-    for i in range(0, flat.shape[0], batch):
-        part = np.asarray(flat[i:i + batch], np.float32)
-        # A short last batch is padded, so that one compile serves every batch.
-        padded = np.concatenate([part, np.repeat(part[-1:], batch - len(part), 0)]) if len(part) < batch else part
-        out.append(np.asarray(encode(params, padded))[: len(part)])
-    features = np.concatenate(out).reshape(*markers.shape[:-2], -1)
-    if not np.isfinite(features).all():
-        raise ValueError(f"non-finite touch features from {encoder_workdir}")
-    return features
-
-
-def _encoder_stamp(encoder_workdir: Path) -> dict:
-    from fgcltp_jax.train.checkpoints import Checkpointer
-
-    checkpointer = Checkpointer(encoder_workdir / "checkpoints", create=False)
-    try:
-        step = checkpointer.latest_step()
-        if step is None:
-            raise FileNotFoundError(f"no checkpoint in {encoder_workdir / 'checkpoints'}: train the encoder first")
-        return {"step": int(step), "config": checkpointer.restore_record(step)["config"]}
-    finally:
-        checkpointer.close()
-
-
-class TouchCache:
-    """Touch features on disk, one ``.npy`` per (encoder run at its latest step, demo folder)."""
-
-    def __init__(self, directory: str | Path, batch: int = 512):
-        self.directory = Path(directory)
-        self.batch = batch  # pad clouds per encoder call
-
-    def path(self, encoder_workdir: str | Path, demos: TaskDemos) -> Path:
-        encoder = Path(encoder_workdir).resolve()
-        key = {"encoder": str(encoder), **_encoder_stamp(encoder), "demos": str(demos.root.resolve()), "manifest": demos.manifest}
-        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
-        return self.directory / f"{demos.task}-{digest}.npy"
-
-    def get(self, encoder_workdir: str | Path, demos: TaskDemos) -> np.ndarray:
-        """(E, T, 2, F) float32: read from the cache, else computed and written atomically."""
-        path = self.path(encoder_workdir, demos)
-        if path.exists():
-            features = np.load(path)
-            if features.shape[:3] != demos.markers.shape[:3]:
-                raise ValueError(f"{path} holds {features.shape}, the demos need {demos.markers.shape[:3]} + (F,)")
-            return features
-        profile = demos.manifest.get("profile", "dmtac")
-        features = touch_features(encoder_workdir, demos.markers, profile=profile, batch=self.batch)
-        with atomic_path(path) as tmp:
-            np.save(tmp, features)
-        return features
-
-
 __all__ = [
     "TRAIN_SEEDS", "VAL_SEEDS", "METHODS", "NORMALIZER_KIND", "TaskDemos", "load_task_demos", "split_episodes",
     "active_rows", "fit_normalizers", "normalizers_to_json", "normalizers_from_json", "frame_table", "chunk_index",
     "window_index", "stored_depth", "PolicyData", "policy_data", "sample_frames", "tla_batch", "dp_batch", "act_batch",
-    "rest_lattice", "touch_features", "TouchCache",
 ]

@@ -438,7 +438,7 @@ class TrainResult:
 def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarray | None, out: str | Path, *,
                 tokenizer=None, stop_after: int | None = None) -> TrainResult:
     """Train (or resume) every seed of ``config`` on ``demos``' training episodes; ``features``
-    (E, T, 2, F) are the frozen touch features (``data.TouchCache``), unused without touch.
+    (E, T, 2, F) are the frozen touch features (``tactile.TouchCache``), unused without touch.
 
     ``stop_after``: leave after this many steps of this call without a checkpoint, as a preemption would."""
     if demos.task != config.task:

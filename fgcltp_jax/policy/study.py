@@ -1,0 +1,469 @@
+"""The policy study as library code: the paper's Table IV (3D-TLA against DP and ACT on the three MJX
+tasks), DP+T / ACT+T, the touch ablations, the expert and the grasp-blind expert, all on the same
+held-out evaluation seeds. ``experiments.policy`` is its command line.
+
+Stages, each reused from ``OUT`` when it is there (``eval.stages.stage``):
+
+1. demos: the scripted expert's demonstrations, ``OUT/demos/<task>`` (seeds 0 .. demos-1; 0-149
+   train, 150-165 validate);
+2. probe: the pre-flight probe (``policy.probe``), ``OUT/probe/<task>.json``;
+3. encoders: the frozen FG-CLTP runs of the paper's study (``<paper out>/runs/<variant>``), trained
+   there by ``eval.study``'s own config when missing; the random encoder is a seeded init;
+4. touch features, once per (encoder, task): ``OUT/touch/`` (``policy.tactile.TouchCache``);
+5. train: all training seeds of an arm as one vmapped program, ``OUT/runs/<task>/<method>/seed<k>/``
+   (ablations under ``OUT/ablations/<name>/``); ``OUT/train/<task>/<arm>.json`` when done;
+6. evaluate: each seed's checkpoint in ``episodes`` batched MJX worlds, ``OUT/eval/<task>/<arm>.json``
+   (every episode's success, so that arms can be paired);
+7. report: ``OUT/report/table_iv.md``, ``results.json``.
+
+``shard = "K/N"`` takes every N-th job from the K-th (jobs: each task's expert rows, then every
+(task, arm)), so several processes or calls can share a study; ``report_only`` writes the report from
+the ``OUT/eval`` files alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from fgcltp_jax.envs import TASKS, demos as demo_files, evaluate, experts, make, render
+from fgcltp_jax.eval import report as eval_report
+from fgcltp_jax.eval.stages import read_stage, stage
+from fgcltp_jax.policy import report, runtime
+from fgcltp_jax.policy import train as ptrain
+from fgcltp_jax.policy.data import METHODS, TRAIN_SEEDS, TaskDemos, load_task_demos
+from fgcltp_jax.policy.probe import probe
+from fgcltp_jax.policy.tactile import TouchCache, TouchEncoder
+from fgcltp_jax.policy.tla import TLAConfig
+from fgcltp_jax.train import compilation_cache
+
+ABLATIONS = {
+    "no_touch": {"use_touch": False},  # the touch tokens removed
+    "cltp": {"encoder": "cltp"},  # the CLTP encoder's features instead of FG-CLTP's
+    "notoken": {"encoder": "fgcltp_notoken"},  # FG-CLTP w/o numeric tokens
+    "random": {"encoder": "random"},  # a random, untrained point tower of FG-CLTP's shape
+}
+"""3D-TLA ablations (ours: the paper has none), by name; arm ``tla_<name>``."""
+RANDOM_ENCODER_SEED = 12345
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ValueError(f"shard must read K/N (e.g. 2/4), got {text!r}") from None
+    return k, n
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyStudyConfig:
+    out: Path = Path("outputs/policy/cpu-small")
+    tasks: tuple[str, ...] = tuple(TASKS)
+    methods: tuple[str, ...] = ("tla", "dp", "act")
+    """Main-table methods, of tla, dp, act, dp_t, act_t."""
+    ablations: tuple[str, ...] = ("no_touch",)
+    """3D-TLA ablations, of no_touch, cltp, notoken, random."""
+    ablation_tasks: tuple[str, ...] = ("insert_tube",)
+    seeds: tuple[int, ...] = (0,)
+    """Training seeds of every main-table arm."""
+    ablation_seeds: tuple[int, ...] = (0,)
+    episodes: int = 16
+    """Held-out evaluation episodes per training seed (seeds eval_seed, eval_seed + 1, ...)."""
+    eval_seed: int = 100_000
+    demos: int = 16
+    """Demonstrations per task (seeds 0 .. demos-1: 0-149 train, 150-165 validate)."""
+    demo_batch: int = 16
+    networks: str = "cpu-small"
+    """DP and ACT sizes and schedules (``policy.train.preset``): cpu-small (tiny) or full."""
+    tla_networks: str = "full"
+    """3D-TLA: full (MiniLM-sized, from the installed all-MiniLM-L6-v2) or tiny (random text, width 32)."""
+    tla_steps: tuple[int, int] = (100, 100)
+    """3D-TLA stage-1 and stage-2 (LoRA) steps."""
+    tla_batch: int = 16
+    tla_lr: float | None = None
+    """3D-TLA's peak learning rate of stage 1 (None: the issue's 1e-4)."""
+    dp_steps: int = 300
+    act_steps: int = 300
+    paper: str = "cpu-small"
+    """The ``experiments.paper`` preset whose encoders the touch methods use (trained there if missing)."""
+    paper_out: Path | None = None
+    """That study's folder (default: the preset's own)."""
+    probe: bool = True
+    shard: str = "1/1"
+    report_only: bool = False
+    compilation_cache: bool = True
+    trajectories: int = 0
+    """Draw this many evaluation worlds of 3D-TLA (seed 0), the expert and the blind expert on the first task."""
+
+    def __post_init__(self):
+        for m in self.methods:
+            if m not in METHODS:
+                raise ValueError(f"unknown method {m!r}; choose from {METHODS}")
+        for a in self.ablations:
+            if a not in ABLATIONS:
+                raise ValueError(f"unknown ablation {a!r}; choose from {tuple(ABLATIONS)}")
+        for t in (*self.tasks, *self.ablation_tasks):
+            if t not in TASKS:
+                raise ValueError(f"unknown task {t!r}; choose from {tuple(TASKS)}")
+        if self.episodes < 1 or self.demos < 1:
+            raise ValueError(f"episodes and demos must be positive, got {self.episodes}, {self.demos}")
+        shard_index, shard_count = parse_shard(self.shard)
+        if not 1 <= shard_index <= shard_count:
+            raise ValueError(f"shard {self.shard!r}: K must be in 1..N")
+
+
+POLICY_PRESETS = {
+    "cpu-small": PolicyStudyConfig(),
+    "gpu-full": PolicyStudyConfig(
+        out=Path("outputs/policy/gpu-full"), ablations=tuple(ABLATIONS), seeds=(0, 1, 2), ablation_seeds=(0, 1, 2),
+        episodes=1024, demos=166, demo_batch=166, networks="full", tla_steps=(5_000, 20_000), tla_batch=64,
+        dp_steps=50_000, act_steps=40_000, paper="gpu-full",
+    ),
+    # The README's main command: a tiny 3D-TLA on a few insert_tube demonstrations against the blind expert.
+    "main": PolicyStudyConfig(
+        out=Path("outputs/main/policy"), tasks=("insert_tube",), methods=("tla",), ablations=(), episodes=16, demos=12,
+        demo_batch=12, tla_networks="tiny", tla_steps=(300, 0), paper_out=Path("outputs/main/paper"), trajectories=4,
+    ),
+}
+
+
+def paper_out(config: PolicyStudyConfig) -> Path:
+    from fgcltp_jax.eval.study import PAPER_PRESETS
+
+    if config.paper not in PAPER_PRESETS:
+        raise ValueError(f"unknown paper preset {config.paper!r}; choose from {sorted(PAPER_PRESETS)}")
+    return config.paper_out or PAPER_PRESETS[config.paper].out
+
+
+# ------------------------------------------------------------------------------ arms and jobs
+
+
+def arms(config: PolicyStudyConfig, task: str) -> list[str]:
+    out = list(config.methods)
+    if task in config.ablation_tasks:
+        out += [f"tla_{a}" for a in config.ablations]
+    return out
+
+
+def jobs(config: PolicyStudyConfig) -> list[tuple[str, str]]:
+    """This shard's (task, arm) jobs, the expert rows first."""
+    every = [(t, a) for t in config.tasks for a in ("expert", "blind")]
+    every += [(t, a) for t in config.tasks for a in arms(config, t)]
+    k, n = parse_shard(config.shard)
+    return every[k - 1::n]
+
+
+def arm_encoder(arm: str) -> str | None:
+    """The encoder variant an arm reads touch through (None: no touch)."""
+    if arm in ("dp", "act"):
+        return None
+    if arm.startswith("tla_"):
+        spec = ABLATIONS[arm.removeprefix("tla_")]
+        return None if spec.get("use_touch", True) is False else spec.get("encoder", "fgcltp")
+    return "fgcltp"
+
+
+def arm_config(config: PolicyStudyConfig, task: str, arm: str, stage: int = 1) -> ptrain.PolicyTrainConfig:
+    """The training config of one arm's ``stage`` (3D-TLA: 1 or 2)."""
+    method = "tla" if arm.startswith("tla") else arm
+    seeds = config.ablation_seeds if arm.startswith("tla_") else config.seeds
+    changes: dict = {"task": task, "seeds": tuple(seeds)}
+    if method == "tla":
+        size = "cpu-small" if config.tla_networks == "tiny" else "full"
+        changes.update(steps=config.tla_steps[stage - 1], batch_size=config.tla_batch)
+        if config.tla_networks == "full" and config.networks == "cpu-small":
+            changes.update(log_every=10, checkpoint_every=max(config.tla_steps))  # full networks, short schedule
+        if stage == 1 and size == "cpu-small":
+            changes["warmup_steps"] = min(20, config.tla_steps[0] // 5)
+        if stage == 1 and config.tla_lr is not None:
+            changes["peak_lr"] = config.tla_lr
+        # The tiny network keeps the issue's chunking (H = 16, E = 8); only its width and depth shrink.
+        tla = TLAConfig() if size == "full" else dataclasses.replace(ptrain.preset("tla", size="cpu-small").tla, horizon=16)
+        changes["tla"] = dataclasses.replace(tla, use_touch=arm_encoder(arm) is not None)
+    else:
+        size = "full" if config.networks == "full" else "cpu-small"
+        changes["steps"] = config.dp_steps if method.startswith("dp") else config.act_steps
+    return ptrain.preset(method, stage, size, **changes)
+
+
+def arm_root(config: PolicyStudyConfig, arm: str) -> Path:
+    """The folder whose ``runs/`` holds the arm's run folders."""
+    return config.out / "ablations" / arm.removeprefix("tla_") if arm.startswith("tla_") else config.out
+
+
+def stages_of(config: PolicyStudyConfig, arm: str) -> tuple[int, ...]:
+    return (1, 2) if arm.startswith("tla") and config.tla_steps[1] > 0 else (1,)
+
+
+# ------------------------------------------------------------------------------ stages
+
+
+def demos_for(config: PolicyStudyConfig, task: str) -> TaskDemos:
+    root = config.out / "demos" / task
+
+    def collect() -> dict:
+        env = make(task)
+        demo_files.collect(env, experts.expert_for(env.task), root, config.demos, min(config.demo_batch, config.demos))
+        manifest = json.loads((root / "manifest.json").read_text())
+        return {"episodes": len(manifest["seeds"]), "expert_success": float(np.mean(manifest["success"]))}
+
+    print(f"[demos] {task}")
+    stage(config.out / "demos" / f"{task}.json", collect)
+    demos = load_task_demos(root, task)
+    if not np.isin(demos.seeds, np.asarray(TRAIN_SEEDS)).any():
+        raise ValueError(f"{root} has no training seed")
+    return demos
+
+
+def encoder_run(config: PolicyStudyConfig, variant: str) -> Path:
+    """The run folder of a frozen encoder ``variant``, trained by the paper's study when missing."""
+    if variant == "random":
+        return random_encoder(config)
+    from fgcltp_jax.eval import study as paper_study
+    from fgcltp_jax.train.loop import finished, train
+
+    base = paper_study.PAPER_PRESETS[config.paper]
+    paper = dataclasses.replace(base, out=paper_out(config))
+    workdir = paper.out / "runs" / variant
+    source = paper.out / "data" / "gelstereo2"
+    if source.exists():
+        if finished(paper_study.run_config(paper, variant, source)):
+            return workdir
+    elif (workdir / "checkpoints").is_dir() and any((workdir / "checkpoints").iterdir()):
+        return workdir  # carried here without its dataset: take its latest checkpoint
+    print(f"[encoder] training {variant} in {workdir} (the paper's {config.paper} config)")
+    data = paper_study.datasets(paper)
+    train(paper_study.run_config(paper, variant, data["gelstereo2"]))
+    return workdir
+
+
+def random_encoder(config: PolicyStudyConfig) -> Path:
+    """A run folder holding a seeded, untrained point tower of FG-CLTP's configuration."""
+    import jax.numpy as jnp
+
+    from fgcltp_jax.models.fgcltp import FGCLTP
+    from fgcltp_jax.train.checkpoints import Checkpointer
+    from fgcltp_jax.train.runs import config_of
+
+    workdir = config.out / "encoders" / "random"
+    if (workdir / "checkpoints").is_dir() and any((workdir / "checkpoints").iterdir()):
+        return workdir
+    source = config_of(encoder_run(config, "fgcltp"))
+    channels = 6 if source.model.displacement_channels else 3
+    model = FGCLTP(source.model)
+    params = jax.jit(lambda k: model.init(k, {"points": jnp.zeros((1, 529, channels))}, method=FGCLTP.encode))(
+        jax.random.PRNGKey(RANDOM_ENCODER_SEED))["params"]
+    record = json.loads(json.dumps(dataclasses.asdict(dataclasses.replace(source, workdir=str(workdir))), default=str))
+    checkpointer = Checkpointer(workdir / "checkpoints")
+    try:
+        checkpointer.save(0, {"step": 0, "params": params}, {"config": record, "step": 0, "random_init_seed": RANDOM_ENCODER_SEED})
+    finally:
+        checkpointer.close()
+    return workdir
+
+
+def touch_of(config: PolicyStudyConfig, variant: str | None, demos: TaskDemos) -> np.ndarray | None:
+    if variant is None:
+        return None
+    return TouchCache(config.out / "touch").get(encoder_run(config, variant), demos)
+
+
+def probe_stage(config: PolicyStudyConfig, task: str, demos: TaskDemos) -> dict:
+    def run() -> dict:
+        features = touch_of(config, "fgcltp", demos)
+        return probe(make(task), demos, features)
+
+    print(f"[probe] {task}")
+    return stage(config.out / "probe" / f"{task}.json", run)
+
+
+def train_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDemos) -> dict:
+    features = None
+
+    def run() -> dict:
+        nonlocal features
+        features = touch_of(config, arm_encoder(arm), demos)
+        out = {}
+        for s in stages_of(config, arm):
+            cfg = arm_config(config, task, arm, s)
+            print(f"[train] {task} {arm} stage {s}: {cfg.steps} steps, seeds {cfg.seeds}")
+            result = ptrain.train_seeds(cfg, demos, features, arm_root(config, arm))
+            out[f"stage{s}"] = {"steps": result.step, "trainable": result.trainable, "final": result.metrics}
+        return out
+
+    return stage(config.out / "train" / task / f"{arm}.json", run)
+
+
+def _episode_record(ev: evaluate.Evaluation) -> dict:
+    return {
+        "success": ev.success.tolist(), "unstable": ev.unstable.tolist(), "flagged": ev.flagged.tolist(),
+        "steps": ev.steps.tolist(), "metrics": {k: float(np.mean(v)) for k, v in ev.metrics.items() if np.ndim(v) == 1},
+    }
+
+
+def eval_seeds(config: PolicyStudyConfig) -> list[int]:
+    return list(range(config.eval_seed, config.eval_seed + config.episodes))
+
+
+def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDemos | None) -> dict:
+    seeds = eval_seeds(config)
+
+    def run() -> dict:
+        env = make(task)
+        paths = {}
+        want_paths = config.trajectories > 0 and task == config.tasks[0]
+        if arm in ("expert", "blind"):
+            expert = experts.expert_for(env.task)
+            ev = evaluate.evaluate(env, expert if arm == "expert" else experts.Blind(expert), seeds, paths=want_paths)
+            per_seed = [_episode_record(ev)]
+            training_seeds = [0]
+            if want_paths:
+                paths[arm] = ev.paths
+        else:
+            variant = arm_encoder(arm)
+            profile = demos.manifest.get("profile", "dmtac")
+            encoder = None if variant is None else TouchEncoder.load(encoder_run(config, variant), profile)
+            last = arm_config(config, task, arm, stages_of(config, arm)[-1])
+            per_seed, training_seeds = [], list(last.seeds)
+            for s in training_seeds:
+                policy = runtime.load(ptrain.run_dir(arm_root(config, arm), last, s), encoder=encoder,
+                                      instruction_text=env.instruction, method=last.method)
+                ev = evaluate.evaluate(env, policy, seeds, paths=want_paths and s == training_seeds[0] and arm == "tla")
+                per_seed.append(_episode_record(ev))
+                if ev.paths is not None:
+                    paths[arm] = ev.paths
+            del encoder
+        if paths:
+            _save_paths(config, task, arm, paths[arm])
+        result = {"task": task, "arm": arm, "seeds": training_seeds, "eval_seeds": [seeds[0], seeds[-1]]}
+        for key in ("success", "unstable", "flagged", "steps"):
+            result[key] = [r[key] for r in per_seed]
+        result["metrics"] = {k: float(np.mean([r["metrics"][k] for r in per_seed])) for k in per_seed[0]["metrics"]}
+        s = report.summarize(result)
+        lo, hi = s["wilson_95"]
+        print(f"  {task} {arm}: {100 * s['pooled']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] over {s['episodes']} episodes")
+        return result
+
+    print(f"[evaluate] {task} {arm}")
+    return stage(config.out / "eval" / task / f"{arm}.json", run)
+
+
+def _save_paths(config: PolicyStudyConfig, task: str, arm: str, paths) -> None:
+    n = config.trajectories
+    pos, active = paths
+    directory = config.out / "eval" / task
+    directory.mkdir(parents=True, exist_ok=True)
+    np.savez(directory / f"{arm}_paths.npz", positions=pos[:, :n], active=active[:, :n])
+
+
+def trajectory_plot(config: PolicyStudyConfig) -> Path | None:
+    task = config.tasks[0]
+    directory = config.out / "eval" / task
+    paths = {}
+    for arm in ("tla", "expert", "blind"):
+        file = directory / f"{arm}_paths.npz"
+        if file.exists():
+            data = np.load(file)
+            paths[report.LABELS[arm]] = (data["positions"], data["active"])
+    if not paths:
+        return None
+    return render.trajectory_plot(paths, config.out / "report" / f"{task}_trajectories.png", f"{task}: hand trajectories")
+
+
+# ------------------------------------------------------------------------------ report
+
+
+def saved_results(config: PolicyStudyConfig) -> dict[str, dict[str, dict]]:
+    results: dict[str, dict[str, dict]] = {}
+    for task in config.tasks:
+        for arm in ("expert", "blind", *arms(config, task)):
+            path = config.out / "eval" / task / f"{arm}.json"
+            if path.exists():
+                results.setdefault(task, {})[arm] = read_stage(path)
+    return results
+
+
+def write_report(config: PolicyStudyConfig) -> str:
+    results = saved_results(config)
+    main = {t: {a: r for a, r in arms_.items() if not a.startswith("tla_")} for t, arms_ in results.items()}
+    ablations = {t: {a: r for a, r in arms_.items() if a.startswith("tla") or a in ("blind",)} for t, arms_ in results.items()
+                 if any(a.startswith("tla_") for a in arms_)}
+    text = ["# 3D-TLA and baselines: Table IV", "",
+            f"Held-out evaluation seeds {config.eval_seed}-{config.eval_seed + config.episodes - 1} for every arm; "
+            "cells: pooled success % [Wilson 95 %], then mean +- std over training seeds.", "", report.table_iv(main)]
+    if ablations:
+        text += ["", "## Ablations (ours; the paper has none)", "", ablation_table(ablations)]
+    probes = {t: read_stage(p) for t in config.tasks if (p := config.out / "probe" / f"{t}.json").exists()}
+    if probes:
+        text += ["", "## Pre-flight probe (out-of-fold ridge MAE; always-the-mean in brackets)", "", probe_table(probes)]
+    markdown = "\n".join(text) + "\n"
+    out = config.out / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table_iv.md").write_text(markdown)
+    summary = {t: {a: report.summarize(r) for a, r in arms_.items()} for t, arms_ in results.items()}
+    tests = {t: report.compare(arms_) for t, arms_ in results.items()}
+    eval_report.write_json({"summary": summary, "vs_tla": tests, "verdict": report.verdict(results), "probe": probes},
+                           out / "results.json")
+    return markdown
+
+
+def ablation_table(results: dict[str, dict[str, dict]]) -> str:
+    lines = ["| task | arm | success % [Wilson 95 %] | vs 3D-TLA: p (only arm / only 3D-TLA) |", "|---|---|---|---|"]
+    for task, arms_ in results.items():
+        tests = report.compare(arms_)
+        for arm, r in arms_.items():
+            s = report.summarize(r)
+            t = tests.get(arm)
+            lines.append(f"| {task} | {report.LABELS.get(arm, arm)} | {report.cell(s)} | "
+                         + (f"{t['p']:.3g} ({t['only_first']} / {t['only_second']})" if t else "") + " |")
+    return "\n".join(lines)
+
+
+def probe_table(probes: dict[str, dict]) -> str:
+    lines = ["| task | target | MAE | baseline | episodes |", "|---|---|---|---|---|"]
+    for task, p in probes.items():
+        for name, v in p.items():
+            if isinstance(v, dict):
+                mae = " / ".join(f"{x:.2f}" for x in v["mae"])
+                base = " / ".join(f"{x:.2f}" for x in v["baseline_mae"])
+                lines.append(f"| {task} | {name} | {mae} | [{base}] | {p['episodes']} |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ run
+
+
+def run(config: PolicyStudyConfig) -> str:
+    if config.report_only:
+        markdown = write_report(config)
+        print(markdown)
+        return markdown
+    config.out.mkdir(parents=True, exist_ok=True)
+    if config.compilation_cache:
+        compilation_cache.enable(config.out / "jax_cache")
+    mine = jobs(config)
+    demos = {}
+    for task in dict.fromkeys(t for t, a in mine if a not in ("expert", "blind")):
+        demos[task] = demos_for(config, task)
+        if config.probe:
+            probe_stage(config, task, demos[task])
+    for task, arm in mine:
+        if arm not in ("expert", "blind"):
+            train_stage(config, task, arm, demos[task])
+        evaluate_stage(config, task, arm, demos.get(task))
+    if config.trajectories:
+        path = trajectory_plot(config)
+        if path is not None:
+            print(f"wrote {path}")
+    markdown = write_report(config)
+    print(markdown)
+    print(f"report: {config.out / 'report'}")
+    return markdown
+
+
+__all__ = ["ABLATIONS", "PolicyStudyConfig", "POLICY_PRESETS", "parse_shard", "arms", "jobs", "arm_encoder", "arm_config",
+           "arm_root", "encoder_run", "saved_results", "write_report", "run"]

@@ -1,0 +1,140 @@
+"""Trained-policy rollouts (``policy/runtime.py`` through ``envs.evaluate``'s batched protocol), at tiny
+sizes with random weights: every method acts finitely in the jitted scan, replanning runs the model
+once per chunk, a world acts alike whatever the batch, and nothing privileged reaches the policy.
+
+The scene senses nothing (``tactile=False``: rest markers), which keeps its compile short; the touch
+methods still run their frozen encoder on those markers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fgcltp_jax.envs import SceneConfig, evaluate, make
+from fgcltp_jax.models.fgcltp import FGCLTP, ModelConfig
+from fgcltp_jax.policy import runtime
+from fgcltp_jax.policy import train as ptrain
+from fgcltp_jax.policy.act import ACT
+from fgcltp_jax.policy.dp import DiffusionPolicy
+from fgcltp_jax.policy.data import NORMALIZER_KIND
+from fgcltp_jax.policy.normalize import fit
+from fgcltp_jax.policy.tactile import TouchEncoder
+from fgcltp_jax.policy.tla import TLA, TLAConfig
+
+HORIZON = 10
+INSTRUCTION = (np.array([1, 5, 7, 2, 0, 0, 0, 0], np.int32), np.array([1, 1, 1, 1, 0, 0, 0, 0], np.int32))
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make("insert_tube", SceneConfig(tactile=False))
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    config = ModelConfig(variant="fgcltp", point_preset="tiny", displacement_channels=True)
+    points = jnp.zeros((1, 529, 6))
+    params = FGCLTP(config).init(jax.random.PRNGKey(0), {"points": points}, method=FGCLTP.encode)["params"]
+    return TouchEncoder.from_params(params, config)
+
+
+def normalizers(env, kind: str) -> dict:
+    """Normalisers around the scene's start pose, so that random networks act near the hand."""
+    rng = np.random.default_rng(0)
+    start = np.asarray(env.reset(jax.random.key(0)).action)
+    rows = start + rng.normal(0, 0.01, (64, 10))
+    rows[:, 9] = 1.0  # the grip never moves: a constant dim
+    return {"action": fit(rows, kind), "proprio": fit(rows, kind)}
+
+
+def policy_of(method: str, env, encoder):
+    config = ptrain.preset(method, size="cpu-small", tla=TLAConfig.tiny(touch_dim=128, vocab_size=64, instruction_length=8))
+    net = config.model_config(encoder.dim)
+    key = jax.random.PRNGKey(1)
+    frame = {"image": jnp.zeros((1, 16, 16)), "proprio": jnp.zeros((1, 10)), "touch": jnp.zeros((1, 2, encoder.dim))}
+    if config.family == "tla":
+        params = TLA(net).init_params(key)
+    elif config.family == "dp":
+        window = jax.tree.map(lambda x: jnp.stack([x, x], 1), frame)
+        params = DiffusionPolicy(net).init(key, window, jnp.zeros((1, net.horizon, 10)), jnp.zeros(1, jnp.int32))["params"]
+    else:
+        params = ACT(net).init(key, frame)["params"]
+    kind = NORMALIZER_KIND[method]
+    return runtime.make_policy(config, params, normalizers(env, kind), encoder, INSTRUCTION if config.family == "tla" else None)
+
+
+@pytest.mark.parametrize("method", ["tla", "dp_t", "act_t"])
+def test_every_method_acts_finitely_in_the_jitted_rollout(method, env, encoder, monkeypatch):
+    policy = policy_of(method, env, encoder)
+    calls = []
+    if method == "tla":  # the replan branch runs the model once per chunk, not every step
+        chunk = runtime.TLAPolicy.chunk
+
+        def counted(self, obs, keys):
+            jax.debug.callback(lambda: calls.append(1))
+            return chunk(self, obs, keys)
+
+        monkeypatch.setattr(runtime.TLAPolicy, "chunk", counted)
+    result = evaluate.evaluate(env, policy, seeds=range(2), horizon=HORIZON)
+    # Every action of every active step finite, with a valid rotation: none had to be held.
+    assert result.invalid_actions.tolist() == [0, 0] and (result.steps > 0).all()
+    if method == "tla":
+        assert len(calls) == math.ceil(HORIZON / runtime.EXECUTE)
+
+
+def test_a_world_acts_alike_whatever_the_batch_and_sees_nothing_privileged(env, encoder):
+    policy = policy_of("tla", env, encoder)
+
+    def actions(scene, seeds):
+        keys = jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
+        return np.asarray(jax.jit(lambda k: evaluate.rollout(scene, policy, k, horizon=3, record=True)[1]["action"])(keys))
+
+    pair = actions(env, [0, 1])
+    np.testing.assert_allclose(actions(env, [0])[:, 0], pair[:, 0], atol=1e-5)
+
+    class Scrambled:
+        """The scene with its privileged state (randomisation, metrics) replaced after each reset."""
+
+        def __init__(self, inner):
+            self.inner, self.horizon, self.task = inner, inner.horizon, inner.task
+
+        def reset(self, key):
+            state = self.inner.reset(key)
+            noise = lambda x: x + 1.0  # noqa: E731
+            return state.replace(params=jax.tree.map(noise, state.params), metrics=jax.tree.map(noise, state.metrics))
+
+        def step(self, state, action):
+            return self.inner.step(state, action)
+
+    scrambled = actions(Scrambled(env), [0, 1])
+    # The first chunk comes from the reset's observations alone, which the scrambling left as they were.
+    np.testing.assert_array_equal(scrambled[0], pair[0])
+
+
+def test_nan_observations_hold_the_action_and_flag_the_episode(env, encoder):
+    policy = policy_of("act_t", env, encoder)
+    obs = jax.vmap(env.reset)(jax.vmap(jax.random.key)(jnp.arange(2, dtype=jnp.uint32))).obs
+    obs = {**obs, "proprio": obs["proprio"].at[1, 0].set(jnp.nan)}
+    _, actions = policy.act_batch(policy.init_batch(obs), obs, jnp.zeros((), jnp.int32), jax.random.split(jax.random.key(0), 2))
+    actions = np.asarray(actions)
+    assert np.isfinite(actions[0]).all() and np.isnan(actions[1]).all()
+
+
+def test_a_policy_refuses_a_missing_encoder_or_one_of_another_width(env, encoder):
+    policy = policy_of("dp_t", env, encoder)
+    assert runtime.touch_width(policy.params) == encoder.dim == 128
+    config = ptrain.preset("dp_t", size="cpu-small")
+    norms = normalizers(env, "minmax")
+    with pytest.raises(ValueError, match="pass the frozen touch encoder"):
+        runtime.make_policy(config, policy.params, norms, None)
+    base = ModelConfig(variant="fgcltp", point_preset="base", displacement_channels=True)
+    shapes = jax.eval_shape(lambda k: FGCLTP(base).init(k, {"points": jnp.zeros((1, 529, 6))}, method=FGCLTP.encode)["params"],
+                            jax.random.PRNGKey(0))
+    wide = TouchEncoder.from_params(shapes, base)
+    with pytest.raises(ValueError, match=f"gives {wide.dim}-wide features.*trained on 128-wide"):
+        runtime.make_policy(config, policy.params, norms, wide)

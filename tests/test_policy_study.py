@@ -1,0 +1,98 @@
+"""The policy study's bookkeeping and report (``policy/study.py``, ``policy/report.py``, ``policy/probe.py``):
+jobs and shards, each arm's config, the paired statistics against references, the report written from
+evaluation files alone, and the probe's ridge regression. Nothing here simulates or trains."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from fgcltp_jax.policy import report, study
+from fgcltp_jax.policy.probe import cross_validated
+
+
+def test_shards_partition_the_jobs_and_put_the_expert_rows_first():
+    config = study.PolicyStudyConfig(tasks=("insert_tube", "wipe_board"), methods=("tla", "dp"), ablations=("no_touch", "cltp"))
+    every = study.jobs(config)
+    assert every[:4] == [("insert_tube", "expert"), ("insert_tube", "blind"), ("wipe_board", "expert"), ("wipe_board", "blind")]
+    # Ablations only where asked (insert_tube by default).
+    assert ("insert_tube", "tla_cltp") in every and ("wipe_board", "tla_cltp") not in every
+    shards = [study.jobs(study.PolicyStudyConfig(**{**config.__dict__, "shard": f"{k}/3"})) for k in (1, 2, 3)]
+    assert sorted(sum(shards, [])) == sorted(every) and sum(map(len, shards)) == len(every)
+
+
+@pytest.mark.parametrize("bad, match", [({"shard": "3/2"}, "K must be"), ({"shard": "two"}, "K/N"),
+                                        ({"methods": ("pi0",)}, "unknown method"), ({"ablations": ("x",)}, "unknown ablation"),
+                                        ({"tasks": ("juggle",)}, "unknown task"), ({"episodes": 0}, "positive")])
+def test_bad_study_settings_are_refused(bad, match):
+    with pytest.raises(ValueError, match=match):
+        study.PolicyStudyConfig(**bad)
+
+
+def test_each_arm_gets_its_method_touch_encoder_and_seeds():
+    config = study.PolicyStudyConfig(seeds=(0, 1, 2), ablation_seeds=(0,), ablations=tuple(study.ABLATIONS))
+    assert [study.arm_encoder(a) for a in ("tla", "dp", "act", "dp_t", "act_t")] == ["fgcltp", None, None, "fgcltp", "fgcltp"]
+    assert [study.arm_encoder(f"tla_{a}") for a in ("no_touch", "cltp", "notoken", "random")] == [None, "cltp", "fgcltp_notoken", "random"]
+    tla2 = study.arm_config(config, "insert_tube", "tla", 2)
+    assert (tla2.method, tla2.stage, tla2.steps, tla2.seeds, tla2.tla.use_touch) == ("tla", 2, 100, (0, 1, 2), True)
+    assert tla2.pretrained_text and tla2.tla.width == 384  # cpu-small's 3D-TLA is MiniLM-sized
+    blind = study.arm_config(config, "insert_tube", "tla_no_touch")
+    assert not blind.tla.use_touch and blind.seeds == (0,)
+    assert study.arm_root(config, "tla_cltp") == config.out / "ablations" / "cltp" and study.arm_root(config, "dp") == config.out
+    dp = study.arm_config(study.POLICY_PRESETS["gpu-full"], "wipe_board", "dp_t")
+    assert (dp.steps, dp.ema, dp.use_touch, dp.dp.down_dims) == (50_000, True, True, (256, 512, 1024))
+
+
+def test_mcnemar_matches_the_exact_binomial_test():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a, b = rng.random(200) < rng.random(), rng.random(200) < rng.random()
+        t = report.mcnemar_exact(a, b)
+        n, k = t["only_first"] + t["only_second"], min(t["only_first"], t["only_second"])
+        expected = stats.binomtest(k, n, 0.5).pvalue if n else 1.0
+        assert t["p"] == pytest.approx(expected, rel=1e-9)
+    assert report.mcnemar_exact(np.zeros(10, bool), np.ones(10, bool))["p"] == pytest.approx(2 / 2**10)
+
+
+def _arm(rates, episodes=200, seed=0):
+    rng = np.random.default_rng(seed)
+    return {"seeds": list(range(len(rates))), "success": [(rng.random(episodes) < r).tolist() for r in rates],
+            "unstable": [[False] * episodes for _ in rates], "flagged": [[False] * episodes for _ in rates], "metrics": {}}
+
+
+def test_summary_pools_seeds_and_the_verdict_needs_intervals_apart():
+    arms = {"tla": _arm([0.9, 0.85, 0.95], seed=1), "dp": _arm([0.5, 0.55, 0.45], seed=2), "act": _arm([0.85, 0.9, 0.88], seed=3),
+            "expert": _arm([1.0]), "blind": _arm([0.14])}
+    s = report.summarize(arms["tla"])
+    success = np.asarray(arms["tla"]["success"])
+    assert s["pooled"] == pytest.approx(success.mean()) and s["episodes"] == 600
+    assert s["seed_std"] == pytest.approx(success.mean(1).std(ddof=1)) and s["trials_20"] == f"{success[0, :20].sum()}/20"
+    verdict = report.verdict({"insert_tube": arms})
+    assert verdict["beats_baselines"]["insert_tube"] == {"dp": True, "act": False}
+    assert not verdict["beats_both_on_every_task"]
+    table = report.table_iv({"insert_tube": arms})
+    assert "| insert_tube |" in table and "85.0" in table  # the paper's number beside ours
+
+
+def test_the_report_is_written_from_evaluation_files_alone(tmp_path):
+    config = study.PolicyStudyConfig(out=tmp_path, tasks=("insert_tube",), report_only=True)
+    directory = tmp_path / "eval" / "insert_tube"
+    directory.mkdir(parents=True)
+    for arm, rates in {"tla": [0.8], "dp": [0.6], "expert": [1.0], "blind": [0.2], "tla_no_touch": [0.3]}.items():
+        (directory / f"{arm}.json").write_text(json.dumps(_arm(rates, episodes=16)))
+    markdown = study.run(config)
+    assert "3D-TLA w/o touch" in markdown and (tmp_path / "report" / "table_iv.md").exists()
+    results = json.loads((tmp_path / "report" / "results.json").read_text())
+    assert set(results["summary"]["insert_tube"]) == {"tla", "dp", "expert", "blind", "tla_no_touch"}
+
+
+def test_the_probe_recovers_a_linear_target_and_not_noise():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(120, 30))
+    y = np.stack([x[:, 0] * 3 + x[:, 1], rng.normal(size=120)], axis=-1)
+    r = cross_validated(x, y)
+    assert r["mae"][0] < 0.1 * r["baseline_mae"][0]  # the signal is found
+    assert r["mae"][1] > 0.9 * r["baseline_mae"][1]  # noise is not
