@@ -44,3 +44,18 @@ def pretrain_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("pretrain") / "data"
     gen.generate(gen.GeneratorConfig(num_samples=96, touches_per_shard=8, touch=TouchConfig(points=16_384)), root)
     return root
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_compilation_cache():
+    """A study run in a test switches JAX's persistent compilation cache on for the whole process
+    (``train.compilation_cache``); turn it off again after the test, so that later tests neither
+    write into a temporary folder of an earlier one nor depend on the order tests run in."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    yield
+    if jax.config.jax_compilation_cache_dir != before:
+        jax.config.update("jax_compilation_cache_dir", before)
+        compilation_cache.reset_cache()

@@ -71,6 +71,7 @@ def test_insert_expert_succeeds_and_needs_the_in_hand_offset(insert_env):
     assert lo <= ev.success_rate <= hi
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["wipe_board", "handwriting"])
 def test_board_experts_succeed(name):
     env = make(name)
@@ -108,6 +109,7 @@ def test_demos_collect_resume_load_and_corruption(tmp_path):
         demos.load(root)
 
 
+@pytest.mark.slow
 def test_trajectory_plot_and_video(tmp_path):
     env = make("insert_tube")
     keys = jax.vmap(jax.random.key)(jnp.arange(2, dtype=jnp.uint32))

@@ -53,7 +53,7 @@ def normalizers(env, kind: str) -> dict:
 
 
 def policy_of(method: str, env, encoder):
-    config = ptrain.preset(method, size="cpu-small", tla=TLAConfig.tiny(touch_dim=128, vocab_size=64, instruction_length=8))
+    config = ptrain.preset(method, size="cpu-small", tla=TLAConfig.tiny(touch_dim=128, vocab_size=64, instruction_length=8, horizon=16))
     net = config.model_config(encoder.dim)
     key = jax.random.PRNGKey(1)
     frame = {"image": jnp.zeros((1, 16, 16)), "proprio": jnp.zeros((1, 10)), "touch": jnp.zeros((1, 2, encoder.dim))}
@@ -118,9 +118,10 @@ def test_a_world_acts_alike_whatever_the_batch_and_sees_nothing_privileged(env, 
 
 def test_nan_observations_hold_the_action_and_flag_the_episode(env, encoder):
     policy = policy_of("act_t", env, encoder)
-    obs = jax.vmap(env.reset)(jax.vmap(jax.random.key)(jnp.arange(2, dtype=jnp.uint32))).obs
+    obs = jax.jit(jax.vmap(env.reset))(jax.vmap(jax.random.key)(jnp.arange(2, dtype=jnp.uint32))).obs
     obs = {**obs, "proprio": obs["proprio"].at[1, 0].set(jnp.nan)}
-    _, actions = policy.act_batch(policy.init_batch(obs), obs, jnp.zeros((), jnp.int32), jax.random.split(jax.random.key(0), 2))
+    act = jax.jit(lambda p, o, k: p.act_batch(p.init_batch(o), o, jnp.zeros((), jnp.int32), k))
+    _, actions = act(policy, obs, jax.random.split(jax.random.key(0), 2))
     actions = np.asarray(actions)
     assert np.isfinite(actions[0]).all() and np.isnan(actions[1]).all()
 
@@ -138,3 +139,16 @@ def test_a_policy_refuses_a_missing_encoder_or_one_of_another_width(env, encoder
     wide = TouchEncoder.from_params(shapes, base)
     with pytest.raises(ValueError, match=f"gives {wide.dim}-wide features.*trained on 128-wide"):
         runtime.make_policy(config, policy.params, norms, wide)
+
+
+def test_the_probe_rebuilds_each_demonstration_s_privileged_draw_from_its_seed(env, tmp_path):
+    from fgcltp_jax.envs import demos as demo_files
+    from fgcltp_jax.envs import experts
+    from fgcltp_jax.policy.probe import episode_params
+
+    root = demo_files.collect(env, experts.expert_for(env.task), tmp_path / "demos", episodes=2, batch=2, seed=5).parent
+    manifest, arrays = demo_files.load(root)
+    params = episode_params(env, manifest["seeds"])
+    # The mount starts at the drawn in-hand offset, exactly.
+    np.testing.assert_array_equal(np.asarray(arrays["qpos"][:, 0])[:, env.mount_qpos], params["offset"])
+    assert not np.allclose(params["hole_xy"][0], params["hole_xy"][1])

@@ -47,7 +47,7 @@ def config(method: str, **changes) -> ptrain.PolicyTrainConfig:
     return ptrain.preset(method, size="cpu-small", **{**base, **changes})
 
 
-def fake_demos(root: Path, lengths=(12, 9, 7, 5), horizon: int = 12) -> Path:
+def fake_demos(root: Path, lengths=(12, 9, 7, 5), horizon: int = 12, seeds=None) -> Path:
     """A demonstration folder as ``envs.demos.collect`` writes it; the grip never moves."""
     rng = np.random.default_rng(0)
     (root / "chunk_00000").mkdir(parents=True)
@@ -67,7 +67,8 @@ def fake_demos(root: Path, lengths=(12, 9, 7, 5), horizon: int = 12) -> Path:
         np.save(root / "chunk_00000" / f"{name}.npy", a)
         fields[name] = {"shape": list(a.shape[1:]), "dtype": str(a.dtype)}
     manifest = {"schema": demo_files.SCHEMA, "task": "insert_tube", "instruction": "insert the tube", "control_hz": 30.0,
-                "horizon": horizon, "profile": "dmtac", "fields": fields, "chunks": 1, "seeds": list(range(e)),
+                "horizon": horizon, "profile": "dmtac", "fields": fields, "chunks": 1,
+                "seeds": list(range(e)) if seeds is None else list(seeds),
                 "success": [True] * e, "unstable": [False] * e, "length": list(lengths)}
     (root / "manifest.json").write_text(json.dumps(manifest))
     return root
@@ -167,6 +168,15 @@ def test_resume_gives_the_same_params(dp_alone, demos, features, tmp_path):
         np.testing.assert_allclose(a[k], b[k], rtol=1e-6, atol=1e-7, err_msg=k)
     steps = [m["step"] for m in read_metrics(ptrain.run_dir(tmp_path, config("dp"), 0))]
     assert steps == list(range(10, STEPS + 1, 10))  # the steps run twice are logged once
+
+
+def test_validation_episodes_are_held_out_and_their_loss_logged(features, tmp_path):
+    demos = pdata.load_task_demos(fake_demos(tmp_path / "insert_tube", seeds=(0, 1, 2, 150)))
+    result = train("act_t", demos, features, tmp_path / "out", steps=20)
+    rows = read_metrics(ptrain.run_dir(tmp_path / "out", config("act_t"), 0))
+    val = [r for r in rows if r["split"] == "val"]
+    assert [r["step"] for r in val] == [10, 20] and all(np.isfinite(r["loss"]) for r in val)
+    assert result.metrics[0].keys() == {"loss", "l1", "kl", "grad_norm"}  # the last train line, not the val one
 
 
 def test_run_folders_and_another_methods_checkpoint(act_t, demos, out):

@@ -107,6 +107,7 @@ SHARDED = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_step_sharded_over_8_host_devices_equals_one_device(dataset, tmp_path):
     script = SHARDED.format(repo=str(REPO), data=str(dataset), work=str(tmp_path / "sharded"))
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}

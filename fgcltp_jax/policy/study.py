@@ -126,7 +126,8 @@ POLICY_PRESETS = {
     # The README's main command: a tiny 3D-TLA on a few insert_tube demonstrations against the blind expert.
     "main": PolicyStudyConfig(
         out=Path("outputs/main/policy"), tasks=("insert_tube",), methods=("tla",), ablations=(), episodes=16, demos=12,
-        demo_batch=12, tla_networks="tiny", tla_steps=(300, 0), paper_out=Path("outputs/main/paper"), trajectories=4,
+        demo_batch=12, tla_networks="tiny", tla_steps=(1_000, 0), tla_lr=1e-3, paper_out=Path("outputs/main/paper"),
+        trajectories=4,
     ),
 }
 

@@ -117,17 +117,10 @@ def touch_features(encoder: TouchEncoder | str | Path, markers: np.ndarray, batc
 
 def encoder_stamp(encoder_workdir: str | Path) -> dict:
     """``{"step", "config"}`` of a pretraining run's latest checkpoint: what a cache is keyed by."""
-    from fgcltp_jax.train.checkpoints import Checkpointer
+    from fgcltp_jax.train.runs import latest_record
 
-    encoder_workdir = Path(encoder_workdir)
-    checkpointer = Checkpointer(encoder_workdir / "checkpoints", create=False)
-    try:
-        step = checkpointer.latest_step()
-        if step is None:
-            raise FileNotFoundError(f"no checkpoint in {encoder_workdir / 'checkpoints'}: train the encoder first")
-        return {"step": int(step), "config": checkpointer.restore_record(step)["config"]}
-    finally:
-        checkpointer.close()
+    step, record = latest_record(encoder_workdir)
+    return {"step": int(step), "config": record["config"]}
 
 
 class TouchCache:

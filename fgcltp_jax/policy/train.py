@@ -82,6 +82,9 @@ class PolicyTrainConfig:
     dp: DPConfig = DPConfig()
     act: ACTConfig = ACTConfig()
     log_every: int = 50
+    val_batches: int = 4
+    """Batches (of ``batch_size``, fixed draws) of the validation episodes' loss logged every ``log_every``
+    steps, when the demonstrations have validation seeds; 0: none."""
     checkpoint_every: int = 1_000
     keep_checkpoints: int = 2
     compile_fast: bool = False
@@ -281,8 +284,10 @@ def _init_trees(config: PolicyTrainConfig, data: PolicyData, out: Path) -> dict:
 # ------------------------------------------------------------------------------ the step
 
 
-def loss_fn(config: PolicyTrainConfig, model, tree: dict, data: PolicyData, key: jax.Array) -> tuple[jax.Array, dict]:
-    """One seed's scalar loss and metrics on a batch drawn from ``data`` with ``key``."""
+def loss_fn(config: PolicyTrainConfig, model, tree: dict, data: PolicyData, key: jax.Array,
+            deterministic: bool = False) -> tuple[jax.Array, dict]:
+    """One seed's scalar loss and metrics on a batch drawn from ``data`` with ``key`` (``deterministic``:
+    ACT without dropout, for validation)."""
     k_frames, k_noise, k_time, k_drop = jax.random.split(key, 4)
     b = config.batch_size
     e, t = sample_frames(data, k_frames, b)
@@ -303,7 +308,7 @@ def loss_fn(config: PolicyTrainConfig, model, tree: dict, data: PolicyData, key:
         loss = diffusion.epsilon_loss(eps, noise)
         return loss, {"loss": loss}
     obs, actions, is_pad = act_batch(data, e, t, c.chunk)
-    pred, mu, logvar = model.apply({"params": tree["params"]}, obs, actions, is_pad, deterministic=False,
+    pred, mu, logvar = model.apply({"params": tree["params"]}, obs, actions, is_pad, deterministic=deterministic,
                                    rngs={"latent": k_noise, "dropout": k_drop})
     l1 = act_loss.l1_chunk_loss(pred, actions, is_pad)
     kl = act_loss.kl_divergence(mu, logvar)
@@ -343,7 +348,19 @@ def _step_all(config: PolicyTrainConfig, state: dict, data: PolicyData) -> tuple
     return jax.vmap(functools.partial(_one_step, config), in_axes=(0, None))(state, data)
 
 
+def _val_loss_all(config: PolicyTrainConfig, trees: dict, data: PolicyData) -> jax.Array:
+    """(S,) every seed's mean loss over ``val_batches`` fixed batches of ``data`` (the validation episodes)."""
+    model = make_model(config, _touch_dim(data))
+    keys = jax.random.split(jax.random.PRNGKey(0), config.val_batches)
+
+    def one(tree):
+        return jnp.mean(jax.vmap(lambda k: loss_fn(config, model, tree, data, k, deterministic=True)[0])(keys))
+
+    return jax.vmap(one)(trees)
+
+
 _opt_init = _jit(_opt_init_all, static_argnums=0)
+_val_loss = _jit(_val_loss_all, static_argnums=0)
 _train_step = _jit(_step_all, static_argnums=0, donate_argnums=1)
 
 
@@ -409,8 +426,9 @@ def _from_saved(saved: dict, like: dict) -> dict:
 
 
 def _last_logged(directory: Path) -> dict:
-    lines = (directory / "metrics.jsonl").read_text().splitlines()
-    return {k: v for k, v in json.loads(lines[-1]).items() if k not in ("step", "split", "time")} if lines else {}
+    lines = [json.loads(line) for line in (directory / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    lines = [line for line in lines if line.get("split", "train") == "train"]
+    return {k: v for k, v in lines[-1].items() if k not in ("step", "split", "time")} if lines else {}
 
 
 def check_finite(values: list[dict], first_step: int, seeds: tuple[int, ...]) -> None:
@@ -447,7 +465,7 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
     for d in dirs:  # refuse another method's folder before anything is built or written
         if (d / "config.json").exists():
             _check_record(json.loads((d / "config.json").read_text()), config, d)
-    train_idx, _ = split_episodes(demos.seeds)
+    train_idx, val_idx = split_episodes(demos.seeds)
     normalizers = fit_normalizers(demos, train_idx, NORMALIZER_KIND[config.method])
     touch = None
     if config.use_touch:
@@ -456,6 +474,7 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         touch = features
     instruction = instruction_tokens(demos.instruction, config.tla, tokenizer) if config.family == "tla" else None
     data = policy_data(demos, train_idx, normalizers, touch, instruction)
+    val_data = policy_data(demos, val_idx, normalizers, touch, instruction) if len(val_idx) and config.val_batches else None
 
     trees = _init_trees(config, data, Path(out))
     one_tree = seed_slice(trees, 0)
@@ -489,9 +508,14 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
             if save or step % config.log_every == 0:
                 values = jax.device_get(pending)
                 check_finite(values, first, config.seeds)
+                val = None
+                if val_data is not None:  # the weights inference uses: DP's EMA, 3D-TLA's LoRA in the tree
+                    val = jax.device_get(_val_loss[config.compile_fast](static, state["ema"] if config.ema else state["params"], val_data))
                 for i, writer in enumerate(writers):
                     last[i] = {k: float(np.mean([v[k][i] for v in values])) for k in values[0]}
                     writer.write(step, last[i])
+                    if val is not None:
+                        writer.write(step, {"loss": float(val[i])}, prefix="val")
                 pending, first = [], step + 1
             if save:
                 record = {"method": config.method, "stage": config.stage, "step": step, "config": _record(config),

@@ -24,14 +24,18 @@ def _latest(workdir: str | Path) -> tuple[Checkpointer, int]:
     return checkpointer, step
 
 
-def config_of(workdir: str | Path) -> PretrainConfig:
-    """The training config of the run in ``workdir``, as its latest checkpoint recorded it."""
+def latest_record(workdir: str | Path) -> tuple[int, dict]:
+    """``(step, record)`` of the latest checkpoint of the run in ``workdir``, its arrays left unread."""
     checkpointer, step = _latest(workdir)
     try:
-        record = checkpointer.restore_record(step)
+        return step, checkpointer.restore_record(step)
     finally:
         checkpointer.close()
-    return cli.from_dict(PretrainConfig, record["config"])
+
+
+def config_of(workdir: str | Path) -> PretrainConfig:
+    """The training config of the run in ``workdir``, as its latest checkpoint recorded it."""
+    return cli.from_dict(PretrainConfig, latest_record(workdir)[1]["config"])
 
 
 def restore(workdir: str | Path) -> tuple[FGCLTP, dict, PretrainConfig]:
