@@ -8,7 +8,7 @@ the three caption styles, and then runs the paper's evaluation end to end on its
 (``experiments.paper cpu-small``: data, the four pretrained variants, probes, regression, zero-shot,
 cross-sensor transfer), printing the tables and describing one touch; last, a short policy stage
 (``experiments.policy main``): a tiny 3D-TLA trained on a few insert_tube demonstrations with that
-run's FG-CLTP encoder, evaluated on 16 held-out seeds against the expert and the grasp-blind expert,
+run's FG-CLTP encoder, evaluated on 16 held-out seeds against the grasp-blind expert,
 with a trajectory plot. Minutes on a 2-core CPU (timed in docs/results.md); a second run reuses the
 finished stages.
 """

@@ -92,6 +92,8 @@ class PolicyStudyConfig:
     """The ``experiments.paper`` preset whose encoders the touch methods use (trained there if missing)."""
     paper_out: Path | None = None
     """That study's folder (default: the preset's own)."""
+    references: tuple[str, ...] = ("expert", "blind")
+    """Reference rows on the same seeds: the scripted expert and the grasp-blind expert."""
     probe: bool = True
     shard: str = "1/1"
     report_only: bool = False
@@ -106,6 +108,9 @@ class PolicyStudyConfig:
         for a in self.ablations:
             if a not in ABLATIONS:
                 raise ValueError(f"unknown ablation {a!r}; choose from {tuple(ABLATIONS)}")
+        for r in self.references:
+            if r not in ("expert", "blind"):
+                raise ValueError(f"unknown reference row {r!r}; choose from ('expert', 'blind')")
         for t in (*self.tasks, *self.ablation_tasks):
             if t not in TASKS:
                 raise ValueError(f"unknown task {t!r}; choose from {tuple(TASKS)}")
@@ -123,11 +128,12 @@ POLICY_PRESETS = {
         episodes=1024, demos=166, demo_batch=166, networks="full", tla_steps=(5_000, 20_000), tla_batch=64,
         dp_steps=50_000, act_steps=40_000, paper="gpu-full",
     ),
-    # The README's main command: a tiny 3D-TLA on a few insert_tube demonstrations against the blind expert.
+    # The README's main command: a tiny 3D-TLA on a few insert_tube demonstrations against the blind expert
+    # (no probe, no expert row: the whole command stays short on a 2-core CPU).
     "main": PolicyStudyConfig(
-        out=Path("outputs/main/policy"), tasks=("insert_tube",), methods=("tla",), ablations=(), episodes=16, demos=12,
-        demo_batch=12, tla_networks="tiny", tla_steps=(1_000, 0), tla_lr=1e-3, paper_out=Path("outputs/main/paper"),
-        trajectories=4,
+        out=Path("outputs/main/policy"), tasks=("insert_tube",), methods=("tla",), ablations=(), references=("blind",),
+        episodes=16, demos=12, demo_batch=12, tla_networks="tiny", tla_steps=(600, 0), tla_lr=1e-3, probe=False,
+        paper_out=Path("outputs/main/paper"), trajectories=4,
     ),
 }
 
@@ -152,7 +158,7 @@ def arms(config: PolicyStudyConfig, task: str) -> list[str]:
 
 def jobs(config: PolicyStudyConfig) -> list[tuple[str, str]]:
     """This shard's (task, arm) jobs, the expert rows first."""
-    every = [(t, a) for t in config.tasks for a in ("expert", "blind")]
+    every = [(t, a) for t in config.tasks for a in config.references]
     every += [(t, a) for t in config.tasks for a in arms(config, t)]
     k, n = parse_shard(config.shard)
     return every[k - 1::n]
@@ -177,7 +183,8 @@ def arm_config(config: PolicyStudyConfig, task: str, arm: str, stage: int = 1) -
         size = "cpu-small" if config.tla_networks == "tiny" else "full"
         changes.update(steps=config.tla_steps[stage - 1], batch_size=config.tla_batch)
         if config.tla_networks == "full" and config.networks == "cpu-small":
-            changes.update(log_every=10, checkpoint_every=max(config.tla_steps))  # full networks, short schedule
+            # Full networks on a short schedule: the issue's warm-ups (500, 1,000) would outlast it.
+            changes.update(log_every=10, checkpoint_every=max(config.tla_steps), warmup_steps=max(1, config.tla_steps[stage - 1] // 10))
         if stage == 1 and size == "cpu-small":
             changes["warmup_steps"] = min(20, config.tla_steps[0] // 5)
         if stage == 1 and config.tla_lr is not None:
@@ -294,9 +301,15 @@ def train_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDemos
             print(f"[train] {task} {arm} stage {s}: {cfg.steps} steps, seeds {cfg.seeds}")
             result = ptrain.train_seeds(cfg, demos, features, arm_root(config, arm))
             out[f"stage{s}"] = {"steps": result.step, "trainable": result.trainable, "final": result.metrics}
-        return out
+        return {**out, "device": device()}
 
     return stage(config.out / "train" / task / f"{arm}.json", run)
+
+
+def device() -> str:
+    """The accelerator a stage ran on, for the record (``"cpu"`` or e.g. ``"NVIDIA H200"``)."""
+    d = jax.devices()[0]
+    return d.platform if d.platform == "cpu" else f"{d.device_kind} x{jax.device_count()}"
 
 
 def _episode_record(ev: evaluate.Evaluation) -> dict:
@@ -340,7 +353,7 @@ def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDe
             del encoder
         if paths:
             _save_paths(config, task, arm, paths[arm])
-        result = {"task": task, "arm": arm, "seeds": training_seeds, "eval_seeds": [seeds[0], seeds[-1]]}
+        result = {"task": task, "arm": arm, "seeds": training_seeds, "eval_seeds": [seeds[0], seeds[-1]], "device": device()}
         for key in ("success", "unstable", "flagged", "steps"):
             result[key] = [r[key] for r in per_seed]
         result["metrics"] = {k: float(np.mean([r["metrics"][k] for r in per_seed])) for k in per_seed[0]["metrics"]}
