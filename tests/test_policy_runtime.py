@@ -87,6 +87,7 @@ def test_every_method_acts_finitely_in_the_jitted_rollout(method, env, encoder, 
         assert len(calls) == math.ceil(HORIZON / runtime.EXECUTE)
 
 
+@pytest.mark.slow  # three more rollout compiles; the batched protocol has no state argument to leak through
 def test_a_world_acts_alike_whatever_the_batch_and_sees_nothing_privileged(env, encoder):
     policy = policy_of("tla", env, encoder)
 

@@ -219,6 +219,7 @@ def test_deferred_interrupt_sets_a_flag_then_raises_on_the_second():
     assert signal.getsignal(signal.SIGINT) is before
 
 
+@pytest.mark.slow
 def test_the_clip_text_tower_trains(dataset, tmp_path):
     # The paper's text tower: a CLIP transformer on the project's tokenizer, from random init.
     from fgcltp_jax.models.fgcltp import CLIP_ON_PROJECT_TOKENIZER
