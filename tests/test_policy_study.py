@@ -22,11 +22,14 @@ def test_shards_partition_the_jobs_and_put_the_expert_rows_first():
     assert ("insert_tube", "tla_cltp") in every and ("wipe_board", "tla_cltp") not in every
     shards = [study.jobs(study.PolicyStudyConfig(**{**config.__dict__, "shard": f"{k}/3"})) for k in (1, 2, 3)]
     assert sorted(sum(shards, [])) == sorted(every) and sum(map(len, shards)) == len(every)
+    main = study.jobs(study.POLICY_PRESETS["main"])
+    assert main == [("insert_tube", "blind"), ("insert_tube", "tla")]  # the main command's short stage
 
 
 @pytest.mark.parametrize("bad, match", [({"shard": "3/2"}, "K must be"), ({"shard": "two"}, "K/N"),
                                         ({"methods": ("pi0",)}, "unknown method"), ({"ablations": ("x",)}, "unknown ablation"),
-                                        ({"tasks": ("juggle",)}, "unknown task"), ({"episodes": 0}, "positive")])
+                                        ({"tasks": ("juggle",)}, "unknown task"), ({"episodes": 0}, "positive"),
+                                        ({"references": ("oracle",)}, "unknown reference")])
 def test_bad_study_settings_are_refused(bad, match):
     with pytest.raises(ValueError, match=match):
         study.PolicyStudyConfig(**bad)
