@@ -121,12 +121,11 @@ def table_iv(results: dict[str, dict[str, dict]]) -> str:
 def verdict(results: dict[str, dict[str, dict]]) -> dict:
     """Whether 3D-TLA beats both baselines (DP, ACT) on every task with intervals apart, and whether the
     FG-CLTP touch tokens beat each touch ablation (intervals apart), where those arms ran."""
-    beats = {}
+    beats, ablations = {}, {}
     for task, arms in results.items():
         tests = compare(arms)
         beats[task] = {arm: tests[arm]["reference_ahead_intervals_apart"] for arm in ("dp", "act") if arm in tests}
-    ablations = {task: {arm: compare(arms)[arm]["reference_ahead_intervals_apart"] for arm in arms if arm.startswith("tla_") and arm in compare(arms)}
-                 for task, arms in results.items()}
+        ablations[task] = {arm: t["reference_ahead_intervals_apart"] for arm, t in tests.items() if arm.startswith("tla_")}
     complete = all(len(v) == 2 for v in beats.values()) and bool(beats)
     return {"beats_baselines": beats, "beats_both_on_every_task": complete and all(all(v.values()) for v in beats.values()),
             "beats_ablations": {t: v for t, v in ablations.items() if v}}
