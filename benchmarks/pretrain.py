@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import time
 
 import jax
 import numpy as np
@@ -74,12 +75,41 @@ def peak_flops() -> float | None:
     return next((v * jax.device_count() for k, v in PEAK_BF16.items() if k in kind), None)
 
 
+def measure(config: loop.PretrainConfig, quick: bool) -> dict:
+    """Compile and time ``config``'s train step on synthetic batches (one a seed, stacked for several)."""
+    mesh = sharding.make_mesh(seeds=config.seeds)
+    channels = 6 if config.model.displacement_channels else 3
+    every = [synthetic_batch(config.batch_size, seed=k, channels=channels) for k in range(config.seeds)]
+    batch = every[0] if config.seeds == 1 else {k: np.stack([b[k] for b in every]) for k in every[0]}
+    model, optimizer, state = loop.build(config, every[0])
+    state = jax.device_put(state, sharding.state_sharding(mesh))
+    step = loop.make_train_step(model, optimizer, config, mesh)
+    device_batch = sharding.shard_batch(batch, mesh)
+    clock = time.perf_counter()
+    compiled = step.lower(state, device_batch).compile()
+    compile_s = time.perf_counter() - clock
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(matmul_flops(step, state, device_batch))  # before the first call donates ``state``
+    holder = {"state": state}
+
+    def run(b):
+        holder["state"], metrics = compiled(holder["state"], b)
+        return metrics["loss"]
+
+    seconds = time_call(run, device_batch, repeats=2 if quick else 10, min_seconds=1.0 if quick else 5.0)
+    return {"model": model, "run": run, "batch": batch, "device_batch": device_batch, "state": holder, "seconds": seconds,
+            "compile_s": compile_s, "flops": flops,
+            "xla_flops": float(cost.get("flops", 0.0)) if cost else 0.0, "samples": config.batch_size * config.seeds}
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--preset", default=None, help="tower preset: tiny or base (default: tiny on CPU, base elsewhere)")
-    parser.add_argument("--batch", type=int, default=None)
+    parser.add_argument("--batch", type=int, default=None, help="samples a step (a seed)")
     parser.add_argument("--bf16", action="store_true")
+    parser.add_argument("--seeds", type=int, default=1, help="also time this many seeds as one vmapped step, against one seed")
     parser.add_argument("--breakdown", action="store_true", help="also time each tower alone")
     parser.add_argument("--gelu", default="erf", help="the towers' GELU: erf or tanh")
     parser.add_argument("--profile", action="store_true", help="also sum a few traced steps' GPU kernels by kind")
@@ -92,32 +122,15 @@ def main(argv=None) -> None:
         batch_size=batch_size,
         pretrained_text=False,
     )
-    mesh = sharding.make_mesh()
-    batch = synthetic_batch(batch_size, channels=6 if config.model.displacement_channels else 3)
-    model, optimizer, state = loop.build(config, batch)
-    state = jax.device_put(state, sharding.replicated(mesh))
-    step = loop.make_train_step(model, optimizer, config, mesh)
-    device_batch = sharding.shard_batch(batch, mesh)
-    compiled = step.lower(state, device_batch).compile()
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    xla_flops = float(cost.get("flops", 0.0)) if cost else 0.0
-    flops = float(matmul_flops(step, state, device_batch))
-
-    holder = {"state": state}
-
-    def run(b):
-        holder["state"], metrics = step(holder["state"], b)
-        return metrics["loss"]
-
-    seconds = time_call(run, device_batch, repeats=2 if args.quick else 10, min_seconds=1.0 if args.quick else 5.0)
+    one = measure(config, args.quick)
+    seconds, flops, xla_flops, compile_s = one["seconds"], one["flops"], one["xla_flops"], one["compile_s"]
     rate = batch_size / seconds
     achieved = flops / seconds
     peak = peak_flops()
     mfu = achieved / peak if peak else None
     figures = {}
     if args.breakdown:
-        for name, t, f in tower_breakdown(model, holder["state"].params, jax.device_put(batch), args.quick):
+        for name, t, f in tower_breakdown(one["model"], one["state"]["state"].params, jax.device_put(one["batch"]), args.quick):
             share = t / seconds
             mfu_part = f / t / peak if peak else None
             print(f"{name}: {t * 1e3:.1f} ms ({share:.0%} of a step), {f / 1e12:.3f} TFLOP, {f / t / 1e12:.2f} TFLOP/s" + ("" if mfu_part is None else f", MFU {100 * mfu_part:.1f} %"), flush=True)
@@ -125,20 +138,36 @@ def main(argv=None) -> None:
             figures[f"{key}_ms"] = round(t * 1e3, 2)
             figures[f"{key}_tflop"] = round(f / 1e12, 4)
     if args.profile:
-        summary = kernels.profile(run, device_batch, steps=3 if args.quick else 5)
+        summary = kernels.profile(one["run"], one["device_batch"], steps=3 if args.quick else 5)
         kernels.print_summary(summary, flops, peak)
         if summary.get("device_plane"):
             figures.update({"profile_busy_ms": round(summary["busy_ms"], 2), "profile_wall_ms": round(summary["wall_ms"], 2),
                             "profile_kernels": round(summary["kernels"]), **{f"profile_{k}_ms": round(v, 2) for k, v in summary["by_kind_ms"].items()}})
-    params = sum(x.size for x in jax.tree.leaves(holder["state"].params))
-    rows = [[preset, batch_size, "bf16" if args.bf16 else "f32", f"{params / 1e6:.1f}M", f"{seconds * 1e3:.1f}", f"{rate:.1f}",
-             f"{achieved / 1e12:.3f}", "n/a" if mfu is None else f"{100 * mfu:.1f} %"]]
+    params = sum(x.size for x in jax.tree.leaves(one["state"]["state"].params))
+    dtype = "bf16" if args.bf16 else "f32"
+
+    def row(seeds, m):
+        t, f = m["seconds"], m["flops"]
+        mfu_of = f / t / peak if peak else None
+        return [preset, seeds, batch_size, dtype, f"{params / 1e6:.1f}M", f"{m['compile_s']:.1f}", f"{t * 1e3:.1f}", f"{m['samples'] / t:.1f}",
+                f"{f / t / 1e12:.3f}", "n/a" if mfu_of is None else f"{100 * mfu_of:.1f} %"]
+
+    rows = [row(1, one)]
+    if args.seeds > 1:
+        del one  # its state and compiled step, before the larger program's
+        many = measure(dataclasses.replace(config, seeds=args.seeds), args.quick)
+        rows.append(row(args.seeds, many))
+        per_sample = (many["seconds"] / many["samples"]) / (seconds / batch_size)
+        print(f"{args.seeds} seeds as one program: a sample costs {per_sample:.2f} x one seed's (target <= 1.1)")
+        figures.update({"seeds": args.seeds, "seeds_samples_per_s": round(many["samples"] / many["seconds"], 2),
+                        "seeds_compile_s": round(many["compile_s"], 2), "seeds_per_sample_cost": round(per_sample, 4),
+                        "seeds_mfu": None if not peak else round(many["flops"] / many["seconds"] / peak, 4)})
     report(
         "pretrain",
-        ["preset", "batch", "dtype", "params", "ms/step", "samples/s", "TFLOP/s", "MFU"],
+        ["preset", "seeds", "batch", "dtype", "params", "compile s", "ms/step", "samples/s", "TFLOP/s", "MFU"],
         rows,
         {"preset": preset, "batch": batch_size, "bf16": args.bf16, "gelu": args.gelu, "params": int(params), "flops_per_step": flops, "xla_flops_per_step": xla_flops,
-         "samples_per_s": round(rate, 2), "tflops": round(achieved / 1e12, 4), "mfu": None if mfu is None else round(mfu, 4), **figures},
+         "samples_per_s": round(rate, 2), "compile_s": round(compile_s, 1), "tflops": round(achieved / 1e12, 4), "mfu": None if mfu is None else round(mfu, 4), **figures},
     )
 
 

@@ -4,7 +4,8 @@
 
 PRESET (``fgcltp_jax.train.presets``): ``cpu-small`` (tiny towers, a few minutes on a 2-core CPU; generates its small dataset when
 the folder is missing) or ``gpu-full`` (the 100k dataset, base towers, bf16: paper scale). Every field
-of ``PretrainConfig`` is a flag. Rerunning the same command resumes from the last checkpoint; Ctrl-C
+of ``PretrainConfig`` is a flag; ``--seeds N`` trains seeds SEED..SEED+N-1 as one vmapped program, each
+a run of its own in ``WORKDIR/seed<s>``. Rerunning the same command resumes from the last checkpoint; Ctrl-C
 saves one first. ``JAX_COMPILATION_CACHE_DIR=outputs/jax_cache`` (JAX's own setting) keeps the compiled
 step for the next run. A corrupt checkpoint, a corrupt or other-version dataset and a non-finite loss
 stop the run with one line naming the problem (exit status 1); ``--resume-from-last-good`` resumes
@@ -29,7 +30,8 @@ def main(argv: list[str] | None = None) -> None:
     except (CorruptCheckpointError, DatasetError, NonFiniteLossError) as err:
         raise SystemExit(f"error: {err}") from None
     result.pop("params", None)
-    print({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()})
+    rounded = lambda v: round(v, 4) if isinstance(v, float) else v  # noqa: E731
+    print({k: [rounded(x) for x in v] if isinstance(v, list) else rounded(v) for k, v in result.items()})
 
 
 if __name__ == "__main__":

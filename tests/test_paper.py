@@ -233,3 +233,20 @@ def test_the_registry():
 
     with pytest.raises(ValueError, match="taken"):
         registry.register(Another)
+
+
+def test_seeds_train_as_one_program_and_report_a_row_each(paper, tmp_path, capsys):
+    config = dataclasses.replace(copy_of(paper, tmp_path, "data"), seeds=2, variants=("fgcltp",), evals=("probes", "transfer"))
+    results = study.run(config)
+    assert sorted(results["variants"]) == ["fgcltp s0", "fgcltp s1"] and "transfer" in results
+    for seed in (0, 1):
+        assert (config.out / "eval" / f"fgcltp.s{seed}.json").is_file()
+        assert (config.out / "runs" / "fgcltp" / f"seed{seed}" / "checkpoints").is_dir()
+    a, b = (results["variants"][f"fgcltp s{s}"]["probes"] for s in (0, 1))
+    assert a != b  # two encoders, not one evaluated twice
+    table = csv_table(config.out / "report" / "fig5_classification.csv")
+    assert "fgcltp s0" in str(table) and "fgcltp s1" in str(table)
+    capsys.readouterr()
+    study.run(config)  # a rerun trains and evaluates nothing again
+    out = capsys.readouterr().out
+    assert "not needed: fgcltp's evaluation stages are done" in out and "reusing" in out and "[evaluate] fgcltp s1" in out

@@ -40,7 +40,9 @@ Sampling. The ``split`` field selects the samples (``"train"`` = 0, ``"test"`` =
 same (seed, epoch) gives identical batches and epochs differ; each batch is read shard by shard from
 the memory-mapped store (never the whole dataset). Per-sample randomness (paraphrase choice, rotation,
 marker dropout) comes from ``default_rng([seed, epoch, index])``, independent of the batch size.
-``batch(indices, epoch)`` builds the batch of any global indices as that epoch would.
+``batch(indices, epoch)`` builds the batch of any global indices as that epoch would. ``epoch(e,
+seeds=(s0, s1, ...))`` gives the batches of several seeds at once, each array with a leading seed
+axis: row k is exactly seed ``sk``'s batch (the seeds of a vmapped run share one worker pool).
 
 Captions. ``language.describe_sample`` of the (augmented) labels in ``caption_style``. With
 ``paraphrases`` each sample has a fixed pool of ``num_paraphrases`` phrasings (seeded by the loader
@@ -224,40 +226,68 @@ class TactileLoader:
 
     # -- iteration
 
-    def order(self, epoch: int) -> np.ndarray:
-        """The global sample indices of ``epoch`` in batch order (before drop_last)."""
+    def order(self, epoch: int, seed: int | None = None) -> np.ndarray:
+        """The global sample indices of ``epoch`` in batch order (before drop_last); ``seed``: another
+        seed than the config's."""
         if self.config.shuffle:
-            return np.random.default_rng([int(self.config.seed), int(epoch)]).permutation(self.indices)
+            return np.random.default_rng([self._seed(seed), int(epoch)]).permutation(self.indices)
         return self.indices.copy()
 
-    def epoch(self, epoch: int, start: int = 0) -> Iterator[dict[str, np.ndarray]]:
+    def _seed(self, seed: int | None) -> int:
+        return int(self.config.seed if seed is None else seed)
+
+    def epoch(self, epoch: int, start: int = 0, seeds: tuple[int, ...] | None = None) -> Iterator[dict[str, np.ndarray]]:
         """The batches of one epoch, from batch ``start`` on (resuming mid-epoch without building the
         skipped batches; batch ``k`` is the same whatever ``start``). With ``prefetch`` > 0 a
-        ``PrefetchIterator`` (close it, or use ``with``, to stop early; dropping it works too)."""
+        ``PrefetchIterator`` (close it, or use ``with``, to stop early; dropping it works too).
+
+        ``seeds``: the batches of these seeds together, every array stacked on a new leading axis (row
+        k is seed ``seeds[k]``'s batch, as a loader of that seed gives it)."""
         epoch, start = int(epoch), int(start)
         if epoch < 0:
             raise ValueError(f"epoch must be >= 0, got {epoch}")
         if start < 0:
             raise ValueError(f"start must be >= 0, got {start}")
+        if seeds is not None:
+            seeds = tuple(int(s) for s in seeds)
+            if not seeds or len(set(seeds)) != len(seeds):
+                raise ValueError(f"seeds must be distinct and at least one, got {seeds}")
         if self.config.prefetch > 0:
-            return PrefetchIterator(functools.partial(self._batches, epoch, start), self.config.prefetch)
-        return self._batches(epoch, start)
+            return PrefetchIterator(functools.partial(self._batches, epoch, start, seeds), self.config.prefetch)
+        return self._batches(epoch, start, seeds)
 
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
         return self.epoch(0)
 
-    def _batches(self, epoch: int, start: int = 0) -> Iterator[dict[str, np.ndarray]]:
-        order = self.order(epoch)
+    def _batches(self, epoch: int, start: int = 0, seeds: tuple[int, ...] | None = None) -> Iterator[dict[str, np.ndarray]]:
+        each = (self._seed(None),) if seeds is None else seeds
+        orders = [self.order(epoch, s) for s in each]
         b = self.config.batch_size
-        steps = range(start, self.steps_per_epoch)
+        # Step-major, seed-minor: the host halves of one step's seeds are consecutive calls.
+        calls = ((order[step * b:(step + 1) * b], epoch, s) for step in range(start, self.steps_per_epoch) for order, s in zip(orders, each))
         pool = self._worker_pool()
-        if pool is None:
-            for step in steps:
-                yield self.batch(order[step * b:(step + 1) * b], epoch)
+        if pool is None and seeds is None:
+            for step in range(start, self.steps_per_epoch):
+                yield self.batch(orders[0][step * b:(step + 1) * b], epoch)
             return
-        with contextlib.closing(pool.map((order[step * b:(step + 1) * b], epoch) for step in steps)) as host_halves:
-            for host in host_halves:
-                yield self._finish_batch(host)
+        if pool is None:
+            halves = (self._host_batch(self._check_indices(idx), e, s) for idx, e, s in calls)
+        else:
+            halves = pool.map(calls)
+        with contextlib.closing(halves):
+            group = []
+            for host in halves:
+                group.append(host)
+                if len(group) == len(each):
+                    yield self._finish_batch(host) if seeds is None else self._finish_seeds(group)
+                    group = []
+
+    def _finish_seeds(self, hosts: list[dict[str, np.ndarray]]) -> dict:
+        """The array half of several seeds' host halves in one call (one device program for all of
+        them), split back into a leading seed axis."""
+        n = len(hosts)
+        joined = self._finish_batch({k: np.concatenate([h[k] for h in hosts]) for k in hosts[0]})
+        return {k: v.reshape(n, v.shape[0] // n, *v.shape[1:]) for k, v in joined.items()}
 
     def _worker_pool(self) -> WorkerPool | None:
         """The batch-building processes, started on first use and kept until ``close``."""
@@ -277,19 +307,19 @@ class TactileLoader:
 
     # -- one batch
 
-    def batch(self, indices, epoch: int = 0) -> dict[str, np.ndarray]:
+    def batch(self, indices, epoch: int = 0, seed: int | None = None) -> dict[str, np.ndarray]:
         """The batch of global sample ``indices`` (any of the dataset's, in this order) as ``epoch``
         builds them: the same paraphrases and augmentation as in ``epoch(epoch)``."""
         idx = self._check_indices(indices)
-        return self._finish_batch(self._host_batch(idx, int(epoch)))
+        return self._finish_batch(self._host_batch(idx, int(epoch), seed))
 
-    def captions(self, indices, epoch: int = 0) -> list[str]:
+    def captions(self, indices, epoch: int = 0, seed: int | None = None) -> list[str]:
         """The caption texts of global sample ``indices`` as ``epoch`` would give them (for inspection)."""
         idx = self._check_indices(indices)
         raw = self._read(idx)
-        para, angle, _ = self._sample_randomness(idx, epoch)
+        para, angle, _ = self._sample_randomness(idx, epoch, seed)
         augment.rotate_labels(raw, angle, self.image_size, self.face)
-        return self._captions(raw, idx, para)
+        return self._captions(raw, idx, para, seed)
 
     def _check_indices(self, indices) -> np.ndarray:
         idx = np.asarray(indices, np.int64).reshape(-1)
@@ -314,7 +344,7 @@ class TactileLoader:
                     out[n][rows] = shard[n][local]
         return out
 
-    def _sample_randomness(self, idx: np.ndarray, epoch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _sample_randomness(self, idx: np.ndarray, epoch: int, seed: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(paraphrase index (B,), rotation rad (B,), kept markers (B, N)) from (seed, epoch, index)."""
         cfg, aug = self.config, self.config.augment
         n = self.num_markers
@@ -323,7 +353,7 @@ class TactileLoader:
         angle = np.zeros(idx.size, np.float64)
         keep = np.ones((idx.size, n), bool)
         for i, index in enumerate(idx.tolist()):
-            rng = np.random.default_rng([int(cfg.seed), int(epoch), int(index)])
+            rng = np.random.default_rng([self._seed(seed), int(epoch), int(index)])
             k = int(rng.integers(cfg.num_paraphrases))
             u = float(rng.uniform(-1.0, 1.0))
             para[i] = k if cfg.paraphrases else 0
@@ -332,13 +362,13 @@ class TactileLoader:
                 keep[i, rng.choice(n, n_drop, replace=False)] = False
         return para, angle, keep
 
-    def _captions(self, raw: dict[str, np.ndarray], idx: np.ndarray, para: np.ndarray) -> list[str]:
+    def _captions(self, raw: dict[str, np.ndarray], idx: np.ndarray, para: np.ndarray, seed: int | None = None) -> list[str]:
         cfg = self.config
         texts = []
         for i, index in enumerate(idx.tolist()):
             record = {k: raw[k][i] for k in labels.LABEL_FIELDS}
             if cfg.paraphrases:
-                pool_seed = int(cfg.seed) * 1_000_003 + int(index)
+                pool_seed = self._seed(seed) * 1_000_003 + int(index)
                 texts.append(language.describe_sample(
                     record, cfg.caption_style, self.image_size, paraphrase=int(para[i]), seed=pool_seed
                 ))
@@ -346,17 +376,17 @@ class TactileLoader:
                 texts.append(language.describe(record, cfg.caption_style, self.image_size))
         return texts
 
-    def _host_batch(self, idx: np.ndarray, epoch: int) -> dict[str, np.ndarray]:
+    def _host_batch(self, idx: np.ndarray, epoch: int, seed: int | None = None) -> dict[str, np.ndarray]:
         """The host half of a batch (reads, randomness, labels, captions, tokens: numpy and Python,
         what worker processes do); the stored markers and image ride along for ``_finish_batch``."""
         cfg = self.config
         raw = self._read(idx)
-        para, angle, keep = self._sample_randomness(idx, epoch)
+        para, angle, keep = self._sample_randomness(idx, epoch, seed)
         angle = augment.rotate_labels(raw, angle, self.image_size, self.face)
         tgt, valid = target_rules.targets_from_labels(raw, self.image_size)
         batch: dict[str, np.ndarray] = {"targets": tgt, "target_valid": valid}
         if cfg.captions:
-            texts = self._captions(raw, idx, para)
+            texts = self._captions(raw, idx, para, seed)
             tokens = self.tokenizer.encode_batch(texts, max_length=cfg.max_text_length)
             batch.update(
                 input_ids=np.asarray(tokens["input_ids"], np.int32),

@@ -39,9 +39,17 @@ def _encode_fn(model: FGCLTP):
     return jax.jit(lambda params, batch: model.apply({"params": params}, batch, method=FGCLTP.encode))
 
 
-def extract(model: FGCLTP, params, loader: TactileLoader) -> dict[str, np.ndarray]:
-    """Features (N, D) of the frozen tactile tower over one pass of ``loader``, plus label fields."""
-    encode = _encode_fn(model)
+@functools.lru_cache(maxsize=8)
+def _encode_seeds_fn(model: FGCLTP):
+    return jax.jit(jax.vmap(lambda params, batch: model.apply({"params": params}, batch, method=FGCLTP.encode), in_axes=(0, None)))
+
+
+def extract(model: FGCLTP, params, loader: TactileLoader, *, seeds: bool = False) -> dict[str, np.ndarray]:
+    """Features (N, D) of the frozen tactile tower over one pass of ``loader``, plus label fields.
+
+    ``seeds``: ``params`` are several seeds' stacked on a leading axis (``train.seeds``); one pass over
+    the data encodes every batch with all of them, and the features are (seeds, N, D)."""
+    encode = _encode_seeds_fn(model) if seeds else _encode_fn(model)
     chunks: dict[str, list] = {"features": []}
     try:
         for batch in loader.epoch(0):
@@ -52,5 +60,5 @@ def extract(model: FGCLTP, params, loader: TactileLoader) -> dict[str, np.ndarra
                     chunks.setdefault(name, []).append(np.asarray(batch[name]))
     finally:
         loader.close()
-    chunks["features"] = [np.asarray(f) for f in chunks["features"]]
-    return {k: np.concatenate(v) for k, v in chunks.items()}
+    features = np.concatenate([np.asarray(f) for f in chunks.pop("features")], axis=1 if seeds else 0)
+    return {"features": features, **{k: np.concatenate(v) for k, v in chunks.items()}}

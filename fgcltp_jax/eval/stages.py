@@ -6,6 +6,7 @@ the frozen features of one trained run, computed once per (dataset, split) in a 
   names; a reused file that lacks some of ``names`` gets them added (``fn(missing)``).
 * :func:`read_stage` ``(path)``: a stage's result, or a ValueError naming the torn file.
 * :class:`FeatureCache`: ``features(dataset, split)``, and ``inputs(needs)`` for an evaluator.
+* :class:`SeedFeatures`: the features of all seeds of a several-seed run from one pass, a cache a seed.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ from pathlib import Path
 from fgcltp_jax.eval import Inputs, Needs, report
 from fgcltp_jax.eval import features as feats
 from fgcltp_jax.train import restore
-from fgcltp_jax.train.loop import PretrainConfig
+from fgcltp_jax.train.loop import PretrainConfig, seed_configs
+from fgcltp_jax.train.seeds import stack
 
 
 def stage(path: Path, fn: Callable[[], dict]) -> dict:
@@ -73,10 +75,11 @@ class FeatureCache:
 
     ``data``: dataset name -> folder (more can be added before they are asked for)."""
 
-    def __init__(self, run: PretrainConfig, data: dict[str, Path], batch_size: int):
+    def __init__(self, run: PretrainConfig, data: dict[str, Path], batch_size: int, *, shared: tuple[SeedFeatures, int] | None = None):
         self.run, self.data, self.batch_size = run, data, batch_size
         self._trained = None
         self._done: dict[tuple[str, str], dict] = {}
+        self._shared = shared  # (the features of all seeds of its run, this seed's index)
 
     @property
     def model(self):
@@ -96,6 +99,10 @@ class FeatureCache:
         return feats.eval_loader(self.run, str(self.data[dataset]), split, batch_size=self.batch_size)
 
     def __call__(self, dataset: str, split: str) -> dict:
+        if self._shared is not None:
+            group, k = self._shared
+            every = group(dataset, split)
+            return {**every, "features": every["features"][k]}
         if (dataset, split) not in self._done:
             self._done[dataset, split] = feats.extract(self.model, self.params, self.loader(dataset, split))
         return self._done[dataset, split]
@@ -109,3 +116,32 @@ class FeatureCache:
 
         return Inputs(features=features, seed=seed, model=self.model, params=self.params, loader=self.loader,
                       tokenizer=TextTokenizer.from_pretrained(), caption_style=self.run.model.caption_style)
+
+
+class SeedFeatures:
+    """The features of every seed of a several-seed run (``train.seeds``), from one pass over each split
+    with all seeds' towers (``features.extract(..., seeds=True)``); ``caches()`` gives one
+    ``FeatureCache`` a seed that reads them."""
+
+    def __init__(self, run: PretrainConfig, data: dict[str, Path], batch_size: int):
+        self.runs = seed_configs(run)
+        self.data, self.batch_size = data, batch_size
+        self._trained = None
+        self._done: dict[tuple[str, str], dict] = {}
+
+    def caches(self) -> list[FeatureCache]:
+        return [FeatureCache(run, self.data, self.batch_size, shared=(self, k)) for k, run in enumerate(self.runs)]
+
+    @property
+    def trained(self):
+        if self._trained is None:
+            restored = [restore(run.workdir) for run in self.runs]
+            self._trained = restored[0][0], stack([params for _, params, _ in restored])
+        return self._trained
+
+    def __call__(self, dataset: str, split: str) -> dict:
+        if (dataset, split) not in self._done:
+            model, params = self.trained
+            loader = feats.eval_loader(self.runs[0], str(self.data[dataset]), split, batch_size=self.batch_size)
+            self._done[dataset, split] = feats.extract(model, params, loader, seeds=True)
+        return self._done[dataset, split]

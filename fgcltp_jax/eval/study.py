@@ -16,10 +16,11 @@ from pathlib import Path
 from fgcltp_jax import eval as registry
 from fgcltp_jax.data.generate import GeneratorConfig, generate
 from fgcltp_jax.eval import paper_report
-from fgcltp_jax.eval.stages import FeatureCache, missing_from, read_stage, stage, stage_of
+from fgcltp_jax.eval.stages import FeatureCache, SeedFeatures, missing_from, read_stage, stage, stage_of
 from fgcltp_jax.models.fgcltp import VARIANTS
 from fgcltp_jax.train import compilation_cache, restore
-from fgcltp_jax.train.loop import PretrainConfig, finished, train
+from fgcltp_jax.train.loop import PretrainConfig, finished, seed_configs, train
+from fgcltp_jax.train.seeds import seed_values
 from fgcltp_jax.train.presets import PRETRAIN_PRESETS
 
 EVALS = ("probes", "regression", "zero_shot", "transfer")
@@ -40,6 +41,10 @@ class PaperConfig:
     """The pretraining of every variant (its data and workdir are set per run)."""
     eval_batch: int = 64
     seed: int = 0
+    seeds: int = 1
+    """Pretraining seeds of every variant (seed, seed + 1, ...), trained as one program (``train.seeds``);
+    each seed is evaluated (its features from one pass for all seeds) and reported as its own row,
+    ``<variant> s<seed>``. An evaluator of one variant's encoder (``transfer``) runs on the first seed."""
     compilation_cache: bool = True
     """Keep compiled programs in ``OUT/jax_cache`` (``train.compilation_cache``): the two regression
     variants share a train step, and a resumed stage compiles nothing it compiled before."""
@@ -81,28 +86,46 @@ def datasets(config: PaperConfig) -> dict[str, Path]:
 
 def run_config(config: PaperConfig, variant: str, data: Path) -> PretrainConfig:
     model = dataclasses.replace(config.pretrain.model, variant=variant)
-    return dataclasses.replace(config.pretrain, data=str(data), workdir=str(config.out / "runs" / variant), model=model, seed=config.seed)
+    return dataclasses.replace(config.pretrain, data=str(data), workdir=str(config.out / "runs" / variant), model=model,
+                               seed=config.seed, seeds=config.seeds)
 
 
 def features_of(config: PaperConfig, variant: str, data: dict[str, Path]) -> FeatureCache:
-    """The feature cache of ``variant``'s trained encoder over the ``data`` folders."""
-    return FeatureCache(run_config(config, variant, data["gelstereo2"]), data, config.eval_batch)
+    """The feature cache of ``variant``'s trained encoder (its first seed's) over the ``data`` folders."""
+    return FeatureCache(seed_configs(run_config(config, variant, data["gelstereo2"]))[0], data, config.eval_batch)
+
+
+def rows(config: PaperConfig, variant: str) -> list[str]:
+    """The report rows of ``variant``: the variant itself, or one a seed, ``<variant> s<seed>``."""
+    if config.seeds == 1:
+        return [variant]
+    return [f"{variant} s{s}" for s in seed_values(config.seed, config.seeds)]
+
+
+def row_features(config: PaperConfig, variant: str, data: dict[str, Path]) -> dict[str, FeatureCache]:
+    """``{row: feature cache}`` of ``variant``; several seeds share one pass over each split."""
+    if config.seeds == 1:
+        return {variant: features_of(config, variant, data)}
+    caches = SeedFeatures(run_config(config, variant, data["gelstereo2"]), data, config.eval_batch).caches()
+    return dict(zip(rows(config, variant), caches))
 
 
 def stages(config: PaperConfig, variant: str) -> list[tuple[str, tuple[registry.Evaluator, ...]]]:
-    """``(stage name, its evaluators)`` of ``variant``: its own (every-variant evaluators, when any is
-    selected), then one per evaluator of its encoder alone. A stage's file is ``OUT/eval/<name>.json``."""
+    """``(stage name, its evaluators)`` of ``variant``: its rows' own (every-variant evaluators, when any
+    is selected; the stage is named as its row), then one per evaluator of its encoder alone. A stage's
+    file is ``OUT/eval/<name>.json`` (a row's spaces as dots)."""
     evaluators = [registry.get(name) for name in config.evals]
     shared = tuple(e for e in evaluators if e.variant is None)
-    return ([(variant, shared)] if shared else []) + [(e.name, (e,)) for e in evaluators if e.variant == variant]
+    own = [(row, shared) for row in rows(config, variant)] if shared else []
+    return own + [(e.name, (e,)) for e in evaluators if e.variant == variant]
 
 
 def _path(config: PaperConfig, name: str) -> Path:
-    return config.out / "eval" / f"{name}.json"
+    return config.out / "eval" / f"{name.replace(' ', '.')}.json"
 
 
 def _done(config: PaperConfig, variant: str, name: str, evaluators) -> bool:
-    if name != variant:
+    if name not in rows(config, variant):
         return _path(config, name).exists()
     return not missing_from(_path(config, name), [e.name for e in evaluators])
 
@@ -113,22 +136,24 @@ def _pending(config: PaperConfig, variant: str) -> bool:
     return not all(_done(config, variant, name, evaluators) for name, evaluators in stages(config, variant))
 
 
-def evaluate(config: PaperConfig, variant: str, features: FeatureCache, results: dict) -> None:
-    """Run (or reuse) ``variant``'s evaluation stages into ``results``."""
+def evaluate(config: PaperConfig, variant: str, features: dict[str, FeatureCache], results: dict) -> None:
+    """Run (or reuse) ``variant``'s evaluation stages into ``results``; ``features``: ``{row: cache}``
+    (``row_features``)."""
+    first = features[rows(config, variant)[0]]
     for name, evaluators in stages(config, variant):
-        if name == variant:
-            print(f"[evaluate] {variant}")
+        if name in features:
+            print(f"[evaluate] {name}")
 
-            def run_some(names, evaluators=evaluators):
+            def run_some(names, evaluators=evaluators, cache=features[name]):
                 chosen = [e for e in evaluators if e.name in names]
-                inputs = features.inputs(registry.Needs.union(e.needs for e in chosen), seed=config.seed)
+                inputs = cache.inputs(registry.Needs.union(e.needs for e in chosen), seed=config.seed)
                 return {e.name: e.run(inputs) for e in chosen}
 
-            results["variants"][variant] = stage_of(_path(config, name), [e.name for e in evaluators], run_some)
+            results["variants"][name] = stage_of(_path(config, name), [e.name for e in evaluators], run_some)
         else:
             (evaluator,) = evaluators
             print(f"[{name}] {variant}")
-            results[name] = stage(_path(config, name), lambda: evaluator.run(features.inputs(evaluator.needs, seed=config.seed)))
+            results[name] = stage(_path(config, name), lambda: evaluator.run(first.inputs(evaluator.needs, seed=config.seed)))
 
 
 def saved_results(config: PaperConfig) -> dict:
@@ -141,7 +166,7 @@ def saved_results(config: PaperConfig) -> dict:
             path = _path(config, name)
             if not path.exists():
                 missing.append(name)
-            elif name == variant:
+            elif name in rows(config, variant):
                 results["variants"][name] = read_stage(path)
             else:
                 results[name] = read_stage(path)
@@ -154,7 +179,7 @@ def saved_results(config: PaperConfig) -> dict:
 
 def write_report(config: PaperConfig, results: dict) -> str:
     evaluators = [registry.get(name) for name in config.evals]
-    return paper_report.write_report(config.out / "report", results, evaluators, config.variants)
+    return paper_report.write_report(config.out / "report", results, evaluators, [row for v in config.variants for row in rows(config, v)])
 
 
 def describe_one(config: PaperConfig, data: dict[str, Path]) -> str:
@@ -163,7 +188,7 @@ def describe_one(config: PaperConfig, data: dict[str, Path]) -> str:
     from fgcltp_jax.eval.describe import describe_touch
     from fgcltp_jax.text.tokenizer import TextTokenizer
 
-    run = run_config(config, "fgcltp", data["gelstereo2"])
+    run = seed_configs(run_config(config, "fgcltp", data["gelstereo2"]))[0]
     model, params, _ = restore(run.workdir)
     loader = feats.eval_loader(run, str(data["gelstereo2"]), "test", batch_size=8, workers=0)
     batch = next(iter(loader.epoch(0)))
@@ -197,7 +222,7 @@ def run(config: PaperConfig) -> dict:
             print(f"  reusing {run_cfg.workdir}")
         else:
             train(run_cfg)
-        features = features_of(config, variant, data)
+        features = row_features(config, variant, data)
         evaluate(config, variant, features, results)
         del features  # a variant's features are not kept past its stages
     print(write_report(config, results))

@@ -95,10 +95,14 @@ def find_minilm(path: str | os.PathLike | None = None) -> Path:
 
 
 def load_safetensors(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """All tensors of a ``.safetensors`` file (or of ``<folder>/model.safetensors``) as numpy arrays."""
+    """All tensors of a ``.safetensors`` file (or of ``<folder>/model.safetensors``) as numpy arrays.
+
+    Floating tensors stored at half precision (a slim copy of the weights) are widened to float32, the
+    precision the towers keep their parameters in."""
     from safetensors.numpy import load_file
 
     path = Path(path)
     if path.is_dir():
         path = path / "model.safetensors"
-    return load_file(str(path))
+    tensors = load_file(str(path))
+    return {k: v.astype(np.float32) if v.dtype.kind == "f" and v.dtype.itemsize < 4 else v for k, v in tensors.items()}

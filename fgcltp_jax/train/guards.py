@@ -27,11 +27,22 @@ class NonFiniteLossError(FloatingPointError):
         super().__init__(f"step {self.step}: non-finite {bad}; the run stopped without saving this state")
 
 
-def check_finite(metrics: Mapping[str, Any], step: int, keys: Sequence[str] = tuple(GUARDED)) -> None:
+def check_finite(metrics: Mapping[str, Any], step: int, keys: Sequence[str] = tuple(GUARDED), seeds: Sequence[int] | None = None) -> None:
     """Raise ``NonFiniteLossError`` if any of ``keys`` present in ``metrics`` is not finite.
 
-    Only those scalars are fetched to the host, so on device metrics this waits for their step."""
+    ``seeds``: the metrics are stacked, one value a seed (a vmapped run), and the error names the seeds
+    that went bad. Only those scalars are fetched to the host, so on device metrics this waits for their step."""
     values = jax.device_get({k: metrics[k] for k in keys if k in metrics})
-    bad = {k: float(values[k]) for k in keys if k in values and not np.isfinite(values[k])}
+    bad = {}
+    for k in keys:
+        if k not in values:
+            continue
+        if seeds is None:
+            if not np.isfinite(values[k]):
+                bad[k] = float(values[k])
+            continue
+        for seed, v in zip(seeds, np.asarray(values[k]).reshape(-1)):
+            if not np.isfinite(v):
+                bad[f"seed {seed} {GUARDED.get(k, k)}"] = float(v)
     if bad:
         raise NonFiniteLossError(step, bad)

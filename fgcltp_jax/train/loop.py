@@ -1,5 +1,9 @@
 """The pretraining loop: one jitted, donated, data-parallel step; orbax checkpoints; exact resume.
 
+``seeds = S`` trains S seeds as one program: the step vmapped over a leading seed axis of the state
+and the batch (``train.seeds``: each seed its own init, data order and augmentation, its own run folder
+``WORKDIR/seed<s>``), one compile for all of them.
+
 ``train(config)`` starts or resumes the run in ``config.workdir``: it restores the latest checkpoint
 when there is one and continues at the same step of the same epoch (the loader's order is a pure
 function of (seed, epoch), so a resumed run sees exactly the batches the uninterrupted one would).
@@ -29,6 +33,7 @@ from fgcltp_jax.data.loader import LoaderConfig, TactileLoader
 from fgcltp_jax.data.targets import NUM_TARGETS
 from fgcltp_jax.text.tokenizer import TextTokenizer
 from fgcltp_jax.train import losses, sharding
+from fgcltp_jax.train.seeds import SeedCheckpoints, claim, per_seed, seed_values, seed_workdirs, stack
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.guards import NonFiniteLossError, check_finite
 from fgcltp_jax.train.interrupt import DeferredInterrupt
@@ -51,6 +56,9 @@ class PretrainConfig:
     max_steps: int | None = None
     """Stop after this many steps in all (None: the epochs decide)."""
     seed: int = 0
+    seeds: int = 1
+    """Seeds trained together as one vmapped program: seed, seed + 1, ..., each its own init, data order
+    and augmentation, each a run of its own in WORKDIR/seed<s> (1: WORKDIR is the run)."""
     lambda_tactile_text: float = 1.0
     lambda_tactile_image: float = 1.0
     lambda_text_image: float = 1.0
@@ -75,6 +83,10 @@ class PretrainConfig:
     """Multi-host: jax.distributed coordinator host:port (with num_processes and process_id)."""
     num_processes: int | None = None
     process_id: int | None = None
+
+
+    def __post_init__(self):
+        seed_values(self.seed, self.seeds)  # a clear error for --seeds 0
 
 
 class TrainState(struct.PyTreeNode):
@@ -127,7 +139,8 @@ def trainable_grads(params, batch, model: FGCLTP, config: PretrainConfig):
 
 
 def make_train_step(model: FGCLTP, optimizer: optax.GradientTransformation, config: PretrainConfig, mesh):
-    """The jitted step: state donated, batch split over the mesh, everything else replicated."""
+    """The jitted step: state donated, batch split over the mesh, everything else replicated; with
+    several seeds, vmapped over the leading seed axis of state, batch and metrics."""
 
     def step(state: TrainState, batch):
         grads, metrics = trainable_grads(state.params, batch, model, config)
@@ -137,9 +150,10 @@ def make_train_step(model: FGCLTP, optimizer: optax.GradientTransformation, conf
         metrics["grad_norm"] = optax.tree.norm(grads)
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
-    replicated = sharding.replicated(mesh)
+    state_sharding = sharding.state_sharding(mesh)
     data = sharding.data_sharding(mesh)
-    return jax.jit(step, in_shardings=(replicated, data), out_shardings=(replicated, replicated), donate_argnums=0)
+    fn = jax.vmap(step) if config.seeds > 1 else step
+    return jax.jit(fn, in_shardings=(state_sharding, data), out_shardings=(state_sharding, state_sharding), donate_argnums=0)
 
 
 def _model_batch(batch: dict) -> dict:
@@ -147,7 +161,9 @@ def _model_batch(batch: dict) -> dict:
 
 
 def build(config: PretrainConfig, sample_batch: dict):
-    """(model, optimizer, initial state) for ``config``; the text tower from MiniLM if asked."""
+    """(model, optimizer, initial state) for ``config``; the text tower from MiniLM if asked. With
+    several seeds the state is stacked on a leading seed axis, seed k initialised exactly as a one-seed
+    run of that seed is. ``sample_batch``: a batch of one seed (only its shapes are used)."""
     if config.model.num_targets != NUM_TARGETS:
         raise ValueError(f"model.num_targets is {config.model.num_targets}, but the data has {NUM_TARGETS} regression targets")
     if config.pretrained_text and config.model.text_tower != "minilm":
@@ -156,18 +172,18 @@ def build(config: PretrainConfig, sample_batch: dict):
     # Parameters depend on the shapes, not the batch size: initialise on one sample, jitted, which is
     # faster than an eager init on a full batch and gives the same values.
     one = jax.tree.map(lambda x: jnp.asarray(x)[:1], _model_batch(sample_batch))
-    params = jax.jit(model.init)(jax.random.key(config.seed), one)["params"]
-    params = jax.tree.map(lambda x: x, params)  # plain dict
+    init = jax.jit(model.init)
+    every = [jax.tree.map(lambda x: x, init(jax.random.key(s), one)["params"]) for s in seed_values(config.seed, config.seeds)]
     if config.pretrained_text:
         from fgcltp_jax.models.text_minilm import load_minilm
 
         _, text_params, _ = load_minilm()
-        if jax.tree.structure(text_params) != jax.tree.structure(params["text"]):
+        if jax.tree.structure(text_params) != jax.tree.structure(every[0]["text"]):
             raise ValueError("the pretrained MiniLM parameters do not fit the model's text tower config")
-        params = {**params, "text": text_params}
-    optimizer = make_optimizer(config.optimizer, params)
-    state = TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=optimizer.init(params))
-    return model, optimizer, state
+        every = [{**params, "text": text_params} for params in every]
+    optimizer = make_optimizer(config.optimizer, every[0])
+    states = [TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=optimizer.init(params)) for params in every]
+    return model, optimizer, states[0] if config.seeds == 1 else stack(states)
 
 
 def loader_for(config: PretrainConfig, split: str = "train", tokenizer=None) -> TactileLoader:
@@ -192,23 +208,55 @@ def _record(config: PretrainConfig) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(config), default=str))
 
 
-def _save_on_interrupt(checkpointer: Checkpointer, state: TrainState, config: PretrainConfig, start: int, last: dict, step_metrics) -> None:
+def seed_configs(config: PretrainConfig) -> list[PretrainConfig]:
+    """The config of each seed of ``config`` as a run of its own (one seed: ``config`` itself): what
+    its checkpoints record, so that each seed restores and evaluates alone."""
+    if config.seeds == 1:
+        return [config]
+    seeds = seed_values(config.seed, config.seeds)
+    return [dataclasses.replace(config, seed=s, seeds=1, workdir=str(w)) for s, w in zip(seeds, seed_workdirs(config.workdir, seeds))]
+
+
+def _save(checkpoints: SeedCheckpoints, step: int, state: TrainState, runs: list[PretrainConfig], metrics) -> None:
+    """A checkpoint of every seed at ``step``; ``metrics``: the step's host metrics (or None)."""
+    stacked = len(runs) > 1
+    kept = [None if metrics is None else {"loss": per_seed({"loss": metrics["loss"]}, k, stacked)["loss"]} for k in range(len(runs))]
+    checkpoints.save(step, state, [{"config": _record(run), "step": step} for run in runs], kept)
+
+
+def _check(metrics, step: int, runs: list[PretrainConfig]) -> None:
+    check_finite(metrics, step, seeds=[run.seed for run in runs] if len(runs) > 1 else None)
+
+
+def _save_on_interrupt(checkpoints: SeedCheckpoints, state: TrainState, runs: list[PretrainConfig], start: int, last: list[dict], step_metrics) -> None:
     """Ctrl-C keeps the work done so far: a checkpoint at the current step, so the next run resumes
     there. A second Ctrl-C can land inside a step (the first only sets ``DeferredInterrupt``'s flag);
     the state passed in was then donated to that step and is gone, and the run resumes from the last
     regular checkpoint."""
     try:
-        step = int(state.step)
-        if step > start and checkpointer.latest_step() != step:
+        step = int(np.asarray(state.step).reshape(-1)[0])
+        if step > start and checkpoints.latest_step() != step:
             if step_metrics is not None:  # never a checkpoint of a non-finite step
-                check_finite(step_metrics, step)
+                _check(step_metrics, step, runs)
             print(f"interrupted: saving a checkpoint at step {step}", flush=True)
-            metrics = {"loss": last["loss"]} if "loss" in last else None
-            checkpointer.save(step, state, {"config": _record(config), "step": step}, metrics)
+            losses = [m["loss"] for m in last if "loss" in m]
+            metrics = {"loss": np.asarray(losses) if len(runs) > 1 else losses[0]} if last and len(losses) == len(last) else None
+            _save(checkpoints, step, state, runs, metrics)
     except RuntimeError as err:  # a donated (deleted) buffer
-        print(f"interrupted inside a step ({err}); resume from checkpoint {checkpointer.latest_step()}", flush=True)
+        print(f"interrupted inside a step ({err}); resume from checkpoint {checkpoints.latest_step()}", flush=True)
     except NonFiniteLossError as err:
-        print(f"interrupted: not saved, {err}; resume from checkpoint {checkpointer.latest_step()}", flush=True)
+        print(f"interrupted: not saved, {err}; resume from checkpoint {checkpoints.latest_step()}", flush=True)
+
+
+def log_startup(workdir: str | Path, step: int, seconds: dict[str, float]) -> None:
+    """One line of ``workdir/startup.jsonl``: when a start began stepping, from which step, and its parts' seconds."""
+    with open(Path(workdir) / "startup.jsonl", "a", encoding="utf-8") as f:
+        f.write(json.dumps({"time": time.time(), "step": int(step), "backend": jax.default_backend(), **{k: round(v, 3) for k, v in seconds.items()}}) + "\n")
+
+
+def read_startup(workdir: str | Path) -> list[dict]:
+    path = Path(workdir) / "startup.jsonl"
+    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()] if path.exists() else []
 
 
 def _total_steps(config: PretrainConfig, steps_per_epoch: int) -> int:
@@ -217,20 +265,23 @@ def _total_steps(config: PretrainConfig, steps_per_epoch: int) -> int:
 
 
 def finished(config: PretrainConfig) -> bool:
-    """Whether the run in ``config.workdir`` has its final checkpoint. Cheap: no loader workers, model or
-    compilation, so a script can skip a finished stage (``train`` on it would build all three to
-    take no step)."""
-    directory = Path(config.workdir) / "checkpoints"
-    if not directory.is_dir():
+    """Whether the run in ``config.workdir`` has its final checkpoint (every seed's, with several).
+    Cheap: no loader workers, model or compilation, so a script can skip a finished stage (``train`` on
+    it would build all three to take no step)."""
+    directories = [Path(run.workdir) / "checkpoints" for run in seed_configs(config)]
+    if not all(d.is_dir() for d in directories):
         return False
     loader = loader_for(dataclasses.replace(config, loader_workers=0))
     total = _total_steps(config, len(loader))
     loader.close()
-    checkpointer = Checkpointer(directory, keep=config.keep_checkpoints, create=False)
-    try:
-        return checkpointer.latest_step() == total
-    finally:
-        checkpointer.close()
+    for directory in directories:
+        checkpointer = Checkpointer(directory, keep=config.keep_checkpoints, create=False)
+        try:
+            if checkpointer.latest_step() != total:
+                return False
+        finally:
+            checkpointer.close()
+    return True
 
 
 def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
@@ -238,34 +289,54 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
 
     ``stop_after``: leave after this many steps of this call without a final checkpoint, as a
     preemption would (for time-sliced jobs and tests); the next call resumes from the last checkpoint.
+    With several seeds the metrics are lists, one value a seed, and ``params`` is stacked.
+
+    The start-up (loader, first batch, model, restore, compile, first step) is timed part by part,
+    printed, and appended to ``WORKDIR/startup.jsonl`` (one line a start).
     """
+    clock0 = time.perf_counter()
+    startup: dict[str, float] = {}
+    since = [clock0]
+
+    def mark(name: str) -> None:
+        now = time.perf_counter()
+        startup[name], since[0] = now - since[0], now
+
     sharding.initialize_distributed(config.coordinator_address, config.num_processes, config.process_id)
-    mesh = sharding.make_mesh()
+    mesh = sharding.make_mesh(seeds=config.seeds)
     sharding.check_batch_size(config.batch_size, mesh)
-    workdir = Path(config.workdir)
+    seeds = seed_values(config.seed, config.seeds)
+    runs = seed_configs(config)
+    stacked = config.seeds > 1
+    claim(config.workdir, seeds)
     loader = loader_for(config)
     steps_per_epoch = len(loader)
     total_steps = _total_steps(config, steps_per_epoch)
     warmup = min(config.optimizer.schedule.warmup_steps, max(total_steps - 1, 0))
     schedule = dataclasses.replace(config.optimizer.schedule, warmup_steps=warmup, total_steps=max(total_steps, warmup + 1))
     config = dataclasses.replace(config, optimizer=dataclasses.replace(config.optimizer, schedule=schedule))
+    runs = [dataclasses.replace(run, optimizer=config.optimizer) for run in runs]
+    mark("loader_s")
 
     first = next(iter(loader.epoch(0)))
+    mark("first_batch_s")
     model, optimizer, state = build(config, first)
-    checkpointer = Checkpointer(workdir / "checkpoints", keep=config.keep_checkpoints)
+    mark("model_s")
+    checkpoints = SeedCheckpoints([Path(run.workdir) for run in runs], keep=config.keep_checkpoints)
     try:
-        restored = checkpointer.restore_latest(state, fall_back=config.resume_from_last_good)
+        restored = checkpoints.restore(state, fall_back=config.resume_from_last_good)
     except BaseException:  # close orbax's and the loader's threads, or they outlive the error noisily
-        checkpointer.close()
+        checkpoints.close()
         loader.close()
         raise
     if restored is not None:
         state = restored[1]
-    start = int(state.step)
-    state = jax.device_put(state, sharding.replicated(mesh))
+    start = int(np.asarray(state.step).reshape(-1)[0])
+    state = jax.device_put(state, sharding.state_sharding(mesh))
+    mark("restore_s")
     step_fn = make_train_step(model, optimizer, config, mesh)
-    writer = MetricsWriter(workdir)
-    last: dict = {}
+    writers = [MetricsWriter(run.workdir) for run in runs]
+    last: list[dict] = []
     bar = tqdm(total=total_steps, initial=start, unit="step", disable=not config.progress, dynamic_ncols=True)
     clock, seen = time.perf_counter(), 0
     await_each = mesh.devices.size > 1 and jax.default_backend() == "cpu"
@@ -277,39 +348,51 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
         for epoch in itertools.count(start // steps_per_epoch):
             if step >= total_steps or (stop_after is not None and step - start >= stop_after):
                 break
-            batches = loader.epoch(epoch, start=step - epoch * steps_per_epoch)
+            batches = loader.epoch(epoch, start=step - epoch * steps_per_epoch, seeds=seeds if stacked else None)
             for batch in batches:
                 if step >= total_steps or (stop_after is not None and step - start >= stop_after):
                     break
                 if stop.requested:  # Ctrl-C came during the last step or the wait for this batch
                     raise KeyboardInterrupt
-                state, metrics = step_fn(state, sharding.shard_batch(_model_batch(batch), mesh))
+                device_batch = sharding.shard_batch(_model_batch(batch), mesh)
+                if step == start and hasattr(step_fn, "lower"):  # compiled ahead: the start-up log tells compiling from stepping
+                    step_fn = step_fn.lower(state, device_batch).compile()
+                    mark("compile_s")
+                state, metrics = step_fn(state, device_batch)
                 # Back-to-back sharded steps on many host CPU devices can stall a collective's
                 # rendezvous, so there each step is awaited. Elsewhere the previous step is: one
                 # step queues behind the running one, and the device never waits for the host.
-                jax.block_until_ready(metrics if await_each else in_flight)
+                jax.block_until_ready(metrics if await_each or step == start else in_flight)
+                if step == start:
+                    mark("first_step_s")
+                    startup["total_s"] = time.perf_counter() - clock0
+                    print("start-up: " + ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in startup.items()), flush=True)
+                    for run in runs:
+                        log_startup(run.workdir, start, startup)
                 if in_flight is not None:  # the previous step, awaited just now: its exact step, no extra wait
-                    check_finite(in_flight, step)
+                    _check(in_flight, step, runs)
                 in_flight = metrics
                 step += 1
-                seen += config.batch_size
+                seen += config.batch_size * config.seeds
                 if step % config.log_every == 0 or step == total_steps:
                     metrics = jax.device_get(metrics)
-                    check_finite(metrics, step)
+                    _check(metrics, step, runs)
                     rate = seen / max(time.perf_counter() - clock, 1e-9)
-                    last = {**{k: float(v) for k, v in metrics.items()}, "samples_per_s": rate, "epoch": epoch}
-                    writer.write(step, last)
-                    acc = last.get("acc/tactile_to_text", last.get("acc/image_to_text", 0.0))
-                    bar.set_postfix(loss=f"{last['loss']:.3f}", acc=f"{acc:.2f}", sps=f"{rate:.0f}")
+                    last = [{**per_seed(metrics, k, stacked), "samples_per_s": rate, "epoch": epoch} for k in range(len(runs))]
+                    for writer, values in zip(writers, last):
+                        writer.write(step, values)
+                    acc = np.mean([m.get("acc/tactile_to_text", m.get("acc/image_to_text", 0.0)) for m in last])
+                    loss = np.mean([m["loss"] for m in last])
+                    bar.set_postfix(loss=f"{loss:.3f}", acc=f"{acc:.2f}", sps=f"{rate:.0f}")
                     clock, seen = time.perf_counter(), 0
                 if step % config.checkpoint_every == 0 or step == total_steps:
-                    check_finite(metrics, step)
-                    checkpointer.save(step, state, {"config": _record(config), "step": step}, {"loss": float(metrics["loss"])})
+                    _check(metrics, step, runs)
+                    _save(checkpoints, step, state, runs, jax.device_get({"loss": metrics["loss"]}))
                 bar.update(1)
             if hasattr(batches, "close"):
                 batches.close()
     except KeyboardInterrupt:
-        _save_on_interrupt(checkpointer, state, config, start, last, in_flight)
+        _save_on_interrupt(checkpoints, state, runs, start, last, in_flight)
         raise
     finally:
         stop.restore()
@@ -320,6 +403,11 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
         if hasattr(batches, "close"):
             batches.close()
         loader.close()
-        checkpointer.close()
-        writer.close()
-    return {**last, "step": int(state.step), "params": state.params}
+        checkpoints.close()
+        for writer in writers:
+            writer.close()
+    final = int(np.asarray(state.step).reshape(-1)[0])
+    if not stacked:
+        return {**(last[0] if last else {}), "step": final, "params": state.params}
+    merged = {k: [m[k] for m in last] for k in (last[0] if last else {})}
+    return {**merged, "step": final, "seeds": list(seeds), "params": state.params}
