@@ -124,6 +124,7 @@ def main(argv=None) -> None:
     )
     one = measure(config, args.quick)
     seconds, flops, xla_flops, compile_s = one["seconds"], one["flops"], one["xla_flops"], one["compile_s"]
+    print(f"one seed: {batch_size / seconds:.1f} samples/s, compiled in {compile_s:.1f} s", flush=True)
     rate = batch_size / seconds
     achieved = flops / seconds
     peak = peak_flops()
@@ -158,7 +159,7 @@ def main(argv=None) -> None:
         many = measure(dataclasses.replace(config, seeds=args.seeds), args.quick)
         rows.append(row(args.seeds, many))
         per_sample = (many["seconds"] / many["samples"]) / (seconds / batch_size)
-        print(f"{args.seeds} seeds as one program: a sample costs {per_sample:.2f} x one seed's (target <= 1.1)")
+        print(f"{args.seeds} seeds as one program: a sample costs {per_sample:.2f} x one seed's (target <= 1.1)", flush=True)
         figures.update({"seeds": args.seeds, "seeds_samples_per_s": round(many["samples"] / many["seconds"], 2),
                         "seeds_compile_s": round(many["compile_s"], 2), "seeds_per_sample_cost": round(per_sample, 4),
                         "seeds_mfu": None if not peak else round(many["flops"] / many["seconds"] / peak, 4)})

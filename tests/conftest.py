@@ -46,16 +46,28 @@ def pretrain_data(tmp_path_factory):
     return root
 
 
+@pytest.fixture(scope="session")
+def _session_compilation_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("jax_cache")
+
+
 @pytest.fixture(autouse=True)
-def _no_leaked_compilation_cache():
-    """A study run in a test switches JAX's persistent compilation cache on for the whole process
-    (``train.compilation_cache``); turn it off again after the test, so that later tests neither
+def _compilation_cache(_session_compilation_cache):
+    """Every test compiles through one persistent compilation cache for the session, so a program an
+    earlier test compiled (the same tiny train step, say) is read back rather than compiled again. A
+    study run in a test switches JAX's cache to its own folder for the whole process
+    (``train.compilation_cache``); it is switched back after the test, so that later tests neither
     write into a temporary folder of an earlier one nor depend on the order tests run in."""
     import jax
-    from jax.experimental.compilation_cache import compilation_cache
+    from jax.experimental.compilation_cache import compilation_cache as jax_cache
 
-    before = jax.config.jax_compilation_cache_dir
+    from fgcltp_jax.train import compilation_cache
+
+    def use_session_cache():
+        if jax.config.jax_compilation_cache_dir != str(_session_compilation_cache):
+            compilation_cache.enable(_session_compilation_cache)
+            jax_cache.reset_cache()
+
+    use_session_cache()
     yield
-    if jax.config.jax_compilation_cache_dir != before:
-        jax.config.update("jax_compilation_cache_dir", before)
-        compilation_cache.reset_cache()
+    use_session_cache()

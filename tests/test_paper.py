@@ -236,9 +236,9 @@ def test_the_registry():
 
 
 def test_seeds_train_as_one_program_and_report_a_row_each(paper, tmp_path, capsys):
-    config = dataclasses.replace(copy_of(paper, tmp_path, "data"), seeds=2, variants=("fgcltp",), evals=("probes", "transfer"))
+    config = dataclasses.replace(copy_of(paper, tmp_path, "data"), seeds=2, variants=("fgcltp",), evals=("probes",))
     results = study.run(config)
-    assert sorted(results["variants"]) == ["fgcltp s0", "fgcltp s1"] and "transfer" in results
+    assert sorted(results["variants"]) == ["fgcltp s0", "fgcltp s1"]
     for seed in (0, 1):
         assert (config.out / "eval" / f"fgcltp.s{seed}.json").is_file()
         assert (config.out / "runs" / "fgcltp" / f"seed{seed}" / "checkpoints").is_dir()

@@ -68,7 +68,7 @@ def test_resume_gives_the_same_parameters(dataset, tmp_path):
         np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
 
-@pytest.mark.parametrize("variant", ["cltp", "image2d", "fgcltp_notoken"])
+@pytest.mark.parametrize("variant", ["cltp", pytest.param("image2d", marks=pytest.mark.slow), "fgcltp_notoken"])  # image2d: test_paper
 def test_every_variant_trains(dataset, tmp_path, variant):
     config = tiny_config(dataset, tmp_path / variant, max_steps=2, model=dataclasses.replace(tiny_config(dataset, tmp_path).model, variant=variant))
     result = train(config)

@@ -33,20 +33,10 @@ def leaves(params):
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """One compilation cache for the module: its runs compile two programs (one seed, three seeds)."""
-    return tmp_path_factory.mktemp("jax_cache")
-
-
-@pytest.fixture(autouse=True)
-def _cached(cache):
-    compilation_cache.enable(cache)  # switched off after each test (conftest)
-
-
-@pytest.fixture(scope="module")
-def three(pretrain_data, tmp_path_factory, cache):
-    """A 3-seed run (seeds 4, 5, 6) and the same three seeds trained one by one."""
-    compilation_cache.enable(cache)
+def three(pretrain_data, tmp_path_factory, _session_compilation_cache):
+    """A 3-seed run (seeds 4, 5, 6) and the same three seeds trained one by one (the one-seed step
+    compiled once, through the session's compilation cache: conftest)."""
+    compilation_cache.enable(_session_compilation_cache)
     root = tmp_path_factory.mktemp("seeds")
     config = config_of(pretrain_data, root / "vmapped", max_steps=STEPS, seed=4, seeds=3)
     together = train(config)
