@@ -75,6 +75,8 @@ def test_each_seed_is_a_run_of_its_own(three):
         assert startup["step"] == 0 and startup["compile_s"] > 0 and startup["total_s"] >= startup["compile_s"]
         assert finished(run_config)
     assert finished(config) and not finished(dataclasses.replace(config, max_steps=STEPS + 2))
+    with pytest.raises(FileNotFoundError, match=r"holds the runs of seeds \[4, 5, 6\].*seed4"):
+        restore(workdir)
 
 
 def test_a_killed_run_resumes_every_seed_exactly(pretrain_data, tmp_path, three):

@@ -13,6 +13,7 @@ from fgcltp_jax import cli
 from fgcltp_jax.models.fgcltp import FGCLTP
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.loop import PretrainConfig
+from fgcltp_jax.train.seeds import recorded_seeds
 
 
 def _latest(workdir: str | Path) -> tuple[Checkpointer, int]:
@@ -20,6 +21,9 @@ def _latest(workdir: str | Path) -> tuple[Checkpointer, int]:
     step = checkpointer.latest_step()
     if step is None:
         checkpointer.close()
+        seeds = recorded_seeds(workdir)
+        if seeds is not None:
+            raise FileNotFoundError(f"{workdir} holds the runs of seeds {list(seeds)}, each in its own folder: pass {Path(workdir) / f'seed{seeds[0]}'} (or another seed's)")
         raise FileNotFoundError(f"no checkpoint in {Path(workdir) / 'checkpoints'}: train the run first")
     return checkpointer, step
 
