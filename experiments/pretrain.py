@@ -7,8 +7,8 @@ the folder is missing) or ``gpu-full`` (the 100k dataset, base towers, bf16: pap
 of ``PretrainConfig`` is a flag; ``--seeds N`` trains seeds SEED..SEED+N-1 as one vmapped program, each
 a run of its own in ``WORKDIR/seed<s>``. Rerunning the same command resumes from the last checkpoint; Ctrl-C
 saves one first. ``JAX_COMPILATION_CACHE_DIR=outputs/jax_cache`` (JAX's own setting) keeps the compiled
-step for the next run. A corrupt checkpoint, a corrupt or other-version dataset and a non-finite loss
-stop the run with one line naming the problem (exit status 1); ``--resume-from-last-good`` resumes
+step for the next run. A corrupt checkpoint, a corrupt or other-version dataset, a non-finite loss and a
+work folder of other seeds stop the run with one line naming the problem (exit status 1); ``--resume-from-last-good`` resumes
 past a corrupt checkpoint from the newest good one.
 """
 
@@ -19,6 +19,7 @@ from fgcltp_jax.data.store import DatasetError
 from fgcltp_jax.train.checkpoints import CorruptCheckpointError
 from fgcltp_jax.train.guards import NonFiniteLossError
 from fgcltp_jax.train.loop import PretrainConfig, train
+from fgcltp_jax.train.seeds import SeedLayoutError
 from fgcltp_jax.train.presets import PRETRAIN_PRESETS, ensure_data
 
 
@@ -27,7 +28,7 @@ def main(argv: list[str] | None = None) -> None:
     ensure_data(config)
     try:
         result = train(config)
-    except (CorruptCheckpointError, DatasetError, NonFiniteLossError) as err:
+    except (CorruptCheckpointError, DatasetError, NonFiniteLossError, SeedLayoutError) as err:
         raise SystemExit(f"error: {err}") from None
     result.pop("params", None)
     rounded = lambda v: round(v, 4) if isinstance(v, float) else v  # noqa: E731
