@@ -33,11 +33,11 @@ from fgcltp_jax.data.loader import LoaderConfig, TactileLoader
 from fgcltp_jax.data.targets import NUM_TARGETS
 from fgcltp_jax.text.tokenizer import TextTokenizer
 from fgcltp_jax.train import losses, sharding
-from fgcltp_jax.train.seeds import SeedCheckpoints, claim, per_seed, seed_values, seed_workdirs, stack
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.guards import NonFiniteLossError, check_finite
 from fgcltp_jax.train.interrupt import DeferredInterrupt
 from fgcltp_jax.train.metrics import MetricsWriter
+from fgcltp_jax.train.seeds import SeedCheckpoints, claim, per_seed, seed_values, seed_workdirs, stack
 from fgcltp_jax.models.fgcltp import FGCLTP, ModelConfig
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, make_optimizer, trainable_mask
 
@@ -83,7 +83,6 @@ class PretrainConfig:
     """Multi-host: jax.distributed coordinator host:port (with num_processes and process_id)."""
     num_processes: int | None = None
     process_id: int | None = None
-
 
     def __post_init__(self):
         seed_values(self.seed, self.seeds)  # a clear error for --seeds 0
@@ -217,10 +216,14 @@ def seed_configs(config: PretrainConfig) -> list[PretrainConfig]:
     return [dataclasses.replace(config, seed=s, seeds=1, workdir=str(w)) for s, w in zip(seeds, seed_workdirs(config.workdir, seeds))]
 
 
-def _save(checkpoints: SeedCheckpoints, step: int, state: TrainState, runs: list[PretrainConfig], metrics) -> None:
-    """A checkpoint of every seed at ``step``; ``metrics``: the step's host metrics (or None)."""
-    stacked = len(runs) > 1
-    kept = [None if metrics is None else {"loss": per_seed({"loss": metrics["loss"]}, k, stacked)["loss"]} for k in range(len(runs))]
+def _step_of(state: TrainState) -> int:
+    """The state's step (every seed's: they step together)."""
+    return int(np.asarray(state.step).reshape(-1)[0])
+
+
+def _save(checkpoints: SeedCheckpoints, step: int, state: TrainState, runs: list[PretrainConfig], losses: list[float] | None) -> None:
+    """A checkpoint of every seed at ``step``; ``losses``: each seed's loss at that step (or None)."""
+    kept = [None if losses is None else {"loss": loss} for loss in losses or [None] * len(runs)]
     checkpoints.save(step, state, [{"config": _record(run), "step": step} for run in runs], kept)
 
 
@@ -234,14 +237,13 @@ def _save_on_interrupt(checkpoints: SeedCheckpoints, state: TrainState, runs: li
     the state passed in was then donated to that step and is gone, and the run resumes from the last
     regular checkpoint."""
     try:
-        step = int(np.asarray(state.step).reshape(-1)[0])
+        step = _step_of(state)
         if step > start and checkpoints.latest_step() != step:
             if step_metrics is not None:  # never a checkpoint of a non-finite step
                 _check(step_metrics, step, runs)
             print(f"interrupted: saving a checkpoint at step {step}", flush=True)
-            losses = [m["loss"] for m in last if "loss" in m]
-            metrics = {"loss": np.asarray(losses) if len(runs) > 1 else losses[0]} if last and len(losses) == len(last) else None
-            _save(checkpoints, step, state, runs, metrics)
+            losses = [m["loss"] for m in last] if last and all("loss" in m for m in last) else None
+            _save(checkpoints, step, state, runs, losses)
     except RuntimeError as err:  # a donated (deleted) buffer
         print(f"interrupted inside a step ({err}); resume from checkpoint {checkpoints.latest_step()}", flush=True)
     except NonFiniteLossError as err:
@@ -306,7 +308,6 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     mesh = sharding.make_mesh(seeds=config.seeds)
     sharding.check_batch_size(config.batch_size, mesh)
     seeds = seed_values(config.seed, config.seeds)
-    runs = seed_configs(config)
     stacked = config.seeds > 1
     claim(config.workdir, seeds)
     loader = loader_for(config)
@@ -315,7 +316,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     warmup = min(config.optimizer.schedule.warmup_steps, max(total_steps - 1, 0))
     schedule = dataclasses.replace(config.optimizer.schedule, warmup_steps=warmup, total_steps=max(total_steps, warmup + 1))
     config = dataclasses.replace(config, optimizer=dataclasses.replace(config.optimizer, schedule=schedule))
-    runs = [dataclasses.replace(run, optimizer=config.optimizer) for run in runs]
+    runs = seed_configs(config)
     mark("loader_s")
 
     first = next(iter(loader.epoch(0)))
@@ -331,7 +332,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
         raise
     if restored is not None:
         state = restored[1]
-    start = int(np.asarray(state.step).reshape(-1)[0])
+    start = _step_of(state)
     state = jax.device_put(state, sharding.state_sharding(mesh))
     mark("restore_s")
     step_fn = make_train_step(model, optimizer, config, mesh)
@@ -387,7 +388,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                     clock, seen = time.perf_counter(), 0
                 if step % config.checkpoint_every == 0 or step == total_steps:
                     _check(metrics, step, runs)
-                    _save(checkpoints, step, state, runs, jax.device_get({"loss": metrics["loss"]}))
+                    _save(checkpoints, step, state, runs, np.asarray(jax.device_get(metrics["loss"]), np.float64).reshape(-1).tolist())
                 bar.update(1)
             if hasattr(batches, "close"):
                 batches.close()
@@ -406,7 +407,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
         checkpoints.close()
         for writer in writers:
             writer.close()
-    final = int(np.asarray(state.step).reshape(-1)[0])
+    final = _step_of(state)
     if not stacked:
         return {**(last[0] if last else {}), "step": final, "params": state.params}
     merged = {k: [m[k] for m in last] for k in (last[0] if last else {})}
