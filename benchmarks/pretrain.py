@@ -1,7 +1,7 @@
 """Train-step speed of FG-CLTP pretraining: samples/s and model FLOPs utilisation.
 
     python -m benchmarks.pretrain [--quick] [--preset tiny|base] [--batch N] [--bf16] [--breakdown]
-        [--gelu erf|tanh] [--profile]
+        [--gelu erf|tanh] [--attention xla|cudnn] [--seeds N] [--profile]
 
 Synthetic batches of the real shapes (529-point clouds, 128 x 128 images, 64-token captions); the
 text tower has MiniLM's real size with random weights. FLOPs per step are the step's matrix-multiply
@@ -112,13 +112,15 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", type=int, default=1, help="also time this many seeds as one vmapped step, against one seed")
     parser.add_argument("--breakdown", action="store_true", help="also time each tower alone")
     parser.add_argument("--gelu", default="erf", help="the towers' GELU: erf or tanh")
+    parser.add_argument("--attention", default="xla", help="the towers' attention kernel: xla or cudnn (GPU, with --bf16)")
     parser.add_argument("--profile", action="store_true", help="also sum a few traced steps' GPU kernels by kind")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
     preset = args.preset or ("tiny" if on_cpu else "base")
     batch_size = args.batch or (16 if on_cpu else 256)
     config = loop.PretrainConfig(
-        model=ModelConfig(point_preset=preset, image_preset=preset, embed_dim=256 if preset == "tiny" else 512, bf16=args.bf16, gelu=args.gelu),
+        model=ModelConfig(point_preset=preset, image_preset=preset, embed_dim=256 if preset == "tiny" else 512, bf16=args.bf16, gelu=args.gelu,
+                          attention=args.attention),
         batch_size=batch_size,
         pretrained_text=False,
     )
@@ -167,7 +169,7 @@ def main(argv=None) -> None:
         "pretrain",
         ["preset", "seeds", "batch", "dtype", "params", "compile s", "ms/step", "samples/s", "TFLOP/s", "MFU"],
         rows,
-        {"preset": preset, "batch": batch_size, "bf16": args.bf16, "gelu": args.gelu, "params": int(params), "flops_per_step": flops, "xla_flops_per_step": xla_flops,
+        {"preset": preset, "batch": batch_size, "bf16": args.bf16, "gelu": args.gelu, "attention": args.attention, "params": int(params), "flops_per_step": flops, "xla_flops_per_step": xla_flops,
          "samples_per_s": round(rate, 2), "compile_s": round(compile_s, 1), "tflops": round(achieved / 1e12, 4), "mfu": None if mfu is None else round(mfu, 4), **figures},
     )
 

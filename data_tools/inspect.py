@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 import tyro  # noqa: E402
 
 from fgcltp_jax.data import store  # noqa: E402
+from fgcltp_jax.data.loader import markers_on_lattice, unit_rest_frames  # noqa: E402
 from fgcltp_jax.data.touches import PRIMITIVES  # noqa: E402
 from fgcltp_jax.eval.gallery import GalleryItem, write_gallery  # noqa: E402
 from fgcltp_jax.io_utils import atomic_path  # noqa: E402
@@ -28,7 +29,8 @@ from fgcltp_jax.sensor.profiles import SensorProfile, get_profile  # noqa: E402
 _HISTOGRAMS = [
     ("depth", None, "mm"), ("area", None, "fraction of face"), ("position_region", "position_valid", "region (0-8)"),
     ("axis_deg", "axis_valid", "deg"), ("slide_deg", "slide_valid", "deg"), ("slide_mm", None, "mm"),
-    ("twist_rad", "twist_valid", "rad"), ("shape", None, "class"), ("texture", "texture_valid", "class"),
+    ("twist_rad", "twist_valid", "rad"), ("shape", "shape_valid", "class"), ("object_class", None, "class"),
+    ("texture", "texture_valid", "class"),
     ("primitive", None, "primitive"), ("wrench_fz", None, "N"), ("split", None, "0 train / 1 test"),
 ]
 
@@ -49,11 +51,12 @@ def label_text(sample: dict, meta: dict) -> str:
             return "invalid"
         return fmt.format(float(sample[name]))
 
-    shape = meta["vocab"]["shape"][int(sample["shape"])]
+    shape = meta["vocab"]["shape"][int(sample["shape"])] if bool(sample["shape_valid"]) else "no contact"
+    category = meta["vocab"]["object_class"][int(sample["object_class"])]
     texture = meta["vocab"]["texture"][int(sample["texture"])]
     sign = {1: "ccw", -1: "cw"}.get(int(sample["twist_sign"]), "invalid")
     return (
-        f"{meta['objects'][int(sample['object'])]['name']} ({shape}, {texture}), {PRIMITIVES[int(sample['primitive'])]} "
+        f"{meta['objects'][int(sample['object'])]['name']} ({category}, {texture}; patch {shape}), {PRIMITIVES[int(sample['primitive'])]} "
         f"frame {int(sample['frame'])}\ndepth {float(sample['depth']):.2f} mm, area {float(sample['area']):.3f}, "
         f"region {int(sample['position_region'])}\naxis {val('axis_deg', 'axis_valid')} deg, "
         f"slide {val('slide_deg', 'slide_valid')} deg, twist {sign}"
@@ -70,16 +73,19 @@ def run(args: InspectArgs) -> tuple[Path, Path]:
     profile = profile_of(meta)
     out = args.out or Path(args.root) / "inspect"
     rest = np.asarray(meta["marker_rest"], np.float32)
+    rests = unit_rest_frames(meta, rest, args.root)  # each sensor unit's own no-contact frame
     rng = np.random.default_rng(args.seed)
     picks = np.sort(rng.choice(len(dataset), min(args.samples, len(dataset)), replace=False))
     items = []
     for i in picks:
         s = dataset[int(i)]
+        unit = int(s["sensor_unit"]) if "sensor_unit" in s else 0
+        displacement = markers_on_lattice(s["markers"][None], [unit], rests, rest)[0] - rest
         items.append(
             GalleryItem(
                 title=f"sample {i}", profile=profile, image=s["image"].astype(np.float32) / 255.0,
                 depth_map=s["depth_map"].astype(np.float32), pressure=None, contact_mask=s["contact_mask"],
-                marker_rest=rest, marker_displacement=s["markers"] - rest, wrench=s["wrench"], notes=label_text(s, meta),
+                marker_rest=rests[unit], marker_displacement=displacement, wrench=s["wrench"], notes=label_text(s, meta),
             )
         )
     gallery = write_gallery(items, out / "gallery.png")

@@ -103,12 +103,12 @@ def run(config: MainConfig) -> Path:
     return path
 
 
-def describe_touch(profile, title, height, motion, shape="cylinder", texture="smooth") -> None:
+def describe_touch(profile, title, height, motion, category="cylinder", texture="smooth") -> None:
     reading = sensor.simulate(profile, height, motion)
     lab = labels.compute(profile, reading.marker_displacement, reading.contact_mask, reading.wrench)
     sample = {name: np.asarray(value) for name, value in vars(lab).items()}
     sample.update(
-        shape=vocab.class_index(vocab.SHAPE_CLASSES, shape),
+        object_class=vocab.class_index(vocab.SHAPE_CLASSES, category),
         texture=vocab.class_index(vocab.TEXTURE_CLASSES, texture),
         texture_valid=True,
     )

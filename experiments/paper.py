@@ -1,4 +1,4 @@
-"""The paper's evaluation, end to end: data, the four pretrained variants, every evaluation, tables.
+"""The paper's evaluation, end to end: data, the pretrained variants, every evaluation, tables.
 
     python -m experiments.paper [cpu-small | gpu-full] [--out DIR] [--evals probes transfer] ...
 
@@ -7,13 +7,18 @@ whose evaluation JSON files are in ``OUT/eval`` is not trained again, so a run c
 the data stage and that folder alone):
 1. data: a gelstereo2 dataset (the source), its real-proxy twin (the same touches, perturbed
    observations) and a dmtac dataset (another sensor, never seen in training);
-2. pretraining of fgcltp, fgcltp_notoken, cltp and image2d on the source;
-3. per variant: linear probes (Fig. 5), MLP regression (Table II), zero-shot classification (the
-   evaluators of ``--evals``, by name from ``fgcltp_jax.eval``'s registry; all of them by default);
-4. cross-sensor transfer of the fgcltp encoder (Table III), right after fgcltp's evaluation and with
-   its source features: probes fitted on the source and applied unchanged to the real-proxy and
-   dmtac test sets, probes fitted on each target for reference;
-5. the report: markdown and CSV tables, PNG plots, ``results.json`` with every number; it ends by
+2. pretraining of the variants on the source (``--variants``; ``cpu-small``: fgcltp, fgcltp_notoken,
+   cltp and image2d; ``gpu-full``: those, the other cells of the captions x regression factorial and
+   the touch-image and random-init controls, ``models.fgcltp.VARIANTS``), the point towers on xyz
+   alone as the paper's (``--displacement-channels``: the 6-channel extension, rows ``<variant> disp``);
+   ``--seeds N`` trains each variant's N seeds as one program, on the data of ``--data-seed``;
+3. per variant (per seed): linear probes (Fig. 5), MLP regression (Table II), zero-shot classification
+   and cross-sensor transfer (Table III: probes fitted on the source and applied unchanged to the
+   real-proxy and dmtac test sets, probes fitted on each target for reference): the evaluators of
+   ``--evals``, by name from ``fgcltp_jax.eval``'s registry, all of them by default;
+4. the report: markdown and CSV tables, PNG plots, ``results.json`` with every number (with several
+   seeds, each table's mean +- sd over seeds and its difference from fgcltp paired by seed, with a
+   95 % t-interval: ``eval.seed_summary``); it ends by
    printing the tables and describing one touch. ``--report-only`` writes it from ``OUT/eval`` alone
    (no data, no training), for results brought back from another machine.
 

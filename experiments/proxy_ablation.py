@@ -5,8 +5,9 @@
 Uses the paper run's source dataset and trained encoder (``--paper-out`` if the run was written
 elsewhere). The probes are fitted on the clean source training features once; the table gives their
 accuracy on the clean test split, on it perturbed with every real-proxy effect, and with every effect
-but one (``fgcltp_jax.eval.proxy_ablation``). Writes ``OUT/proxy_ablation.{md,csv,json}``; the perturbed
-copies stay in ``OUT/data`` and a rerun reuses the table.
+but one (``fgcltp_jax.eval.proxy_ablation``), taken by as many sensor units as the run's real-proxy
+twin has, each with its own calibration and rest frame. Writes ``OUT/proxy_ablation.{md,csv,json}``;
+the perturbed copies stay in ``OUT/data`` and a rerun reuses the table.
 """
 
 from __future__ import annotations
@@ -51,7 +52,9 @@ def ablation_table(config: AblationConfig, run: study.PaperConfig, out: Path) ->
     from fgcltp_jax.eval import probes
     from fgcltp_jax.eval.proxy_ablation import ablation_configs, perturbed_test_copy
 
-    data = {name: run.out / "data" / name for name in study.dataset_specs(run)}
+    specs = study.dataset_specs(run)
+    data = {name: run.out / "data" / name for name in specs}
+    units = specs["gelstereo2_proxy"].proxy_units  # as many sensor units as the real-proxy twin's
     if not (data["gelstereo2"] / "manifest.json").exists():
         raise FileNotFoundError(f"no source dataset in {data['gelstereo2']}: run `python -m experiments.paper {config.paper_preset}` first")
     features = study.features_of(run, config.variant, data)
@@ -59,9 +62,9 @@ def ablation_table(config: AblationConfig, run: study.PaperConfig, out: Path) ->
     rows = {"clean": probes.evaluate_probes(fitted, features("gelstereo2", "test"))}
     for name, proxy in ablation_configs().items():
         print(f"[proxy ablation] {name}")
-        features.data[name] = perturbed_test_copy(data["gelstereo2"], out / "data" / _slug(name), proxy, config.seed).root
+        features.data[name] = perturbed_test_copy(data["gelstereo2"], out / "data" / _slug(name), proxy, config.seed, units).root
         rows[name] = probes.evaluate_probes(fitted, features(name, "test"))
-    return {"variant": config.variant, "rows": rows}
+    return {"variant": config.variant, "sensor_units": units, "rows": rows}
 
 
 def run(config: AblationConfig, paper_config: study.PaperConfig | None = None) -> dict:

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from fgcltp_jax.models.fgcltp import ModelConfig
 from fgcltp_jax.models.heads import ProjectionHead, RegressionHead
 from fgcltp_jax.models.image_encoder import IMAGE_PRESETS, ImageEncoder, ImageEncoderConfig
 from fgcltp_jax.models.point_encoder import (
@@ -231,6 +232,24 @@ def test_attention_matches_references_and_bad_options_fail():
         PointEncoderConfig(gelu="relu")
     with pytest.raises(ValueError, match="gelu"):
         ImageEncoderConfig(gelu="swish")
+    with pytest.raises(ValueError, match="attention"):
+        PointEncoderConfig(attention="flash")
+    with pytest.raises(ValueError, match="bf16"):
+        ModelConfig(attention="cudnn")
+
+
+def test_padded_attention_equals_unpadded_with_gradients():
+    """The cuDNN form's padding (65 -> 72 tokens, padded keys masked by length, padded rows dropped),
+    run through XLA's kernel here: the same outputs and input gradients as the plain form."""
+    from fgcltp_jax.models.transformer import attention, padded_attention
+
+    r = np.random.default_rng(2)
+    q, k, v = (jnp.asarray(r.normal(size=(2, 3, 65, 4, 16)), jnp.float32) for _ in range(3))
+    padded = lambda q, k, v: padded_attention(q, k, v, implementation="xla")  # noqa: E731
+    np.testing.assert_allclose(np.asarray(padded(q, k, v)), np.asarray(attention(q, k, v)), atol=1e-5)
+    loss = lambda f: lambda *a: jnp.sum(jnp.sin(f(*a)))  # noqa: E731
+    for ours, plain in zip(jax.grad(loss(padded), (0, 1, 2))(q, k, v), jax.grad(loss(attention), (0, 1, 2))(q, k, v)):
+        np.testing.assert_allclose(np.asarray(ours), np.asarray(plain), atol=1e-5)
 
 
 def test_block_qkv_layout_and_gelu_forms():

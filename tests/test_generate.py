@@ -2,14 +2,16 @@
 
 import dataclasses
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fgcltp_jax.data import generate as gen
-from fgcltp_jax.data import store
+from fgcltp_jax.data import labels, store
 from fgcltp_jax.data.touches import TouchConfig, depth_tolerance
+from fgcltp_jax.objects import vocab
 
 TINY = gen.GeneratorConfig(num_samples=48, touches_per_shard=4, touch=TouchConfig(points=16_384))
 
@@ -41,6 +43,13 @@ def test_samples_fields_and_labels(tiny):
         v, ok = ds.field(value), ds.field(valid)
         assert np.isnan(v[~ok]).all() and np.isfinite(v[ok]).all()
     assert (ds.field("depth") >= 0).all() and (ds.field("area") <= 1).all()
+    # The deformation shape is valid exactly with contact; the object's class is its tag.
+    shape, shape_valid = ds.field("shape"), ds.field("shape_valid")
+    assert (shape_valid == ds.field("position_valid")).all() and (shape[~shape_valid] == -1).all()
+    assert np.isin(shape[shape_valid], np.arange(len(labels.SHAPE_CLASSES))).all()
+    tags = [ds.metadata["objects"][o]["shape"] for o in ds.field("object")]
+    assert [vocab.SHAPE_CLASSES[c] for c in ds.field("object_class")] == tags
+    assert ds.metadata["vocab"]["shape"] == list(labels.SHAPE_CLASSES)
     assert ds.metadata["config"]["num_samples"] == 48 and len(ds.metadata["objects"]) == 136
     ds.verify()
 
@@ -50,7 +59,7 @@ def test_no_frame_deeper_than_commanded_and_the_redraws_counted(tiny):
     realised = ds.field("depth_map").astype(np.float32).reshape(len(ds), -1).max(axis=1)
     float16 = 2e-3  # the depth map is stored as float16
     assert (realised <= ds.field("motion_depth") + depth_tolerance(gen.get_profile(TINY.profile)) + float16).all()
-    assert ds.metadata["generator_version"] == gen.GENERATOR_VERSION == 3
+    assert ds.metadata["generator_version"] == gen.GENERATOR_VERSION == 4
     assert [sorted(info) for info in ds.shard_info] == [["redrawn_poses"]] * TINY.num_shards
     assert ds.info_totals()["redrawn_poses"] == sum(info["redrawn_poses"] for info in ds.shard_info)
 
@@ -75,13 +84,40 @@ def test_same_seed_same_bytes_and_resume(tiny, tmp_path):
     assert digest(other) == digest(root)
 
 
-def test_different_seed_differs_and_split_by_object(tmp_path):
-    config = dataclasses.replace(TINY, num_samples=24, seed=3, split_by_object=True, test_fraction=0.25)
+def test_different_seed_differs_and_split_by_object(tiny, tmp_path):
+    assert gen.GeneratorConfig().split_by_object is False  # the paper's split, by touch, is the default
+    config = dataclasses.replace(TINY, num_samples=48, seed=3, split_by_object=True, test_fraction=0.5)
     ds = gen.generate(config, tmp_path / "by_object")
     held = set(ds.metadata["test_objects"])
-    assert len(held) == 34
+    assert len(held) == 68
     objects, split = ds.field("object"), ds.field("split")
     assert all((o in held) == bool(s) for o, s in zip(objects, split))
+    # Whole objects are held out: no object has a frame in both splits, and both splits have some.
+    train, test = set(objects[split == 0].tolist()), set(objects[split == 1].tolist())
+    assert train and test and not train & test
+    assert not np.array_equal(objects, tiny[1].field("object"))  # seed 3 touches other objects than seed 0
+
+
+def test_ensure_generated_regenerates_its_own_stale_dataset(tmp_path):
+    config = dataclasses.replace(TINY, num_samples=8, touches_per_shard=2)
+    root = tmp_path / "small"
+    first = gen.ensure_generated(config, root)
+    assert first.complete and gen.ensure_generated(config, root).root == first.root  # present: used as it is
+    manifest = root / store.MANIFEST_NAME
+    m = json.loads(manifest.read_text())
+    m["metadata"]["generator_version"] = gen.GENERATOR_VERSION - 1  # as if an older generator wrote it
+    manifest.write_text(json.dumps(m))
+    again = gen.ensure_generated(config, root)
+    assert again.metadata["generator_version"] == gen.GENERATOR_VERSION
+    gen.generate(config, tmp_path / "fresh")
+    assert digest(root) == digest(tmp_path / "fresh")  # generated anew, not patched
+    old = tmp_path / f"small.v{gen.GENERATOR_VERSION - 1}"  # the stale one, moved aside
+    assert json.loads((old / store.MANIFEST_NAME).read_text())["metadata"]["generator_version"] == gen.GENERATOR_VERSION - 1
+    # Another config's old dataset is not this config's to replace: the store's version error.
+    m["metadata"]["config"]["seed"] = 99
+    manifest.write_text(json.dumps(m))
+    with pytest.raises(store.DatasetError, match="generator_version"):
+        gen.ensure_generated(config, root)
 
 
 def test_config_errors():
@@ -116,6 +152,19 @@ def test_real_proxy_dataset_has_the_same_touches_and_labels(tiny, tmp_path):
     lost = np.isnan(markers).any(axis=-1)
     assert 0 < lost.mean() < 0.1  # the tracker loses a few markers
     assert not np.allclose(markers[~lost], clean.field("markers")[~lost])
+    # The frames of a touch are one sensor unit's; the units take turns and each has its own
+    # calibration, recorded with its rest frame (the lattice through that calibration).
+    units, touch = proxy.field("sensor_unit"), proxy.field("touch")
+    np.testing.assert_array_equal(units, touch % TINY.proxy_units)
+    records = proxy.metadata["sensor_units"]
+    scales = [u["geometry_scale"] for u in records]
+    assert len(records) == TINY.proxy_units == len(set(scales)) and len({u["force_scale"] for u in records}) == len(records)
+    nominal = np.asarray(proxy.metadata["marker_rest"])
+    for unit in records:
+        np.testing.assert_allclose(unit["marker_rest"], nominal * unit["geometry_scale"], atol=1e-5)
+    # A clean dataset: one ideal unit at the nominal rest, which took every frame.
+    assert (clean.field("sensor_unit") == 0).all()
+    assert clean.metadata["sensor_units"] == [{"geometry_scale": 1.0, "force_scale": 1.0, "marker_rest": clean.metadata["marker_rest"]}]
 
 
 def test_every_short_run_of_touches_holds_out_its_share():

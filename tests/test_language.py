@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from fgcltp_jax.data import labels
 from fgcltp_jax.data import language as L
 from fgcltp_jax.text import numeric_tokens as nt
 from fgcltp_jax.objects import vocab
@@ -22,7 +23,8 @@ def rec(**kw) -> L.LabelRecord:
     base = dict(
         depth=2.07, area=0.213, position_px=(57.4, 76.9), position_valid=True, position_region=4,
         axis_deg=91.0, axis_valid=True, slide_deg=133.0, slide_valid=True, twist_sign=-1, twist_valid=True,
-        shape=vocab.SHAPE_CLASSES.index("u_cylinder"), texture=vocab.TEXTURE_CLASSES.index("ribbed"), texture_valid=True,
+        shape=labels.SHAPE_CLASSES.index("line"), shape_valid=True, object_class=vocab.SHAPE_CLASSES.index("u_cylinder"),
+        texture=vocab.TEXTURE_CLASSES.index("ribbed"), texture_valid=True,
     )
     base.update(kw)
     return L.LabelRecord(**base)
@@ -30,21 +32,22 @@ def rec(**kw) -> L.LabelRecord:
 
 A = rec()
 B = rec(depth=0.34, area=0.083, position_px=(101.0, 20.0), position_region=1, axis_deg=NAN, axis_valid=False,
-        slide_deg=350.0, twist_sign=1, shape=vocab.SHAPE_CLASSES.index("irregular"),
+        slide_deg=350.0, twist_sign=1, shape=labels.SHAPE_CLASSES.index("irregular"),
         texture=vocab.TEXTURE_CLASSES.index("unknown"), texture_valid=False)
 B_SIZE = (120, 160)
 C = rec(depth=1.2, area=0.012, position_px=(64.0, 64.0), axis_deg=178.0, slide_deg=NAN, slide_valid=False,
-        twist_sign=0, twist_valid=False, shape=vocab.SHAPE_CLASSES.index("sphere"), texture=0)
+        twist_sign=0, twist_valid=False, shape=labels.SHAPE_CLASSES.index("round"), object_class=vocab.SHAPE_CLASSES.index("sphere"),
+        texture=0)
 NO_CONTACT = rec(depth=0.0, area=0.0, position_px=(NAN, NAN), position_valid=False, position_region=-1,
                  axis_deg=NAN, axis_valid=False, slide_deg=NAN, slide_valid=False, twist_sign=0, twist_valid=False,
-                 shape=vocab.SHAPE_CLASSES.index("sphere"), texture=0)
+                 shape=-1, shape_valid=False, object_class=vocab.SHAPE_CLASSES.index("sphere"), texture=0)
 
 EXPECTED = {
-    ("tokens", "A"): "A ribbed U-shaped cylindrical object, pressed <depth_2.1> at <pos_x_0.45> <pos_y_0.60> with a <area_0.21> "
+    ("tokens", "A"): "A ribbed line-like object, pressed <depth_2.1> at <pos_x_0.45> <pos_y_0.60> with a <area_0.21> "
                      "contact area, oriented along <principal_90>, sliding towards <slide_135> and twisting clockwise.",
-    ("numbers", "A"): "A ribbed U-shaped cylindrical object, pressed 2.1 mm at (0.45, 0.60) with a 21 % contact area, "
+    ("numbers", "A"): "A ribbed line-like object, pressed 2.1 mm at (0.45, 0.60) with a 21 % contact area, "
                       "oriented along 90 degrees, sliding towards 135 degrees and twisting clockwise.",
-    ("words", "A"): "A ribbed U-shaped cylindrical object, pressed moderately at the centre with a large contact area, "
+    ("words", "A"): "A ribbed line-like object, pressed moderately at the centre with a large contact area, "
                     "oriented along the vertical, sliding to the upper left and twisting clockwise.",
     ("tokens", "B"): "An irregular object, pressed <depth_0.3> at <pos_x_0.65> <pos_y_0.15> with a <area_0.08> contact area, "
                      "sliding towards <slide_350> and twisting counter-clockwise.",
@@ -52,10 +55,10 @@ EXPECTED = {
                       "sliding towards 350 degrees and twisting counter-clockwise.",
     ("words", "B"): "An irregular object, pressed lightly at the top with a medium contact area, "
                     "sliding to the right and twisting counter-clockwise.",
-    ("tokens", "C"): "A smooth spherical object, pressed <depth_1.2> at <pos_x_0.50> <pos_y_0.50> with a <area_0.01> contact area "
+    ("tokens", "C"): "A smooth round object, pressed <depth_1.2> at <pos_x_0.50> <pos_y_0.50> with a <area_0.01> contact area "
                      "and oriented along <principal_0>.",
-    ("numbers", "C"): "A smooth spherical object, pressed 1.2 mm at (0.50, 0.50) with a 1 % contact area and oriented along 0 degrees.",
-    ("words", "C"): "A smooth spherical object, pressed moderately at the centre with a tiny contact area and oriented along the horizontal.",
+    ("numbers", "C"): "A smooth round object, pressed 1.2 mm at (0.50, 0.50) with a 1 % contact area and oriented along 0 degrees.",
+    ("words", "C"): "A smooth round object, pressed moderately at the centre with a tiny contact area and oriented along the horizontal.",
 }
 RECORDS = {"A": (A, SQUARE), "B": (B, B_SIZE), "C": (C, SQUARE)}
 
@@ -65,7 +68,7 @@ def as_sample(r: L.LabelRecord) -> dict:
     d = dataclasses.asdict(r)
     types = dict(depth=np.float32, area=np.float32, position_valid=np.bool_, position_region=np.int8, axis_deg=np.float32,
                  axis_valid=np.bool_, slide_deg=np.float32, slide_valid=np.bool_, twist_sign=np.int8, twist_valid=np.bool_,
-                 shape=np.int16, texture=np.int16, texture_valid=np.bool_)
+                 shape=np.int8, shape_valid=np.bool_, object_class=np.int16, texture=np.int16, texture_valid=np.bool_)
     out = {k: np.array(d[k], dtype=t) for k, t in types.items()}
     out["position_px"] = np.array(d["position_px"], np.float32)
     out["markers"] = np.zeros((4, 3), np.float32)  # extra keys are ignored
@@ -101,7 +104,7 @@ def test_exact_base_descriptions(key):
 def test_no_contact_is_short():
     for style in L.STYLES:
         text = L.describe(NO_CONTACT, style)  # needs no image size
-        assert text == "A smooth spherical object, not in contact with the sensor."
+        assert text == "A smooth object, not in contact with the sensor."  # no contact: no deformation shape
         assert sum(L.content_units(text, style).values()) == 0
         ps = L.paraphrases(NO_CONTACT, style, n=10, seed=1)
         assert len(set(ps)) == 10
@@ -148,23 +151,31 @@ def test_invalid_clauses_drop(style, dropped):
 
 def test_all_optional_invalid():
     r = rec(**CLAUSES["axis"][0], **CLAUSES["slide"][0], **CLAUSES["twist"][0], texture_valid=False)
-    assert L.describe(r, "tokens", SQUARE) == ("A U-shaped cylindrical object, pressed <depth_2.1> at <pos_x_0.45> <pos_y_0.60> "
+    assert L.describe(r, "tokens", SQUARE) == ("A line-like object, pressed <depth_2.1> at <pos_x_0.45> <pos_y_0.60> "
                                                "with a <area_0.21> contact area.")
-    assert L.describe(r, "words", SQUARE) == "A U-shaped cylindrical object, pressed moderately at the centre with a large contact area."
+    assert L.describe(r, "words", SQUARE) == "A line-like object, pressed moderately at the centre with a large contact area."
 
 
 def test_shape_and_texture_words():
-    assert set(L.SHAPE_WORDS) == set(vocab.SHAPE_CLASSES)
-    assert L.SHAPE_WORDS["u_cylinder"] == "U-shaped cylindrical" and L.SHAPE_WORDS["household"] == "household"
-    smooth = L.describe(rec(shape=vocab.SHAPE_CLASSES.index("household"), texture=0), "words", SQUARE)
-    assert smooth.startswith("A smooth household object,")
+    assert set(L.SHAPE_WORDS) == set(labels.SHAPE_CLASSES) and set(L.OBJECT_WORDS) == set(vocab.SHAPE_CLASSES)
+    assert L.OBJECT_WORDS["u_cylinder"] == "U-shaped cylindrical" and L.OBJECT_WORDS["household"] == "household"
+    smooth = L.describe(rec(shape=labels.SHAPE_CLASSES.index("ring"), texture=0), "words", SQUARE)
+    assert smooth.startswith("A smooth ring-shaped object,")
     unknown = L.describe(rec(texture=vocab.TEXTURE_CLASSES.index("unknown"), texture_valid=True), "words", SQUARE)
-    assert unknown.startswith("A U-shaped cylindrical object,")
+    assert unknown.startswith("A line-like object,")
     hidden = L.describe(rec(texture=vocab.TEXTURE_CLASSES.index("threaded"), texture_valid=False), "words", SQUARE)
     assert "threaded" not in hidden
-    assert L.describe(rec(shape=vocab.SHAPE_CLASSES.index("ellipsoid"), texture_valid=False), "words", SQUARE).startswith("An ellipsoidal")
-    for word in list(L.SHAPE_WORDS.values()) + [w for w in L.TEXTURE_WORDS.values() if w]:
+    assert L.describe(rec(shape=labels.SHAPE_CLASSES.index("ellipse"), texture_valid=False), "words", SQUARE).startswith("An elliptical")
+    assert L.describe(rec(shape_valid=False), "words", SQUARE).startswith("A ribbed object,")
+    # The caption names the deformation shape, as the paper's template does, never the object's class.
+    for style in L.STYLES:
+        assert L.describe(rec(object_class=0), style, SQUARE) == L.describe(rec(object_class=5), style, SQUARE)
+    for word in list(L.SHAPE_WORDS.values()) + list(L.OBJECT_WORDS.values()) + [w for w in L.TEXTURE_WORDS.values() if w]:
         assert not re.search(r"\d|<", word)
+    with pytest.raises(ValueError, match="shape 7"):
+        rec(shape=len(labels.SHAPE_CLASSES))
+    with pytest.raises(ValueError, match="object_class"):
+        rec(object_class=len(vocab.SHAPE_CLASSES))
 
 
 # ------------------------------------------------------------------------------------ style contents
@@ -344,7 +355,8 @@ def records(draw):
         axis_deg=angle(180.0) if axis_valid else NAN, axis_valid=axis_valid,
         slide_deg=angle(360.0) if slide_valid else NAN, slide_valid=slide_valid,
         twist_sign=draw(st.sampled_from([-1, 1])) if twist_valid else 0, twist_valid=twist_valid,
-        shape=draw(st.integers(0, len(vocab.SHAPE_CLASSES) - 1)),
+        shape=draw(st.integers(0, len(labels.SHAPE_CLASSES) - 1)) if contact else -1, shape_valid=contact,
+        object_class=draw(st.integers(0, len(vocab.SHAPE_CLASSES) - 1)),
         texture=draw(st.integers(0, len(vocab.TEXTURE_CLASSES) - 1)),
         texture_valid=draw(st.booleans()),
     )
@@ -408,5 +420,8 @@ def test_describe_every_sample_of_a_tiny_dataset(tiny):
             assert tokens["pos_x"] == nt.value(nt.token("pos_x", float(s["position_px"][0]) / size[1]))[1]
         assert ("principal" in tokens) == bool(s["axis_valid"] and s["position_valid"])
         assert ("slide" in tokens) == bool(s["slide_valid"] and s["position_valid"])
+        # The caption names the stored deformation shape, and none without contact.
+        named = [w for w in L.SHAPE_WORDS.values() if re.search(rf"\b{w}\b", L.describe_sample(s, "words", size).split(",")[0])]
+        assert named == ([L.SHAPE_WORDS[labels.SHAPE_CLASSES[int(s["shape"])]]] if bool(s["shape_valid"]) else [])
         seen_clauses.update(k for k in ("axis_valid", "slide_valid", "twist_valid") if bool(s[k]))
     assert len(ds) == 24 and sum(seen_clauses.values()) > 0

@@ -76,7 +76,7 @@ def test_every_stage_writes_its_tables_plots_and_results(paper):
     for name in REPORT_FILES:
         assert (report / name).exists(), name
     assert set(paper.results["variants"]) == {"fgcltp", "image2d"}
-    assert set(paper.results["variants"]["fgcltp"]) == {"probes", "regression", "zero_shot", "seconds"}
+    assert set(paper.results["variants"]["fgcltp"]) == {"probes", "regression", "zero_shot", "zero_shot_regression", "transfer", "seconds"}
     assert json.dumps(paper.returned, sort_keys=True) == json.dumps(paper.results, sort_keys=True)
     assert "Table III" in paper.printed and "decoded:" in paper.printed
 
@@ -93,11 +93,13 @@ def test_the_tables_show_the_results(paper):
     header = csv_table(report / "table2_regression.csv")[0]
     assert header[:4] == ["method", "depth MAE", "depth RMSE", "depth R2"] and header[-3:] == ["avg MAE", "avg RMSE", "avg R2"]
     transfer = csv_table(report / "table3_transfer.csv")
-    assert [row[:2] for row in transfer[1:]] == [
+    assert [row[:3] for row in transfer[1:]] == [[variant, *labels] for variant in ("fgcltp", "image2d") for labels in (
         ["gelstereo2 (source)", "source probes"],
         ["gelstereo2 real-proxy", "source probes"], ["gelstereo2 real-proxy", "target probes"],
         ["dmtac (unseen sensor)", "source probes"], ["dmtac (unseen sensor)", "target probes"],
-    ]
+    )]
+    gaps = csv_rows(report / "table3_gaps.csv")
+    assert float(gaps["image2d"][0]) == pytest.approx(paper.results["variants"]["image2d"]["transfer"]["sim_to_real_gap"], abs=1e-6)
 
 
 def test_probe_results_count_what_they_score(paper):
@@ -115,7 +117,7 @@ def test_probe_results_count_what_they_score(paper):
 
 def test_transfer_source_row_is_the_probe_evaluation_and_depth_is_learnt(paper):
     # The source-fitted probes of Table III are fitted on the same features as Fig. 5's: equal.
-    transfer, probes = paper.results["transfer"], paper.results["variants"]["fgcltp"]["probes"]
+    transfer, probes = paper.results["variants"]["fgcltp"]["transfer"], paper.results["variants"]["fgcltp"]["probes"]
     for task in PROBE_TASKS:
         assert transfer["gelstereo2"]["transfer"][task].get("accuracy") == probes[task].get("accuracy"), task
     source = transfer["gelstereo2"]["transfer"]["average"]["accuracy"]
@@ -147,10 +149,21 @@ def test_zero_shot_scores_every_valid_test_label(paper):
         assert zs["depth"]["count"] == probes["depth"]["num_test"]
 
 
+def test_zero_shot_regression_reads_every_slot_in_the_variants_style(paper):
+    for variant, style in (("fgcltp", "tokens"), ("image2d", "words")):
+        result = paper.results["variants"][variant]["zero_shot_regression"]
+        assert result["style"] == style and 0 < result["temperature"] <= 100
+        depth = result["depth"]
+        assert 0 < depth["count"] <= paper.results["variants"][variant]["probes"]["depth"]["num_test"]  # touches in contact
+        assert depth["candidates"] == (41 if style == "tokens" else 4) and depth["expected_error"] >= 0
+    table = csv_rows(paper.config.out / "report" / "zero_shot_regression.csv")
+    assert float(table["fgcltp"][0]) == pytest.approx(paper.results["variants"]["fgcltp"]["zero_shot_regression"]["depth"]["expected_error"], abs=1e-6)
+
+
 def test_proxy_ablation_has_a_row_per_effect_and_the_clean_row_of_table_iii(paper):
     rows = paper.ablation["rows"]
     assert set(rows) == {"clean", "all effects", *[f"without {e}" for e in EFFECTS]}
-    transfer = json.loads((paper.config.out / "eval" / "transfer.json").read_text())
+    transfer = json.loads((paper.config.out / "eval" / "fgcltp.json").read_text())["transfer"]
     assert rows["clean"]["average"]["accuracy"] == pytest.approx(transfer["gelstereo2"]["transfer"]["average"]["accuracy"], abs=1e-6)
     assert (paper.config.out / "proxy_ablation" / "proxy_ablation.md").exists()
 
@@ -186,7 +199,8 @@ def test_report_only_from_the_eval_folder_names_what_is_missing(paper, tmp_path,
     assert set(saved["variants"]) == {"fgcltp"} and saved["not_evaluated"] == ["cltp", "image2d"]
     assert not (config.out / "data").exists()
     original = paper.config.out / "report"
-    assert (report / "table3_transfer.md").read_text() == (original / "table3_transfer.md").read_text()
+    fgcltp_rows = lambda folder: [row for row in csv_table(folder / "table3_transfer.csv") if row[0] in ("method", "fgcltp")]  # noqa: E731
+    assert fgcltp_rows(report) == fgcltp_rows(original)
     assert csv_rows(report / "fig5_classification.csv")["fgcltp"] == csv_rows(original / "fig5_classification.csv")["fgcltp"]
 
 
@@ -224,8 +238,9 @@ def test_a_newly_selected_evaluator_is_added_to_a_finished_stage(paper, tmp_path
 
 def test_the_registry():
     assert registry.names()[:4] == ("probes", "regression", "zero_shot", "transfer")
-    assert [name for name in registry.names() if registry.get(name).needs.model] == ["zero_shot"]
-    assert registry.get("transfer").variant == "fgcltp" and registry.get("probes").variant is None
+    assert [name for name in registry.names() if registry.get(name).needs.model] == ["zero_shot", "zero_shot_regression"]
+    assert registry.get("transfer").variant is None and registry.get("probes").variant is None
+    assert [name for name in registry.names() if registry.get(name).needs.text] == ["zero_shot", "zero_shot_regression"]
     assert set(registry.get("transfer").needs.features) >= {("gelstereo2", "train"), ("dmtac", "test")}
 
     class Another(registry.Evaluator):
@@ -250,3 +265,26 @@ def test_seeds_train_as_one_program_and_report_a_row_each(paper, tmp_path, capsy
     study.run(config)  # a rerun trains and evaluates nothing again
     out = capsys.readouterr().out
     assert "not needed: fgcltp's evaluation stages are done" in out and "reusing" in out and "[evaluate] fgcltp s1" in out
+
+
+def test_a_study_of_another_config_is_refused_on_the_same_out(paper, tmp_path):
+    config = copy_of(paper, tmp_path, "eval")
+    with pytest.raises(ValueError, match="another config.*data_seed"):
+        study.run(dataclasses.replace(config, data_seed=1, report_only=True))
+    with pytest.raises(ValueError, match="another config.*pretrain.model"):
+        study.run(dataclasses.replace(config, displacement_channels=True))
+    (config.out / "eval" / "study.json").unlink()  # an older version's folder: evaluations without a record
+    with pytest.raises(ValueError, match="without a record"):
+        study.run(config)
+
+
+def test_rows_and_runs_of_the_extension_and_of_seeds():
+    config = dataclasses.replace(study.PAPER_PRESETS["cpu-small"], displacement_channels=True, seeds=2, seed=3)
+    assert study.rows(config, "fgcltp") == ["fgcltp disp s3", "fgcltp disp s4"]
+    run = study.run_config(config, "cltp", study.Path("data"))
+    assert run.workdir.endswith("runs/cltp_disp") and run.model.displacement_channels and run.seeds == 2
+    plain = study.run_config(study.PAPER_PRESETS["cpu-small"], "cltp", study.Path("data"))
+    assert plain.workdir.endswith("runs/cltp") and not plain.model.displacement_channels
+    assert study.dataset_specs(dataclasses.replace(config, data_seed=5))["gelstereo2"].seed == 5  # apart from the pretraining seed
+    assert [name for name, _ in study.stages(config, "touch_image")] == ["touch_image disp s3", "touch_image disp s4"]
+    assert [e.name for e in study.stages(config, "touch_image")[0][1]] == ["probes", "regression", "transfer"]  # no text: no zero-shot

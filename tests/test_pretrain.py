@@ -233,3 +233,29 @@ def test_the_clip_text_tower_trains(dataset, tmp_path):
     assert set(result["params"]["text"]) >= {"token_embedding", "layers_0", "final_layer_norm"}
     with pytest.raises(ValueError, match="no pretrained weights ship for the 'clip' text tower"):
         train(dataclasses.replace(config, pretrained_text=True, workdir=str(tmp_path / "clip-pretrained")))
+
+
+def test_factorial_cells_and_controls(dataset, tmp_path):
+    """The captions x regression factorial has its six cells, the paper's three among them; the
+    touch-image control trains without a text tower; the random-init control is its initial state."""
+    from fgcltp_jax.models.fgcltp import FACTORIAL, ModelConfig
+    from fgcltp_jax.train.runs import restore
+
+    assert set(FACTORIAL) == {(c, r) for c in ("words", "numbers", "tokens") for r in (False, True)}
+    assert (FACTORIAL["tokens", True], FACTORIAL["numbers", True], FACTORIAL["words", False]) == ("fgcltp", "fgcltp_notoken", "cltp")
+    with pytest.raises(ValueError, match="unknown variant"):
+        ModelConfig(variant="fgcltp_w/o")
+    base = tiny_config(dataset, tmp_path).model
+    touch = tiny_config(dataset, tmp_path / "touch_image", max_steps=2, model=dataclasses.replace(base, variant="touch_image"))
+    result = train(touch)
+    assert result["step"] == 2 and np.isfinite(result["loss"]) and "text" not in result["params"]
+    assert "acc/tactile_to_image" in result and not any("text" in k for k in result if k.startswith("acc/"))
+    floor = tiny_config(dataset, tmp_path / "random_init", model=dataclasses.replace(base, variant="random_init"))
+    assert train(floor)["step"] == 0 and finished(floor)
+    _, params, config = restore(floor.workdir)
+    assert config.model.variant == "random_init"
+    from fgcltp_jax.train import loop
+
+    _, _, init = loop.build(floor, next(iter(loop.loader_for(floor).epoch(0))))
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(init.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

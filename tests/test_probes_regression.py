@@ -9,7 +9,7 @@ from fgcltp_jax.data.targets import targets_from_labels
 from fgcltp_jax.eval import probes, regression
 
 IMAGE = (64, 80)  # (H, W)
-D = 96  # > the ~60 latent columns, so the map is injective
+D = 96  # > the ~75 latent columns, so the map is injective
 
 
 def _labels(n, rng):
@@ -40,7 +40,8 @@ def _labels(n, rng):
         "axis_deg": np.where(axis_valid, axis, np.nan).astype(np.float32), "axis_valid": axis_valid,
         "slide_deg": np.where(slide_valid, slide, np.nan).astype(np.float32), "slide_valid": slide_valid,
         "twist_sign": np.where(twist_valid, twist, 0), "twist_valid": twist_valid,
-        "shape": rng.integers(0, len(vocab.SHAPE_CLASSES), n), "texture": rng.integers(0, 7, n),
+        "shape": np.where(position_valid, rng.integers(0, len(labels_lib.SHAPE_CLASSES), n), -1), "shape_valid": position_valid,
+        "object_class": rng.integers(0, len(vocab.SHAPE_CLASSES), n), "texture": rng.integers(0, 7, n),
         "texture_valid": rng.random(n) > 0.2,
     }
     sample["targets"], sample["target_valid"] = targets_from_labels(sample, IMAGE)
@@ -73,14 +74,15 @@ def data():
 def test_probes_linear_features_high_accuracy(data):
     train, test = data
     result = probes.probe_all(train, test)
-    for task in ("shape", "texture", "depth", "area", "position", "slide", "twist"):
+    for task in ("shape", "texture", "depth", "area", "position", "slide", "twist", "object"):
         r = result[task]
         assert not r["skipped"], (task, r)
         assert r["accuracy"] > 0.95, (task, r["accuracy"])
         c = len(r["classes"])
         assert r["confusion"].shape == (c, c) and r["confusion"].sum() == r["num_test"]
     assert result["average"]["accuracy"] > 0.95
-    assert set(result["average"]["tasks"]) == {"shape", "texture", "depth", "area", "position", "slide", "twist"}
+    assert set(result["average"]["tasks"]) == {"shape", "texture", "depth", "area", "position", "slide", "twist", "object"}
+    assert result["shape"]["num_test"] == int(test["shape_valid"].sum()) < len(test["shape"])
     # valid samples only
     assert result["twist"]["num_test"] == int(test["twist_valid"].sum())
     assert result["twist"]["num_train"] == int(train["twist_valid"].sum())
@@ -102,7 +104,7 @@ def test_probe_skips_invalid_and_single_class_tasks(data):
     train, test = data
     train = dict(train, twist_valid=np.zeros_like(train["twist_valid"]))  # all-invalid in train
     test = dict(test, slide_valid=np.zeros_like(test["slide_valid"]))  # no valid test sample
-    train["shape"] = np.zeros_like(train["shape"])  # a single class present
+    train["shape"] = np.where(train["shape_valid"], 0, -1)  # a single class present
     result = probes.probe_all(train, test, tasks=["twist", "slide", "shape", "depth"])
     for task in ("twist", "slide", "shape"):
         assert result[task]["skipped"] and result[task]["reason"], task

@@ -8,7 +8,7 @@ import pytest
 
 from fgcltp_jax.data import generate as gen
 from fgcltp_jax.data import store
-from fgcltp_jax.data.loader import SPLITS
+from fgcltp_jax.data.loader import SPLITS, LoaderConfig, TactileLoader, unit_rest_frames
 from fgcltp_jax.data.touches import TouchConfig
 from fgcltp_jax.eval.proxy_ablation import EFFECTS, ablation_configs, perturbed_test_copy
 from fgcltp_jax.sensor.real_proxy import RealProxyConfig
@@ -33,6 +33,8 @@ def test_every_effect_off_gives_back_the_clean_test_split(clean, tmp_path):
     copy = perturbed_test_copy(clean.root, tmp_path / "off", off)
     a, b = _test_rows(clean), _test_rows(copy)
     assert len(copy) == len(a["split"]) > 0 and np.all(b["split"] == SPLITS["test"])
+    # Without calibration errors every unit is the ideal sensor at the nominal rest.
+    assert all(u["geometry_scale"] == 1.0 and u["marker_rest"] == clean.metadata["marker_rest"] for u in copy.metadata["sensor_units"])
     np.testing.assert_allclose(b["markers"], a["markers"], atol=1e-5)
     np.testing.assert_array_equal(b["image"], a["image"])
     np.testing.assert_allclose(b["wrench"], a["wrench"], rtol=1e-6, atol=1e-7)
@@ -46,6 +48,15 @@ def test_default_effects_change_observations_not_labels(clean, tmp_path):
     assert np.abs(b["markers"][valid] - a["markers"][valid]).max() > 1e-3
     for label in ("depth", "area", "position_region", "shape", "texture", "slide_deg", "twist_sign"):
         np.testing.assert_array_equal(b[label], a[label], err_msg=label)
+    # The frames are taken by sensor units as in a generated real-proxy dataset, each recorded with its
+    # calibration and rest frame; the loader measures against them.
+    units = copy.metadata["sensor_units"]
+    np.testing.assert_array_equal(b["sensor_unit"], b["touch"] % len(units))
+    assert len(units) == gen.GeneratorConfig().proxy_units and len({u["geometry_scale"] for u in units}) == len(units)
+    rests = unit_rest_frames(copy.metadata, np.asarray(copy.metadata["marker_rest"], np.float32))
+    np.testing.assert_allclose(rests[1], np.asarray(clean.metadata["marker_rest"]) * units[1]["geometry_scale"], atol=1e-5)
+    batch = TactileLoader(copy, LoaderConfig(batch_size=4, split="test", shuffle=False, captions=False, prefetch=0)).batch(np.arange(4))
+    assert batch["points"].shape == (4, 529, 3) and np.isfinite(batch["points"]).all()
     # Rerunning with the same config resumes the finished copy; a proxy dataset is refused as a source.
     assert len(perturbed_test_copy(clean.root, tmp_path / "all", RealProxyConfig())) == len(copy)
     proxy_root = tmp_path / "proxy"

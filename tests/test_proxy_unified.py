@@ -1,5 +1,7 @@
 """The real-proxy perturbation and the unified 529-point representation."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -44,6 +46,14 @@ def test_proxy_stiffening_raises_force(reading):
     ratio = float(out.wrench[2] / reading.wrench[2])
     depth = 1.5 / GS2.thickness
     assert ratio == pytest.approx(1 + config.stiffening * depth**2, rel=1e-3)
+    # A unit's force calibration multiplies it; its geometry scale stretches positions and displacements alike.
+    unit = real_proxy.Calibration(geometry_scale=1.02, force_scale=1.1)
+    out = real_proxy.perturb(GS2, reading, jax.random.key(0), dataclasses.replace(config, marker_std=(0.0, 0.0, 0.0), outlier_rate=0.0,
+                                                                                  stiffening=0.0), calibration=unit)
+    assert float(out.wrench[2] / reading.wrench[2]) == pytest.approx(1.1, rel=1e-5)
+    np.testing.assert_allclose(np.asarray(out.marker_rest), GS2.marker_rest() * 1.02, atol=1e-5)
+    ok = np.asarray(out.marker_valid)
+    np.testing.assert_allclose(np.asarray(out.marker_displacement)[ok], 1.02 * np.asarray(reading.marker_displacement)[ok], atol=1e-6)
 
 
 def test_unified_cloud_of_the_23x23_sensor_is_its_own_markers(reading):

@@ -45,8 +45,9 @@ def test_zero_shot_accuracies_and_class_counts(run):
     config, model, params, loader = run
     result = zero_shot(model, params, loader, loader.tokenizer)
     assert set(TASKS) <= set(result)
-    expected = {"depth": 4, "area": 4, "position": 9, "slide": 8, "twist": 2, "shape": len(vocab.SHAPE_CLASSES),
-                "texture": len(vocab.TEXTURE_CLASSES)}
+    expected = {"depth": 4, "area": 4, "position": 9, "slide": 8, "twist": 2, "shape": len(labels.SHAPE_CLASSES),
+                "texture": len(vocab.TEXTURE_CLASSES), "object": len(vocab.SHAPE_CLASSES)}
+    assert set(expected) == set(TASKS)
     for task, c in expected.items():
         r = result[task]
         assert len(r["classes"]) == c and r["confusion"].shape == (c, c)
@@ -54,7 +55,7 @@ def test_zero_shot_accuracies_and_class_counts(run):
         if r["count"]:  # the accuracy is the confusion matrix's diagonal share
             assert r["accuracy"] == pytest.approx(np.trace(r["confusion"]) / r["count"])
     assert result["depth"]["count"] == loader.num_samples
-    scored = [result[t]["accuracy"] for t in TASKS if result[t]["count"]]
+    scored = [result[t]["accuracy"] for t in labels.PAPER_TASKS if result[t]["count"]]  # the object class is not averaged
     assert result["average"] == pytest.approx(np.mean(scored))
 
 
@@ -65,6 +66,8 @@ def test_prompts_cover_every_class_in_every_style():
             assert len(set(p[task])) == len(p[task]), (style, task)
     assert "<depth_0.8>" in prompts("tokens")["depth"][1]
     assert prompts("words")["depth"][1] == "An object, pressed shallowly."
+    assert prompts("words")["shape"][labels.SHAPE_CLASSES.index("ring")] == "A ring-shaped object."
+    assert prompts("words")["object"][vocab.SHAPE_CLASSES.index("sphere")] == "A spherical object."
     for text in sum(prompts("tokens").values(), []):
         check_numeric_tokens(text)
     assert not re.search(r"[<\d]", " ".join(sum(prompts("words").values(), [])))
@@ -80,7 +83,7 @@ def test_describe_touch_is_a_sentence(run):
         toks = check_numeric_tokens(text)
         assert toks and all(numeric_tokens.value(t) for t in toks)
         assert any(t.startswith("<depth_") for t in toks) and any(t.startswith("<area_") for t in toks)
-        assert slots["shape"] in vocab.SHAPE_CLASSES and slots["position"] in labels.REGION_CLASSES
+        assert slots["shape"] in labels.SHAPE_CLASSES and slots["position"] in labels.REGION_CLASSES
     # One embedding; cached candidate bank; the words style too.
     text, slots = describe_touch(model, params, loader.tokenizer, np.ones(model.config.embed_dim))
     assert text.endswith(".")

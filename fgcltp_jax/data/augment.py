@@ -16,13 +16,13 @@ Augmentation (``AugmentConfig``):
   (``rotate_labels``): ``slide_deg + phi`` (mod 360), ``axis_deg + phi`` (mod 180), ``position_px``
   rotated about the image centre (in millimetres, so a non-square face is handled) and
   ``position_region`` recomputed from it; the image is rotated too (bilinear, edge pixels replicated)
-  unless ``rotate_image=False``. Depth, twist sign, shape and texture are rotation invariant. **Rule
-  for positions leaving the image:** a sample whose rotated contact centroid would fall outside the
-  image is *not rotated* (phi = 0 for it, reported in the batch's ``rotation_deg``); labels are never
-  clamped. Markers whose rotated rest position leaves the rest lattice's box are dropped (the unified
-  frame stays the face's: its normalising box is pinned to the unrotated lattice by two anchor points
-  that carry no displacement, ``Lattice``). ``area`` is kept: a contact near a corner may lose a
-  little of its patch to that crop at non-right angles.
+  unless ``rotate_image=False``. Depth, twist sign, deformation shape, object class and texture are
+  rotation invariant. **Rule for positions leaving the image:** a sample whose rotated contact
+  centroid would fall outside the image is *not rotated* (phi = 0 for it, reported in the batch's
+  ``rotation_deg``); labels are never clamped. Markers whose rotated rest position leaves the rest
+  lattice's box are dropped (the unified frame stays the face's: its normalising box is pinned to the
+  unrotated lattice by two anchor points that carry no displacement, ``Lattice``). ``area`` is kept:
+  a contact near a corner may lose a little of its patch to that crop at non-right angles.
 
 The random draws (which markers, which angle) are the loader's, seeded per sample (``data.loader``).
 """

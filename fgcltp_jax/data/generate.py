@@ -19,7 +19,7 @@ import numpy as np
 
 from fgcltp_jax.data import labels as label_rules
 from fgcltp_jax.data import store
-from fgcltp_jax.data.version import GENERATOR_VERSION  # noqa: F401  (re-exported)
+from fgcltp_jax.data.version import GENERATOR_VERSION  # also re-exported
 from fgcltp_jax.objects import vocab
 from fgcltp_jax.data.touches import PRIMITIVES, TouchConfig, plan_touch, realised_depth, surface_in_sensor_frame, too_deep
 from fgcltp_jax.objects import surface
@@ -28,6 +28,9 @@ from fgcltp_jax.sensor import heightfield, model, real_proxy
 from fgcltp_jax.sensor.profiles import SensorProfile, get_profile
 
 MAX_DRAWS = 100  # poses tried per touch before giving up on an object (a press never goes too deep)
+MAX_SENSOR_UNITS = 127  # what the int8 ``sensor_unit`` field holds
+SENSOR_UNIT_FIELD = store.FieldSpec("sensor_unit", (), "int8")
+"""Which sensor unit took the frame: an index into the metadata's ``sensor_units`` (0 in a clean dataset)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,11 +51,18 @@ class GeneratorConfig:
     """Store the real-proxy perturbation of every reading (markers lost as NaN, noise, stiffening,
     calibration and lighting errors; ``sensor.real_proxy``) instead of the clean one. Labels stay those
     of the clean reading, and the same seed gives the same touches as the clean dataset."""
+    proxy_units: int = 4
+    """With ``real_proxy``: the sensor units that take the frames, each with its own calibration
+    (``real_proxy.draw_units``), taking the touches in turn (``real_proxy.unit_of_touch``). A clean
+    dataset has one unit, the ideal sensor."""
     touch: TouchConfig = TouchConfig()
 
     def __post_init__(self):
         if self.num_samples < 1 or self.touches_per_shard < 1:
             raise ValueError("num_samples and touches_per_shard must be >= 1")
+        units = self.proxy_units
+        if isinstance(units, bool) or not isinstance(units, int) or not 1 <= units <= MAX_SENSOR_UNITS:
+            raise ValueError(f"proxy_units must be an int in [1, {MAX_SENSOR_UNITS}] (the int8 sensor_unit field), got {units!r}")
         if not 0 <= self.test_fraction < 1:
             raise ValueError(f"test_fraction must lie in [0, 1), got {self.test_fraction}")
 
@@ -92,6 +102,19 @@ def test_objects(config: GeneratorConfig, num_objects: int) -> np.ndarray:
     return np.sort(np.random.default_rng([config.seed, 2**31 - 1]).choice(num_objects, count, replace=False))
 
 
+def sensor_units(config: GeneratorConfig) -> real_proxy.Calibration:
+    """The calibrations (U,) of the units that take the dataset's frames: ``proxy_units`` drawn units
+    for a real-proxy dataset, the one ideal sensor for a clean one."""
+    if config.real_proxy:
+        return real_proxy.draw_units(config.seed, config.proxy_units)
+    return real_proxy.ideal_units()
+
+
+def unit_of_touch(config: GeneratorConfig, touch) -> np.ndarray:
+    """The sensor unit of touch ids ``touch``."""
+    return real_proxy.unit_of_touch(touch, config.proxy_units if config.real_proxy else 1)
+
+
 def fields(profile: SensorProfile) -> list[store.FieldSpec]:
     ny, nx = profile.grid
     h, w = profile.image_size
@@ -117,7 +140,9 @@ def fields(profile: SensorProfile) -> list[store.FieldSpec]:
         F("twist_rad", (), "float32"),
         F("twist_sign", (), "int8"),
         F("twist_valid", (), "bool"),
-        F("shape", (), "int16"),
+        F("shape", (), "int8"),
+        F("shape_valid", (), "bool"),
+        F("object_class", (), "int16"),
         F("texture", (), "int16"),
         F("texture_valid", (), "bool"),
         F("object", (), "int16"),
@@ -125,6 +150,7 @@ def fields(profile: SensorProfile) -> list[store.FieldSpec]:
         F("frame", (), "int8"),
         F("primitive", (), "int8"),
         F("split", (), "int8"),
+        SENSOR_UNIT_FIELD,
         F("motion_depth", (), "float32"),
         F("motion_slide", (2,), "float32"),
         F("motion_twist", (), "float32"),
@@ -168,17 +194,18 @@ def _simulate_fn(profile: SensorProfile, touch: TouchConfig, proxy: bool = False
         labels = jax.vmap(lambda r: label_rules.compute(profile, r.marker_displacement, r.contact_mask, r.wrench))(readings)
         return readings, labels
 
-    def perturbed(readings, keys):
-        seen = jax.vmap(lambda r, k: real_proxy.perturb(profile, r, k))(readings, keys)
+    def perturbed(readings, keys, calibration):
+        # Every frame of a touch is taken by the touch's sensor unit.
+        seen = jax.vmap(lambda r, k: real_proxy.perturb(profile, r, k, calibration=calibration))(readings, keys)
         return readings.replace(markers=seen.markers, image=seen.image, wrench=seen.wrench)
 
-    def run(heights, motions, keys):
+    def run(heights, motions, keys, calibration):
         # As many touches per vectorised chunk as the sensor's default chunk has frames.
         chunk = model.default_chunk()
         touches = None if chunk is None else max(1, chunk // motions.depth.shape[1])
         readings, labels = model.chunked(lambda a: one_touch(*a), (heights, motions), touches)
         if proxy:
-            readings = jax.vmap(perturbed)(readings, keys)
+            readings = jax.vmap(perturbed)(readings, keys, calibration)
         out = {
             "markers": readings.markers,
             "image": jnp.clip(jnp.round(readings.image * 255.0), 0.0, 255.0),
@@ -296,7 +323,9 @@ def _dispatch(config: GeneratorConfig, index: int) -> _Dispatched:
     # The proxy's noise has its own seed stream, apart from the touches'.
     frames = config.touch.frames
     keys = jax.random.split(jax.random.fold_in(jax.random.key(config.seed ^ 0x5EA1), index), touches * frames).reshape(touches, frames)
-    device = simulate(heights, motions, keys)
+    units = unit_of_touch(config, index * config.touches_per_shard + np.arange(touches))
+    calibration = jax.tree.map(lambda table: table[units], sensor_units(config))
+    device = simulate(heights, motions, keys, calibration)
     return _Dispatched(index, planned, motions, device, redrawn)
 
 
@@ -318,7 +347,7 @@ def _collect(config: GeneratorConfig, objects: tuple[TactileObject, ...], job: _
 
     raw = {
         **{name: flat(x) for name, x in job.device.items()},
-        "shape": per_touch([vocab.class_index(vocab.SHAPE_CLASSES, objects[i].shape_class) for i in object_ids]),
+        "object_class": per_touch([vocab.class_index(vocab.SHAPE_CLASSES, objects[i].shape_class) for i in object_ids]),
         "texture": per_touch([vocab.class_index(vocab.TEXTURE_CLASSES, objects[i].texture_class) for i in object_ids]),
         "texture_valid": per_touch([label_rules.texture_resolvable(profile, objects[i].texture) for i in object_ids]),
         "object": per_touch(object_ids),
@@ -326,6 +355,7 @@ def _collect(config: GeneratorConfig, objects: tuple[TactileObject, ...], job: _
         "frame": np.tile(np.arange(frames), touches)[:count],
         "primitive": per_touch([p.primitive for p in plans]),
         "split": per_touch([p[2] for p in job.planned]),
+        "sensor_unit": per_touch(unit_of_touch(config, job.index * config.touches_per_shard + np.arange(touches))),
         "motion_depth": flat(job.motions.depth),
         "motion_slide": flat(job.motions.slide),
         "motion_twist": flat(job.motions.twist),
@@ -348,14 +378,27 @@ def metadata(config: GeneratorConfig, objects: tuple[TactileObject, ...]) -> dic
         "config": dataclasses.asdict(config),
         "profile": dataclasses.asdict(profile),
         "marker_rest": profile.marker_rest().round(6).tolist(),
+        # Each unit's calibration and own rest frame, which the loader measures its frames' displacement against.
+        "sensor_units": real_proxy.unit_records(profile, sensor_units(config)),
         "objects": [{"name": o.name, "category": o.category, "shape": o.shape_class, "texture": o.texture_class} for o in objects],
         "test_objects": test_objects(config, len(objects)).tolist(),
-        "vocab": {"shape": list(vocab.SHAPE_CLASSES), "texture": list(vocab.TEXTURE_CLASSES), "primitive": list(PRIMITIVES)},
+        "vocab": {"shape": list(label_rules.SHAPE_CLASSES), "object_class": list(vocab.SHAPE_CLASSES),
+                  "texture": list(vocab.TEXTURE_CLASSES), "primitive": list(PRIMITIVES)},
         "label_rules": {
             "axis_ratio_min": label_rules.AXIS_RATIO_MIN,
             "min_axis_markers": label_rules.MIN_AXIS_MARKERS,
             "slide_min_mm": label_rules.SLIDE_MIN_MM,
             "twist_min_rad": label_rules.TWIST_MIN_RAD,
+            "shape": {
+                "closing_mm": label_rules.CLOSING_MM,
+                "region_min_fraction": label_rules.REGION_MIN_FRACTION,
+                "region_min_cells": label_rules.REGION_MIN_CELLS,
+                "ring_hole_min": label_rules.RING_HOLE_MIN,
+                "point_max_mm": label_rules.POINT_MAX_MM,
+                "line_elongation_min": label_rules.LINE_ELONGATION_MIN,
+                "fill_min": label_rules.FILL_MIN,
+                "ellipse_elongation_min": label_rules.ELLIPSE_ELONGATION_MIN,
+            },
         },
     }
 
@@ -385,3 +428,32 @@ def generate(config: GeneratorConfig, root: str | Path, *, progress=None) -> sto
         metadata=metadata(config, objects),
         progress=progress,
     )
+
+
+def ensure_generated(config: GeneratorConfig, root: str | Path, *, progress=None) -> store.Dataset:
+    """The dataset at ``root``, generated from ``config`` first where the folder holds none.
+
+    A folder that holds ``config``'s own dataset (the same generator config in its manifest) is
+    resumed if unfinished; if an older ``GENERATOR_VERSION`` wrote it, its samples follow old label
+    rules, so it is moved aside to ``ROOT.v<version>`` and generated again (a regenerable cache: the
+    CPU preset's small dataset). Any other dataset there is used as it is if this code's version
+    wrote it, and refused otherwise (``store.check_generator_version``'s error, which says how to
+    read it anyway): it is not this config's to replace."""
+    root = Path(root)
+    if not (root / store.MANIFEST_NAME).exists():
+        return generate(config, root, progress=progress)
+    found = store.Dataset(root)
+    meta = found.metadata if isinstance(found.metadata, dict) else {}
+    if meta.get("config") != store.normalize_json(dataclasses.asdict(config)):
+        store.check_generator_version(found)
+        return found
+    version = meta.get("generator_version")
+    if version == GENERATOR_VERSION:
+        return found if found.complete else generate(config, root, progress=progress)
+    aside = root.with_name(f"{root.name}.v{version}")
+    if aside.exists():
+        raise store.DatasetError(f"{root}: written by generator_version {version!r}, but this code generates version "
+                                 f"{GENERATOR_VERSION}; it cannot be moved aside to {aside}, which exists: remove one of them")
+    print(f"{root}: written by generator_version {version!r}; moved to {aside}, generating version {GENERATOR_VERSION}")
+    root.rename(aside)
+    return generate(config, root, progress=progress)

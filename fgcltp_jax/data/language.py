@@ -49,9 +49,14 @@ rounds to 180, which is the axis ``<principal_0>`` (never ``<principal_180>``).
 
 Other rules:
 
-* Shape / texture: human-readable words of ``vocab.SHAPE_CLASSES`` / ``vocab.TEXTURE_CLASSES``
-  (``SHAPE_WORDS``, ``TEXTURE_WORDS``: "u_cylinder" -> "U-shaped cylindrical"). The texture word is
-  left out when the texture is "unknown" or ``texture_valid`` is False ("smooth" stays).
+* Shape / texture: the paper's "[texture] [shape]" words. The shape is the deformation shape of the
+  contact patch (``labels.SHAPE_CLASSES``; paper III-B: the shape seen in the contact depth map, not
+  the object's category), in ``SHAPE_WORDS``: "point-like", "round", "elliptical", "line-like",
+  "ring-shaped", "multi-contact", "irregular" ("A smooth ring-shaped object, pressed ..."); it is
+  left out when ``shape_valid`` is False (no contact). The texture word (``TEXTURE_WORDS``) is left
+  out when the texture is "unknown" or ``texture_valid`` is False ("smooth" stays). The object's own
+  class (``object_class``) is in no caption, as in the paper's template; ``OBJECT_WORDS`` names its
+  classes for the zero-shot prompts of the ``object`` task ("u_cylinder" -> "U-shaped cylindrical").
 * An invalid label drops its clause (axis, slide, twist); the list is re-punctuated for every subset
   ("..., oriented along X, sliding Y and twisting Z"). Without contact (``position_valid`` False) the
   description is the short "A ... object, not in contact with the sensor." and names no motion.
@@ -65,7 +70,7 @@ Other rules:
 Phrases for sentences built elsewhere on the same words (the zero-shot prompts, ``eval.zero_shot``):
 ``check_style``, ``article`` / ``with_article`` ("an irregular object"), ``upper_first`` and the word
 tables (``DEPTH_CUTS``, ``AREA_CUTS``, ``REGION_WORDS``, ``SLIDE_WORDS`` / ``SLIDE_PHRASES``,
-``SHAPE_WORDS``, ``TEXTURE_WORDS``). A record's fields are ``labels.LABEL_FIELDS``.
+``SHAPE_WORDS``, ``OBJECT_WORDS``, ``TEXTURE_WORDS``). A record's fields are ``labels.LABEL_FIELDS``.
 """
 
 from __future__ import annotations
@@ -100,6 +105,10 @@ SLIDE_PHRASES: dict[str, str] = {w: ("upwards" if w == "up" else "downwards" if 
 TWIST_WORDS: dict[int, str] = {1: "counter-clockwise", -1: "clockwise"}
 
 SHAPE_WORDS: dict[str, str] = {
+    "point": "point-like", "round": "round", "ellipse": "elliptical", "line": "line-like",
+    "ring": "ring-shaped", "multi-region": "multi-contact", "irregular": "irregular",
+}
+OBJECT_WORDS: dict[str, str] = {
     "sphere": "spherical", "cylinder": "cylindrical", "capsule": "capsule-shaped", "box": "box-shaped",
     "cone": "conical", "torus": "toroidal", "ellipsoid": "ellipsoidal", "cross": "cross-shaped",
     "star": "star-shaped", "hexagon": "hexagonal", "triangle": "triangular", "square": "square",
@@ -111,7 +120,8 @@ TEXTURE_WORDS: dict[str, str | None] = {
     "smooth": "smooth", "ribbed": "ribbed", "grooved": "grooved", "knurled": "knurled", "dotted": "dotted",
     "threaded": "threaded", "rough": "rough", "unknown": None,
 }
-assert set(SHAPE_WORDS) == set(vocab.SHAPE_CLASSES) and set(TEXTURE_WORDS) == set(vocab.TEXTURE_CLASSES)
+assert set(SHAPE_WORDS) == set(labels.SHAPE_CLASSES) and set(OBJECT_WORDS) == set(vocab.SHAPE_CLASSES)
+assert set(TEXTURE_WORDS) == set(vocab.TEXTURE_CLASSES)
 
 
 
@@ -183,6 +193,8 @@ class LabelRecord:
     twist_sign: int
     twist_valid: bool
     shape: int
+    shape_valid: bool
+    object_class: int
     texture: int
     texture_valid: bool
     # One field per label of ``labels.LABEL_FIELDS`` (checked below the class).
@@ -191,9 +203,9 @@ class LabelRecord:
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
         for k in ("depth", "area", "axis_deg", "slide_deg"):
             put(k, _as_float(k, getattr(self, k)))
-        for k in ("position_region", "twist_sign", "shape", "texture"):
+        for k in ("position_region", "twist_sign", "shape", "object_class", "texture"):
             put(k, _as_int(k, getattr(self, k)))
-        for k in ("position_valid", "axis_valid", "slide_valid", "twist_valid", "texture_valid"):
+        for k in ("position_valid", "axis_valid", "slide_valid", "twist_valid", "shape_valid", "texture_valid"):
             put(k, _as_bool(k, getattr(self, k)))
         pos = np.asarray(self.position_px)
         if pos.shape != (2,) or pos.dtype.kind not in "fiu":
@@ -219,8 +231,10 @@ class LabelRecord:
             raise ValueError(f"label record: position_region {self.position_region} is not in 0-8 but position_valid is True")
         if self.twist_valid and self.twist_sign not in TWIST_WORDS:
             raise ValueError(f"label record: twist_sign {self.twist_sign} is not +1 or -1 but twist_valid is True")
-        if not 0 <= self.shape < len(vocab.SHAPE_CLASSES):
-            raise ValueError(f"label record: shape {self.shape} is not an index into vocab.SHAPE_CLASSES")
+        if self.shape_valid and not 0 <= self.shape < len(labels.SHAPE_CLASSES):
+            raise ValueError(f"label record: shape {self.shape} is not an index into labels.SHAPE_CLASSES but shape_valid is True")
+        if not 0 <= self.object_class < len(vocab.SHAPE_CLASSES):
+            raise ValueError(f"label record: object_class {self.object_class} is not an index into vocab.SHAPE_CLASSES")
         if not 0 <= self.texture < len(vocab.TEXTURE_CLASSES):
             raise ValueError(f"label record: texture {self.texture} is not an index into vocab.TEXTURE_CLASSES")
 
@@ -296,9 +310,9 @@ class _Values:
 
 
 def _values(record: LabelRecord, style: str, image_size: Sequence[int] | None) -> _Values:
-    shape = SHAPE_WORDS[vocab.SHAPE_CLASSES[record.shape]]
+    shaped = f"{SHAPE_WORDS[labels.SHAPE_CLASSES[record.shape]]} object" if record.shape_valid else "object"
     texture = TEXTURE_WORDS[vocab.TEXTURE_CLASSES[record.texture]] if record.texture_valid else None
-    objects = (f"{texture} {shape} object", f"{shape} object with a {texture} surface") if texture else (f"{shape} object",)
+    objects = (f"{texture} {shaped}", f"{shaped} with a {texture} surface") if texture else (shaped,)
     if not record.contact:
         return _Values(objects=objects, contact=False)
     dtok, dv = _bin("depth", record.depth)

@@ -24,10 +24,13 @@ key                 shape          dtype    meaning
 ``slide_valid``     (B,)           bool
 ``twist_sign``      (B,)           int8     +1 / -1 (0 if invalid)
 ``twist_valid``     (B,)           bool
-``shape``           (B,)           int16    index into ``vocab.SHAPE_CLASSES``
+``shape``           (B,)           int8     deformation shape, index into ``labels.SHAPE_CLASSES`` (-1 without contact)
+``shape_valid``     (B,)           bool
+``object_class``    (B,)           int16    the object's class, index into ``vocab.SHAPE_CLASSES``
 ``texture``         (B,)           int16    index into ``vocab.TEXTURE_CLASSES``
 ``texture_valid``   (B,)           bool
 ``object``          (B,)           int16    object id
+``touch``           (B,)           int32    touch id (the frames of one press, slide or twist)
 ``index``           (B,)           int64    global sample index in the dataset
 ``rotation_deg``    (B,)           float32  in-plane rotation applied to this sample (0 without)
 =================== ============== ======== =======================================================
@@ -49,6 +52,14 @@ Captions. ``language.describe_sample`` of the (augmented) labels in ``caption_st
 seed and the sample index) and every epoch picks one of them at random; without, the base description.
 They are tokenised by the ``tokenizer`` the loader is given (the one of the text tower they train,
 e.g. ``text.tokenizer.TextTokenizer.from_pretrained()``); a loader with ``captions=False`` needs none.
+
+Displacement. A frame's displacement is measured against the rest frame of the sensor unit that took
+it (the stored ``sensor_unit``, an index into the metadata's ``sensor_units``, each with its own
+``marker_rest``), as a real sensor measures against its own no-contact frame: the one rule is
+``markers_on_lattice``, which puts ``markers - unit rest`` on the dataset's lattice (its nominal
+``marker_rest``, whose box fixes the unified frame; a unit's scaled rest normalises to the same frame).
+A clean dataset's one unit is the ideal sensor, whose rest is the lattice: its markers are used as
+stored. A real-proxy dataset without the units' rest frames is refused.
 
 Augmentation (``AugmentConfig``, training-time only; the rules are ``data.augment``'s): marker dropout
 and an in-plane rotation of cloud, image and labels together.
@@ -79,8 +90,9 @@ from fgcltp_jax.data.store import Dataset, open_dataset
 
 SPLITS: dict[str, int | None] = {"train": 0, "test": 1, "all": None}
 
-STORED_LABELS: tuple[str, ...] = labels.LABEL_FIELDS + ("object",)
-"""The stored fields a batch passes through: the labels and the object id."""
+STORED_LABELS: tuple[str, ...] = labels.LABEL_FIELDS + ("object", "touch")
+"""The stored fields a batch passes through: the labels, the object id and the touch id (the frames of
+one touch share it: readouts drawn on a share of the labels draw whole touches)."""
 BATCH_LABELS: tuple[str, ...] = STORED_LABELS + ("index", "targets", "target_valid")
 """Every label key of a batch: the stored ones, the global sample index and the regression targets."""
 _READ_FIELDS = ("markers", "image") + STORED_LABELS
@@ -137,6 +149,44 @@ class LoaderConfig:
             object.__setattr__(self, "drop_last", self.split == "train")
 
 
+def unit_rest_frames(metadata: dict, lattice_rest: np.ndarray, root="dataset") -> np.ndarray:
+    """The rest frame (U, N, 3) mm of each sensor unit of a dataset (its metadata's ``sensor_units``).
+    A dataset written before the units were recorded has one unit at the lattice ``lattice_rest``,
+    unless it is a real-proxy dataset: its frames need their units' own rest frames."""
+    units = metadata.get("sensor_units")
+    if units is None:
+        if (metadata.get("config") or {}).get("real_proxy"):
+            raise ValueError(f"{root}: a real-proxy dataset without its sensor units' rest frames (metadata 'sensor_units'), "
+                             "so its displacements cannot be measured against them: generate it again")
+        return np.asarray(lattice_rest, np.float32)[None]
+    try:
+        frames = [np.asarray(unit["marker_rest"], np.float32) for unit in units]
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{root}: metadata 'sensor_units' lacks a unit's rest frame 'marker_rest' ({type(e).__name__}: {e})") from None
+    shapes = [frame.shape for frame in frames]
+    if not frames or any(shape != np.shape(lattice_rest) for shape in shapes):
+        raise ValueError(f"{root}: the sensor units' rest frames have shapes {shapes}, expected at least one, each "
+                         f"{np.shape(lattice_rest)} like marker_rest")
+    return np.stack(frames)
+
+
+def markers_on_lattice(markers: np.ndarray, units: np.ndarray, rest_frames: np.ndarray, lattice_rest: np.ndarray) -> np.ndarray:
+    """Stored ``markers`` (B, N, 3) mm of frames taken by sensor ``units`` (B,) with rest frames
+    ``rest_frames`` (U, N, 3), as deformed markers on the lattice ``lattice_rest`` (N, 3): the lattice
+    plus each frame's displacement from its own unit's rest frame. The loader's one displacement rule."""
+    units = checked_units(units, rest_frames.shape[0])
+    return (lattice_rest + (markers - rest_frames[units])).astype(np.float32)
+
+
+def checked_units(units, count: int) -> np.ndarray:
+    """Sensor unit indices ``units`` as int64 (B,), each in [0, ``count``), or a ValueError naming the bad ones."""
+    units = np.asarray(units, np.int64).reshape(-1)
+    bad = (units < 0) | (units >= count)
+    if bad.any():
+        raise ValueError(f"sensor unit(s) {sorted(set(units[bad].tolist()))} out of range: the dataset records {count} unit(s)")
+    return units
+
+
 def caption_hash(text: str) -> int:
     """Stable signed 64-bit hash of a caption (blake2b, 8 bytes): equal texts, equal ids."""
     return int.from_bytes(hashlib.blake2b(text.encode("utf-8"), digest_size=8).digest(), "little", signed=True)
@@ -176,13 +226,26 @@ class TactileLoader:
         if rest.ndim != 2 or rest.shape[1] != 3:
             raise ValueError(f"{ds.root}: marker_rest has shape {rest.shape}, expected (N, 3)")
         self.lattice = augment.Lattice.from_rest(rest)
+        self.rest_frames = unit_rest_frames(md, self.lattice.rest, ds.root)
+        # Where every unit's rest is the lattice (a clean dataset), the stored markers are the clouds' input as they are.
+        self._rebase = not all(np.array_equal(r, self.lattice.rest) for r in self.rest_frames)
+        if self._rebase and "sensor_unit" not in names:
+            raise ValueError(f"{ds.root}: the dataset records {self.rest_frames.shape[0]} sensor unit(s) with their own rest frames "
+                             "but no 'sensor_unit' field saying which took each frame")
+        self._read_fields = _READ_FIELDS + (("sensor_unit",) if self._rebase else ())
 
-        # Shard offsets and the split field, one shard at a time (only the small split column is read).
+        # Shard offsets and the split field, one shard at a time (only the small split and unit columns are read).
         counts, splits = [], []
         for p in range(ds.num_finished_shards):
-            split = np.asarray(ds.shard(p)["split"])
+            shard = ds.shard(p)
+            split = np.asarray(shard["split"])
             counts.append(split.shape[0])
             splits.append(split)
+            if "sensor_unit" in names:
+                try:  # a bad unit index is named when the loader opens, not in the middle of an epoch
+                    checked_units(shard["sensor_unit"], self.rest_frames.shape[0])
+                except ValueError as e:
+                    raise ValueError(f"{ds.root}: shard {p}: {e}") from None
         self._offsets = np.cumsum([0] + counts).astype(np.int64)
         split_all = np.concatenate(splits) if splits else np.zeros(0, np.int8)
         want = SPLITS[config.split]
@@ -204,7 +267,8 @@ class TactileLoader:
 
     @property
     def rest(self) -> np.ndarray:
-        """The rest marker lattice (N, 3) mm (the dataset's ``marker_rest``)."""
+        """The rest marker lattice (N, 3) mm (the dataset's ``marker_rest``; the units' own rest frames
+        are ``rest_frames``)."""
         return self.lattice.rest
 
     @property
@@ -331,7 +395,7 @@ class TactileLoader:
     def _read(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """The stored fields of global indices ``idx`` (batch order), gathered shard by shard."""
         specs = {f.name: f for f in self.dataset.fields}
-        out = {n: np.empty((idx.size, *specs[n].shape), specs[n].dtype) for n in _READ_FIELDS}
+        out = {n: np.empty((idx.size, *specs[n].shape), specs[n].dtype) for n in self._read_fields}
         pos = np.searchsorted(self._offsets, idx, side="right") - 1
         with self._read_lock:
             for p in np.unique(pos):
@@ -340,7 +404,7 @@ class TactileLoader:
                 sort = np.argsort(local, kind="stable")  # ascending reads of the memory map
                 rows, local = rows[sort], local[sort]
                 shard = self.dataset.shard(int(p))
-                for n in _READ_FIELDS:
+                for n in self._read_fields:
                     out[n][rows] = shard[n][local]
         return out
 
@@ -397,7 +461,8 @@ class TactileLoader:
             batch[key] = np.ascontiguousarray(raw[key])
         batch["index"] = idx.astype(np.int64)
         batch["rotation_deg"] = np.rad2deg(angle).astype(np.float32)
-        batch.update(_markers=raw["markers"], _keep=keep, _angle=angle.astype(np.float32), _image=raw["image"])
+        markers = markers_on_lattice(raw["markers"], raw["sensor_unit"], self.rest_frames, self.lattice.rest) if self._rebase else raw["markers"]
+        batch.update(_markers=markers, _keep=keep, _angle=angle.astype(np.float32), _image=raw["image"])
         return batch
 
     def _finish_batch(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -417,4 +482,7 @@ def _host_batch_builder(root: str, config: LoaderConfig, tokenizer):
     return TactileLoader(root, config, tokenizer=tokenizer)._host_batch
 
 
-__all__ = ["BATCH_LABELS", "LoaderConfig", "SPLITS", "STORED_LABELS", "TactileLoader", "caption_hash"]
+__all__ = [
+    "BATCH_LABELS", "SPLITS", "STORED_LABELS", "LoaderConfig", "TactileLoader", "caption_hash", "checked_units", "markers_on_lattice",
+    "unit_rest_frames",
+]

@@ -109,7 +109,7 @@ def _dumps(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, indent=2, allow_nan=False) + "\n"
 
 
-def _normalize_json(metadata: Any) -> Any:
+def normalize_json(metadata: Any) -> Any:
     """What ``metadata`` becomes after a trip through the manifest (tuples -> lists, int keys -> str)."""
     try:
         return json.loads(json.dumps(metadata, sort_keys=True, allow_nan=False))
@@ -321,7 +321,7 @@ def write_dataset(
         raise ValueError(f"num_shards must be a positive int, got {num_shards!r}")
     if not isinstance(metadata, dict):
         raise ValueError(f"metadata must be a dict, got {type(metadata).__name__}")
-    metadata = _normalize_json(metadata)
+    metadata = normalize_json(metadata)
     fields_json = [f.to_json() for f in fields]
     manifest_path = root / MANIFEST_NAME
 
@@ -376,7 +376,7 @@ def write_dataset(
         arrays = _validate_shard(index, arrays, fields)
         entry = _write_shard(shards_dir, index, arrays)
         if info:
-            entry["info"] = _normalize_json(info)
+            entry["info"] = normalize_json(info)
         del arrays
         shards.append(entry)
         shards.sort(key=lambda s: s["index"])

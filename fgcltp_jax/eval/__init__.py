@@ -35,11 +35,14 @@ class Needs:
     """The (dataset, split) pairs whose frozen tactile features the evaluator reads."""
     model: bool = False
     """Whether it needs the trained ``(model, params)``, loaders and the tokenizer (zero-shot)."""
+    text: bool = False
+    """Whether it reads the text tower's alignment: a variant trained without a text loss
+    (``touch_image``) has none to read and skips it."""
 
     @staticmethod
     def union(needs: Iterable[Needs]) -> Needs:
         needs = list(needs)
-        return Needs(tuple(dict.fromkeys(k for n in needs for k in n.features)), any(n.model for n in needs))
+        return Needs(tuple(dict.fromkeys(k for n in needs for k in n.features)), any(n.model for n in needs), any(n.text for n in needs))
 
 
 @dataclasses.dataclass(frozen=True)

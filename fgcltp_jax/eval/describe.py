@@ -15,9 +15,11 @@ position      the 9 regions (words style only, which has no coordinates)
 axis          ``<principal_0>`` ... ``<principal_175>`` (4 axis words) or no axis clause
 slide         every ``<slide_*>`` bin (8 direction words) or no slide clause
 twist         clockwise, counter-clockwise, or no twist clause
-shape         every ``vocab.SHAPE_CLASSES`` word
+shape         every deformation shape (``labels.SHAPE_CLASSES``, ``language.SHAPE_WORDS``)
 texture       every resolvable texture word (``unknown`` excluded) or none stated
 ============  ===================================================================================
+
+The object's class (the ``object`` task) is in no caption, so it has no slot.
 
 Candidates whose captions coincide (e.g. depth bins sharing a word) are merged, keeping the value
 nearest the middle of the group. Each slot takes the candidate whose L2-normalised text embedding has
@@ -30,7 +32,8 @@ embeddings are computed once per (model, params, style) in jitted batches of 128
 ``(sentence, slots)`` for one touch, a list of them for B > 1. ``slots``: ``depth`` (mm bin value),
 ``area`` (fraction), ``pos_x`` / ``pos_y`` (normalised image coordinates, u right, v down),
 ``position`` (region name), ``axis`` / ``slide`` (degrees or None), ``twist`` ("clockwise" /
-"counter-clockwise" / None), ``shape``, ``texture`` (name or None), and ``scores`` (each slot's cosine).
+"counter-clockwise" / None), ``shape`` (a ``labels.SHAPE_CLASSES`` name), ``texture`` (name or None),
+and ``scores`` (each slot's cosine).
 """
 
 from __future__ import annotations
@@ -73,7 +76,8 @@ def record(slots: dict[str, Any]) -> language.LabelRecord:
         position_region=region, axis_deg=float("nan") if slots["axis"] is None else float(slots["axis"]),
         axis_valid=slots["axis"] is not None, slide_deg=float("nan") if slots["slide"] is None else float(slots["slide"]),
         slide_valid=slots["slide"] is not None, twist_sign=0 if twist is None else (1 if twist == "counter-clockwise" else -1),
-        twist_valid=twist is not None, shape=vocab.SHAPE_CLASSES.index(slots["shape"]),
+        twist_valid=twist is not None, shape=labels.SHAPE_CLASSES.index(slots["shape"]), shape_valid=True,
+        object_class=vocab.SHAPE_CLASSES.index("irregular"),  # no caption names it: any class gives the same sentence
         texture=vocab.TEXTURE_CLASSES.index(tex) if tex else vocab.TEXTURE_CLASSES.index("unknown"), texture_valid=tex is not None,
     )
 
@@ -95,7 +99,7 @@ def slot_values(style: str) -> dict[str, list]:
         "axis": [None] + [v for v in _values("principal") if v < 180.0],
         "slide": [None] + _values("slide"),
         "twist": [None, *labels.TWIST_CLASSES],
-        "shape": list(vocab.SHAPE_CLASSES),
+        "shape": list(labels.SHAPE_CLASSES),
         "texture": [None] + [t for t in vocab.TEXTURE_CLASSES if t != "unknown"],
     }
     if style == "words":

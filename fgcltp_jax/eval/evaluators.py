@@ -1,5 +1,7 @@
 """The built-in evaluators (registered in ``fgcltp_jax.eval``): linear probes (Fig. 5), MLP regression
-(Table II), zero-shot classification from prompts, and cross-sensor transfer (Table III).
+(Table II; and a ridge readout beside it), zero-shot classification from prompts, zero-shot regression and
+text-to-touch retrieval, cross-sensor transfer (Table III), and readouts on a share of the labels, each of
+every variant's encoder.
 
 The dataset names are those of the paper's data stage (``eval.study.dataset_specs``): ``gelstereo2``
 (the source every variant trains on), ``gelstereo2_proxy`` (its real-proxy twin) and ``dmtac``.
@@ -14,10 +16,14 @@ import numpy as np
 
 from fgcltp_jax.eval import Column, Evaluator, Inputs, Needs, Table, at, register, report
 from fgcltp_jax.eval import probes as probes_lib
+from fgcltp_jax.eval import label_efficiency as label_efficiency_lib
 from fgcltp_jax.eval import regression as regression_lib
 from fgcltp_jax.eval import zero_shot as zero_shot_lib
+from fgcltp_jax.eval import zero_shot_regression as zero_shot_regression_lib
 
 PROBE_TASKS = ("shape", "texture", "depth", "area", "position", "slide", "twist")
+QUANTITY_TASKS = ("depth", "area", "position", "slide", "twist")
+"""The probe tasks that read a contact quantity (reported apart from the shape, object and texture classes)."""
 SOURCE = "gelstereo2"
 TARGETS = ("gelstereo2_proxy", "dmtac")
 DOMAINS = ((SOURCE, "gelstereo2 (source)"), ("gelstereo2_proxy", "gelstereo2 real-proxy"), ("dmtac", "dmtac (unseen sensor)"))
@@ -77,12 +83,18 @@ class Regression(Evaluator):
     needs = Needs(features=_SOURCE_SPLITS)
 
     def run(self, inputs: Inputs) -> dict:
-        fitted = regression_lib.fit_regressor(inputs.features[SOURCE, "train"], seed=inputs.seed)
-        return regression_lib.evaluate_regression(fitted, inputs.features[SOURCE, "test"])
+        train, test = inputs.features[SOURCE, "train"], inputs.features[SOURCE, "test"]
+        result = regression_lib.evaluate_regression(regression_lib.fit_regressor(train, seed=inputs.seed), test)
+        ridge = regression_lib.evaluate_regression(regression_lib.fit_ridge(train), test)
+        result["ridge"] = {q: {k: v for k, v in m.items() if k not in ("truth", "prediction", "error")} for q, m in ridge.items()}
+        return result
 
     def tables(self, results):
+        ridge = [Column(c.header, lambda r, c=c: c.pick(r.get("ridge", {}))) for c in REGRESSION]
         return [Table.build("table2_regression", "Contact-state regression on normalised targets (Table II)",
-                            ("method",), REGRESSION, _by_variant(results))]
+                            ("method",), REGRESSION, _by_variant(results)),
+                Table.build("table2_regression_ridge", "The same with a ridge readout (linear, its penalty by GCV)",
+                            ("method",), ridge, _by_variant(results))]
 
     def plots(self, results, out: Path) -> None:
         for variant, result in results.items():
@@ -95,23 +107,29 @@ class Regression(Evaluator):
 @register
 class ZeroShot(Evaluator):
     name = "zero_shot"
-    needs = Needs(model=True)
+    needs = Needs(model=True, text=True)
 
     def run(self, inputs: Inputs) -> dict:
-        loader = inputs.loader(SOURCE, "test")
-        return zero_shot_lib.zero_shot(inputs.model, inputs.params, loader, inputs.tokenizer, inputs.caption_style)
+        run = lambda fair: zero_shot_lib.zero_shot(inputs.model, inputs.params, inputs.loader(SOURCE, "test"), inputs.tokenizer,  # noqa: E731
+                                                   inputs.caption_style, fair=fair)
+        result = run(False)
+        fair = run(True)
+        result["fair"] = {task: ({k: v for k, v in r.items() if k != "prompts"} if isinstance(r, dict) else r) for task, r in fair.items()}
+        return result
 
     def tables(self, results):
-        return [Table.build("zero_shot", "Zero-shot classification from text prompts", ("method",), ACCURACY, _by_variant(results))]
+        fair = [Column(c.header, lambda r, c=c: c.pick(r.get("fair", {}))) for c in ACCURACY]
+        return [Table.build("zero_shot", "Zero-shot classification from text prompts", ("method",), ACCURACY, _by_variant(results)),
+                Table.build("zero_shot_fair", "Zero-shot classification, each class the mean of its prompts over every value "
+                            "its bin holds (numeric captions)", ("method",), fair, _by_variant(results))]
 
 
 @register
 class Transfer(Evaluator):
     """Probes fitted on the source, applied unchanged to the real-proxy and dmtac test features, and
-    probes fitted on each target for reference."""
+    probes fitted on each target for reference (the paper's Table III is fgcltp's; here every variant's)."""
 
     name = "transfer"
-    variant = "fgcltp"
     needs = Needs(features=(*_SOURCE_SPLITS, *((target, split) for target in TARGETS for split in ("train", "test"))))
 
     def run(self, inputs: Inputs) -> dict:
@@ -131,12 +149,58 @@ class Transfer(Evaluator):
 
     def tables(self, results):
         kinds = (("transfer", "source probes"), ("target_fitted", "target probes"))
-        items = [((label, probes), result[domain][kind])
-                 for result in results.values() for domain, label in DOMAINS for kind, probes in kinds if kind in result.get(domain, {})]
-        return [Table.build("table3_transfer", f"Cross-sensor transfer of the {', '.join(results)} encoder (Table III)",
-                            ("domain", "probes"), ACCURACY, items)]
+        items = [((variant, label, probes), result[domain][kind])
+                 for variant, result in results.items() for domain, label in DOMAINS for kind, probes in kinds if kind in result.get(domain, {})]
+        gaps = [((variant,), result) for variant, result in results.items()]
+        return [Table.build("table3_transfer", "Cross-sensor transfer (Table III)", ("method", "domain", "probes"), ACCURACY, items),
+                Table.build("table3_gaps", "Transfer gaps: source-probe average on the source minus on the target",
+                            ("method",), (at("sim to real", "sim_to_real_gap"), at("cross sensor", "cross_sensor_gap")), gaps)]
 
     def plots(self, results, out: Path) -> None:
-        for result in results.values():
-            report.plot_bars({domain: _accuracies(result[domain]["transfer"]) for domain, _ in DOMAINS},
-                             out / "table3_transfer.png", "Source-fitted probes across domains", "accuracy")
+        averages = {variant: {label: average_accuracy(result[domain]["transfer"]) for domain, label in DOMAINS} for variant, result in results.items()}
+        report.plot_bars(averages, out / "table3_transfer.png", "Source-fitted probes across domains (average accuracy)", "accuracy")
+
+
+@register
+class LabelEfficiency(Evaluator):
+    """Probes and regression readouts fitted on 1 % and 10 % of the training touches, 5 draws each
+    (``eval.label_efficiency``), scored on the whole test split."""
+
+    name = "label_efficiency"
+    needs = Needs(features=_SOURCE_SPLITS)
+
+    def run(self, inputs: Inputs) -> dict:
+        return label_efficiency_lib.label_efficiency(inputs.features[SOURCE, "train"], inputs.features[SOURCE, "test"],
+                                                     tasks=PROBE_TASKS, quantities=QUANTITY_TASKS, seed=inputs.seed)
+
+    def tables(self, results):
+        shares = list(dict.fromkeys(share for result in results.values() for share in result))
+        figures = (("probe avg", "probe_average"), ("quantity avg", "quantity_average"), ("MLP R2", "mlp_r2"), ("ridge R2", "ridge_r2"))
+        columns = [Column(f"{label} @{float(share):.0%}", lambda r, s=share, k=key: r.get(s, {}).get(k, {}).get("mean"))
+                   for share in shares for label, key in figures]
+        return [Table.build("label_efficiency", "Readouts fitted on a share of the training touches (mean of 5 draws)",
+                            ("method",), columns, _by_variant(results))]
+
+
+@register
+class ZeroShotRegression(Evaluator):
+    """Each slot's value read from text alone (``eval.zero_shot_regression``): the softmax over every
+    value the variant's captions can write, and text-to-touch retrieval, errors in physical units."""
+
+    name = "zero_shot_regression"
+    needs = Needs(model=True, text=True)
+
+    def run(self, inputs: Inputs) -> dict:
+        return zero_shot_regression_lib.zero_shot_regression(inputs.model, inputs.params, inputs.loader(SOURCE, "test"),
+                                                             inputs.tokenizer, inputs.caption_style)
+
+    def tables(self, results):
+        slots = zero_shot_lib.SLOTS
+        units = {s: zero_shot_regression_lib.UNITS[s] for s in slots}
+        regression = [c for s in slots for c in (at(f"{s} error ({units[s]})", s, "expected_error"), at(f"{s} rho", s, "spearman"))]
+        k = zero_shot_regression_lib.TOP_K
+        retrieval = [c for s in slots for c in (at(f"{s} top-{k} ({units[s]})", s, f"retrieval_error@{k}"), at(f"{s} chance", s, "retrieval_chance"))]
+        return [Table.build("zero_shot_regression", "Zero-shot regression from text: error of the softmax expectation over every "
+                            "value the captions can write, and Spearman's rho", ("method",), regression, _by_variant(results)),
+                Table.build("text_to_touch", f"Text-to-touch retrieval: error of the top {k} touches of a one-value caption, and of "
+                            "random touches", ("method",), retrieval, _by_variant(results))]

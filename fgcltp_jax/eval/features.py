@@ -3,7 +3,9 @@
 A run's model and parameters come from ``train.restore(workdir)``; ``eval_loader`` reads a split the
 way the run saw it (its caption style and point channels), and ``extract`` runs the frozen tactile
 tower over a loader and returns the features with every label key of its batches
-(``loader.BATCH_LABELS``).
+(``loader.BATCH_LABELS``). Another sensor's tactile images, at its own resolution, are resampled
+(bilinear) to the size the run's image tower was trained on: the image-only variant can then be read
+across sensors as the point towers are.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from fgcltp_jax.data.loader import BATCH_LABELS, LoaderConfig, TactileLoader
 from fgcltp_jax.models.fgcltp import FGCLTP
 from fgcltp_jax.train.runs import PretrainConfig
 
+
 def eval_loader(config: PretrainConfig, data: str, split: str, batch_size: int = 64, tokenizer=None, **changes) -> TactileLoader:
     """A deterministic, unshuffled, unaugmented loader of ``split`` with the run's caption style and
     no captions (features need none; ``captions=True`` in ``changes`` brings them back, with a
@@ -34,14 +37,26 @@ def eval_loader(config: PretrainConfig, data: str, split: str, batch_size: int =
     return TactileLoader(data, dataclasses.replace(loader_config, **changes), tokenizer=tokenizer)
 
 
+def fit_images(batch: dict, size: tuple[int, int]) -> dict:
+    """``batch`` with its ``image`` (B, H, W, 3) resampled to ``size`` where it differs."""
+    image = batch.get("image")
+    if image is None or tuple(image.shape[1:3]) == tuple(size):
+        return batch
+    return {**batch, "image": jax.image.resize(image, (image.shape[0], *size, image.shape[-1]), "bilinear")}
+
+
+def _encode(model: FGCLTP, params, batch):
+    return model.apply({"params": params}, fit_images(batch, model.config.image_size), method=FGCLTP.encode)
+
+
 @functools.lru_cache(maxsize=8)
 def _encode_fn(model: FGCLTP):
-    return jax.jit(lambda params, batch: model.apply({"params": params}, batch, method=FGCLTP.encode))
+    return jax.jit(functools.partial(_encode, model))
 
 
 @functools.lru_cache(maxsize=8)
 def _encode_seeds_fn(model: FGCLTP):
-    return jax.jit(jax.vmap(lambda params, batch: model.apply({"params": params}, batch, method=FGCLTP.encode), in_axes=(0, None)))
+    return jax.jit(jax.vmap(functools.partial(_encode, model), in_axes=(0, None)))
 
 
 def extract(model: FGCLTP, params, loader: TactileLoader, *, seeds: bool = False) -> dict[str, np.ndarray]:

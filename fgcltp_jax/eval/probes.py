@@ -9,7 +9,9 @@ API
 * :func:`fit_linear_probe` ``(x, y, num_classes, *, l2, steps, lr, seed) -> LinearProbe``; the
   probe stores the TRAIN mean / std, so it applies unchanged to any other features.
 * :meth:`LinearProbe.predict` ``(x) -> (N,) int``, :meth:`LinearProbe.predict_proba` ``(x) -> (N, C)``.
-* :func:`fit_probes` ``(train, *, tasks=None, **fit_kwargs) -> dict[task] = LinearProbe | Skipped``.
+* :func:`fit_probes` ``(train, *, tasks=None, **fit_kwargs) -> dict[task] = LinearProbe | Skipped``;
+  ``tasks=None`` is every task of ``labels.classes``, the object's class (``object``) included (the
+  paper's figures are ``labels.PAPER_TASKS``).
 * :func:`evaluate_probes` ``(probes, test) -> results`` (alias :func:`apply_probes`): the probes of
   one domain applied unchanged to another (cross-sensor transfer).
 * :func:`probe_all` ``(train, test, *, tasks=None, **fit_kwargs)`` = ``fit_probes`` + ``evaluate_probes``;

@@ -5,10 +5,13 @@ the one rule the generator uses) with every effect on, and then with one effect 
 time; the source-fitted probes of a frozen encoder are applied to each copy. The rise in accuracy
 when an effect is off is its share of the gap. All copies use the same random keys, so two rows
 differ only in the effect switched off. The labels stay those of the clean frames, as in the
-generator's real-proxy datasets.
+generator's real-proxy datasets. As there, the frames are taken by sensor units with a calibration
+each (``real_proxy.draw_units``, taking the touches in turn), and every copy records the units'
+calibrations and rest frames, against which the loader measures its displacements: the calibration
+effects (geometry scale, force calibration) are per unit, the rest per frame.
 
 * :data:`EFFECTS` — effect name -> the ``RealProxyConfig`` fields that switch it off;
-* :func:`perturbed_test_copy` ``(source, out, config, seed)`` — a dataset of the perturbed test split;
+* :func:`perturbed_test_copy` ``(source, out, config, seed, units)`` — a dataset of the perturbed test split;
 * :func:`ablation_configs` ``()`` — the rows: ``all effects`` and ``without <effect>``.
 """
 
@@ -23,7 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from fgcltp_jax.data import store
+from fgcltp_jax.data.generate import SENSOR_UNIT_FIELD, GeneratorConfig
 from fgcltp_jax.data.loader import SPLITS
+from fgcltp_jax.sensor import real_proxy
 from fgcltp_jax.sensor.profiles import SensorProfile, get_profile
 from fgcltp_jax.sensor.real_proxy import RealProxyConfig, perturb_arrays
 
@@ -32,7 +37,7 @@ EFFECTS: dict[str, dict] = {
     "lost markers": {"missing_rate": 0.0},
     "outliers": {"outlier_rate": 0.0},
     "stiffening": {"stiffening": 0.0},
-    "geometry scale": {"geometry_scale_std": 0.0},
+    "geometry scale": {"geometry_scale_std": 0.0},  # per unit, as the force calibration's scale
     "force calibration": {"force_scale_std": 0.0, "force_noise_std": (0.0, 0.0, 0.0)},
     "lighting": {"image_gain_std": 0.0, "image_offset_std": 0.0, "image_color_std": 0.0, "vignetting": 0.0, "image_noise_std": 0.0},
 }
@@ -47,23 +52,27 @@ def ablation_configs(base: RealProxyConfig = RealProxyConfig()) -> dict[str, Rea
 
 @functools.lru_cache(maxsize=16)
 def _perturb_fn(profile: SensorProfile, config: RealProxyConfig):
-    def one(markers, rest, depth_map, wrench, image, key):
-        seen = perturb_arrays(profile, markers, markers - rest, depth_map, wrench, image, key, config)
+    def one(markers, rest, depth_map, wrench, image, key, calibration):
+        seen = perturb_arrays(profile, markers, markers - rest, depth_map, wrench, image, key, config, calibration)
         return seen.markers, seen.image, seen.wrench
 
-    return jax.jit(jax.vmap(one, in_axes=(0, None, 0, 0, 0, 0)))
+    return jax.jit(jax.vmap(one, in_axes=(0, None, 0, 0, 0, 0, 0)))
 
 
-def perturbed_test_copy(source: str | Path, out: str | Path, config: RealProxyConfig, seed: int = 0) -> store.Dataset:
+def perturbed_test_copy(source: str | Path, out: str | Path, config: RealProxyConfig, seed: int = 0,
+                        units: int = GeneratorConfig.proxy_units) -> store.Dataset:
     """The test split of the clean dataset ``source`` perturbed by ``config``, written to ``out`` (one
     shard per source shard that has test frames; resumes like every dataset). Frame ``i`` of source
-    shard ``s`` draws from ``fold_in(fold_in(key(seed), s), i)`` whatever ``config`` is."""
+    shard ``s`` draws from ``fold_in(fold_in(key(seed), s), i)`` whatever ``config`` is; its touch is
+    taken by unit ``real_proxy.unit_of_touch(touch, units)`` of ``real_proxy.draw_units(seed, units,
+    config)`` (the same normals for every config), recorded as in a generated real-proxy dataset."""
     src = store.open_dataset(source)
     md = src.metadata
     if md.get("config", {}).get("real_proxy"):
         raise ValueError(f"{source} is already a real-proxy dataset: perturb the clean one")
     profile = get_profile(md["config"]["profile"])
     rest = jnp.asarray(np.asarray(md["marker_rest"], np.float32))
+    calibrations = real_proxy.draw_units(seed, units, config)
     test_code = SPLITS["test"]
     shards = [s for s in range(src.num_finished_shards) if np.any(np.asarray(src.shard(s)["split"]) == test_code)]
     if not shards:
@@ -77,12 +86,17 @@ def perturbed_test_copy(source: str | Path, out: str | Path, config: RealProxyCo
         arrays = {k: np.asarray(v)[keep] for k, v in rows.items()}
         keys = jax.vmap(lambda j: jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), s), j))(jnp.asarray(keep))
         image = jnp.asarray(arrays["image"], jnp.float32) / 255.0
+        arrays["sensor_unit"] = real_proxy.unit_of_touch(arrays["touch"], units).astype(SENSOR_UNIT_FIELD.dtype)
+        calibration = jax.tree.map(lambda table: table[arrays["sensor_unit"]], calibrations)
         markers, image, wrench = fn(jnp.asarray(arrays["markers"]), rest, jnp.asarray(arrays["depth_map"], jnp.float32),
-                                    jnp.asarray(arrays["wrench"]), image, keys)
+                                    jnp.asarray(arrays["wrench"]), image, keys, calibration)
         arrays["markers"] = np.asarray(markers, np.float32)
         arrays["image"] = np.asarray(jnp.clip(jnp.round(image * 255.0), 0.0, 255.0), np.uint8)
         arrays["wrench"] = np.asarray(wrench, np.float32)
         return arrays
 
-    metadata = {**md, "proxy_ablation": {"source": str(source), "seed": seed, "config": dataclasses.asdict(config)}}
-    return store.write_dataset(out, fields=src.fields, num_shards=len(shards), make_shard=make_shard, metadata=metadata)
+    metadata = {**md, "sensor_units": real_proxy.unit_records(profile, calibrations),
+                "proxy_ablation": {"source": str(source), "seed": seed, "units": units, "config": dataclasses.asdict(config)}}
+    # A source written before frames recorded their unit gains the field.
+    fields = src.fields if any(f.name == SENSOR_UNIT_FIELD.name for f in src.fields) else (*src.fields, SENSOR_UNIT_FIELD)
+    return store.write_dataset(out, fields=fields, num_shards=len(shards), make_shard=make_shard, metadata=metadata)

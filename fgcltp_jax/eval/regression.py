@@ -10,6 +10,12 @@ API
 * :func:`fit_regressor` ``(train, *, steps=1000, lr=3e-3, hidden=256, batch_size=None,
   weight_decay=0.0, seed=0, image_size=None) -> Regressor``; ``Regressor.predict(x) -> (N, K)``.
 * :func:`evaluate_regression` ``(reg, test, *, image_size=None) -> dict``.
+* :func:`fit_ridge` ``(train, *, alphas=RIDGE_ALPHAS, image_size=None) -> Ridge``: the linear readout
+  beside the MLP, whose shape is the training regression head's (so for the variants trained with the
+  regression loss it partly re-fits that head). Per target, a ridge regression on the standardised
+  features over that target's valid samples, with an intercept, its penalty chosen from ``alphas``
+  (times the sample count) by generalised cross-validation, predictions clipped to [0, 1]. ``Ridge``
+  predicts as ``Regressor`` does, so ``evaluate_regression`` scores either.
 * :func:`circular_error` ``(pred_deg, true_deg, period) -> normalised error in [0, 1]``.
 
 Targets come from the dict's ``targets`` / ``target_valid`` (as ``eval.features.extract`` stores
@@ -145,6 +151,71 @@ def fit_regressor(train: Mapping[str, np.ndarray], *, steps: int = 1000, lr: flo
     return Regressor(head=head, params=jax.device_get(params), mean=mean, std=std)
 
 
+RIDGE_ALPHAS = tuple(float(a) for a in np.logspace(-6, 2, 17))
+"""Ridge penalties tried, as multiples of the sample count (features standardised)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Ridge:
+    weights: np.ndarray  # (D, K) on standardised features
+    bias: np.ndarray  # (K,)
+    mean: np.ndarray
+    std: np.ndarray
+    alphas: np.ndarray  # (K,) the penalty chosen for each target (times its sample count)
+
+    def predict(self, x) -> np.ndarray:
+        x = np.asarray(x, np.float32)
+        if x.ndim != 2 or x.shape[1] != self.mean.shape[0]:
+            raise ValueError(f"ridge readout expects features (N, {self.mean.shape[0]}), got {x.shape}")
+        return np.clip(((x - self.mean) / self.std) @ self.weights + self.bias, 0.0, 1.0).astype(np.float32)
+
+
+def _ridge_column(x: np.ndarray, t: np.ndarray, alphas: Sequence[float]) -> tuple[np.ndarray, float, float]:
+    """``(weights (D,), bias, alpha)`` of a ridge fit of centred ``t`` on ``x``, alpha by GCV: with
+    ``x^T x = V diag(s^2) V^T``, the residual and the trace of the hat matrix have closed forms."""
+    n = x.shape[0]
+    x_mean, t_mean = x.mean(axis=0), float(t.mean())
+    xc, tc = x - x_mean, t - t_mean
+    s2, v = np.linalg.eigh(xc.T @ xc)
+    s2 = np.maximum(s2, 0.0)
+    z = v.T @ (xc.T @ tc)  # = S U^T t
+    total = float(tc @ tc)
+    explained = np.where(s2 > 1e-9 * max(s2.max(), 1e-30), z ** 2 / np.maximum(s2, 1e-30), 0.0)  # (U^T t)^2
+    best = None
+    for a in alphas:
+        lam = a * n
+        shrink = s2 / (s2 + lam)
+        residual = total - float(np.sum(explained * (1 - (1 - shrink) ** 2)))
+        gcv = n * max(residual, 0.0) / max(n - float(shrink.sum()), 1e-9) ** 2
+        if best is None or gcv < best[0]:
+            best = (gcv, a)
+    lam = best[1] * n
+    w = v @ (z / (s2 + lam))
+    return w, t_mean - float(x_mean @ w), best[1]
+
+
+def fit_ridge(train: Mapping[str, np.ndarray], *, alphas: Sequence[float] = RIDGE_ALPHAS,
+              image_size: Sequence[int] | None = None) -> Ridge:
+    """The ridge readout of ``train["features"]`` (module notes); a target with no valid sample predicts 0.5."""
+    x = np.asarray(train["features"], np.float64)
+    t, v = targets_of(train, image_size)
+    if x.ndim != 2 or t.shape != (x.shape[0], NUM_TARGETS):
+        raise ValueError(f"fit_ridge: features (N, D) and targets (N, {NUM_TARGETS}), got {x.shape}, {t.shape}")
+    if not alphas or min(alphas) <= 0:
+        raise ValueError(f"fit_ridge: alphas must be positive, got {tuple(alphas)}")
+    mean = x.mean(axis=0)
+    std = np.maximum(x.std(axis=0), _STD_FLOOR)
+    xs = (x - mean) / std
+    weights = np.zeros((x.shape[1], NUM_TARGETS))
+    bias, chosen = np.full(NUM_TARGETS, 0.5), np.full(NUM_TARGETS, np.nan)
+    for k in range(NUM_TARGETS):
+        ok = v[:, k]
+        if ok.sum() >= 2:
+            weights[:, k], bias[k], chosen[k] = _ridge_column(xs[ok], t[ok, k].astype(np.float64), alphas)
+    return Ridge(weights=weights.astype(np.float32), bias=bias.astype(np.float32), mean=mean.astype(np.float32),
+                 std=std.astype(np.float32), alphas=chosen)
+
+
 def circular_error(pred_deg, true_deg, period: float) -> np.ndarray:
     """``min(|d|, P - |d|) / (P / 2)`` with ``d = (pred - true) mod P``: in [0, 1]."""
     d = np.mod(np.asarray(pred_deg, np.float64) - np.asarray(true_deg, np.float64), period)
@@ -211,7 +282,7 @@ def regression_metrics(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -
     return out
 
 
-def evaluate_regression(reg: Regressor, test: Mapping[str, np.ndarray], *, image_size: Sequence[int] | None = None) -> dict:
+def evaluate_regression(reg: Regressor | Ridge, test: Mapping[str, np.ndarray], *, image_size: Sequence[int] | None = None) -> dict:
     """Table II metrics of ``reg`` on ``test`` (see the module notes)."""
     t, v = targets_of(test, image_size)
     return regression_metrics(reg.predict(test["features"]), t, v)

@@ -3,27 +3,32 @@ stages (data; per variant, pretraining and its evaluation stages; the report), e
 from ``OUT`` when it is there (``eval.stages``). ``experiments.paper`` is its command line.
 
 The evaluations are those of ``PaperConfig.evals``, by name from the registry (``fgcltp_jax.eval``).
-The evaluators of every variant share a stage, ``OUT/eval/<variant>.json`` ``{name: result}``; an
-evaluator of one variant's encoder (``transfer``) has its own, ``OUT/eval/<name>.json``, run right
-after that variant's, on the same cached features.
+The evaluators of every variant share a stage, ``OUT/eval/<variant>.json`` ``{name: result}`` (one a
+seed with several: ``OUT/eval/<variant>.s<seed>.json``); an evaluator of the text alignment is skipped
+for a variant trained without one (``touch_image``). An evaluator of one variant's encoder alone
+(``Evaluator.variant``; none is built in) has its own, ``OUT/eval/<name>.json``, run right after that
+variant's, on the same cached features.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 from fgcltp_jax import eval as registry
 from fgcltp_jax.data.generate import GeneratorConfig, generate
 from fgcltp_jax.eval import paper_report
+from fgcltp_jax.io_utils import atomic_path
 from fgcltp_jax.eval.stages import FeatureCache, SeedFeatures, missing_from, read_stage, stage, stage_of
-from fgcltp_jax.models.fgcltp import VARIANTS
+from fgcltp_jax.models.fgcltp import PAPER_VARIANTS, VARIANTS, ModelConfig
 from fgcltp_jax.train import compilation_cache, restore
+from fgcltp_jax.train.runs import config_of
 from fgcltp_jax.train.loop import PretrainConfig, finished, seed_configs, train
 from fgcltp_jax.train.seeds import seed_values
 from fgcltp_jax.train.presets import PRETRAIN_PRESETS
 
-EVALS = ("probes", "regression", "zero_shot", "transfer")
+EVALS = ("probes", "regression", "zero_shot", "zero_shot_regression", "transfer")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,17 +39,26 @@ class PaperConfig:
     target_samples: int = 768
     """Frames of the dmtac dataset."""
     touches_per_shard: int = 32
-    variants: tuple[str, ...] = VARIANTS
+    variants: tuple[str, ...] = PAPER_VARIANTS
+    """The variants trained and evaluated (``models.fgcltp.VARIANTS``: the paper's four, the captions x
+    regression factorial's other cells and two controls)."""
     evals: tuple[str, ...] = EVALS
-    """The evaluations, by name from ``fgcltp_jax.eval``'s registry (probes, regression, zero_shot, transfer)."""
+    """The evaluations, by name from ``fgcltp_jax.eval``'s registry (probes, regression, zero_shot,
+    zero_shot_regression, transfer, label_efficiency)."""
     pretrain: PretrainConfig = dataclasses.replace(PRETRAIN_PRESETS["cpu-small"], epochs=1, log_every=10, checkpoint_every=100)
     """The pretraining of every variant (its data and workdir are set per run)."""
     eval_batch: int = 64
+    displacement_channels: bool = False
+    """Feed the point towers the marker displacement beside xyz (529 x 6), a labelled extension: its rows
+    are ``<variant> disp`` and its runs ``runs/<variant>_disp``. The paper's encoder sees xyz alone
+    (529 x 3), the default."""
+    data_seed: int = 0
+    """The seed of the three datasets, apart from the pretraining seeds: paired seeds train on one data."""
     seed: int = 0
     seeds: int = 1
     """Pretraining seeds of every variant (seed, seed + 1, ...), trained as one program (``train.seeds``);
     each seed is evaluated (its features from one pass for all seeds) and reported as its own row,
-    ``<variant> s<seed>``. An evaluator of one variant's encoder (``transfer``) runs on the first seed."""
+    ``<variant> s<seed>``. An evaluator of one variant's encoder alone runs on the first seed."""
     compilation_cache: bool = True
     """Keep compiled programs in ``OUT/jax_cache`` (``train.compilation_cache``): the two regression
     variants share a train step, and a resumed stage compiles nothing it compiled before."""
@@ -60,6 +74,8 @@ PAPER_PRESETS = {
         source_samples=100_000,
         target_samples=20_000,
         touches_per_shard=512,
+        variants=VARIANTS,
+        evals=(*EVALS, "label_efficiency"),
         pretrain=PRETRAIN_PRESETS["gpu-full"],
         eval_batch=512,
     ),
@@ -69,10 +85,53 @@ PAPER_PRESETS = {
 def dataset_specs(config: PaperConfig) -> dict[str, GeneratorConfig]:
     """The three datasets of the data stage, by name (their folders are ``OUT/data/<name>``)."""
     return {
-        "gelstereo2": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.seed),
-        "gelstereo2_proxy": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.seed, real_proxy=True),
-        "dmtac": GeneratorConfig(profile="dmtac", num_samples=config.target_samples, touches_per_shard=config.touches_per_shard, seed=config.seed + 1),
+        "gelstereo2": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.data_seed),
+        "gelstereo2_proxy": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.data_seed, real_proxy=True),
+        "dmtac": GeneratorConfig(profile="dmtac", num_samples=config.target_samples, touches_per_shard=config.touches_per_shard, seed=config.data_seed + 1),
     }
+
+
+_RESULT_FIELDS = ("model", "optimizer", "batch_size", "epochs", "max_steps", "lambda_tactile_text", "lambda_tactile_image",
+                  "lambda_text_image", "regression_weight", "magnitude_order_weight", "pretrained_text", "paraphrases", "augment")
+"""The pretraining fields that shape a study's figures (not the machine's: workers, progress, logging)."""
+
+
+def identity(config: PaperConfig) -> dict:
+    """What a study's figures depend on: its data, its pretraining (the variant aside) and the code's
+    data version. ``OUT/eval/study.json`` records it; a study resumed on another is refused."""
+    from fgcltp_jax.data.version import GENERATOR_VERSION
+
+    run = dataclasses.asdict(run_config(config, "fgcltp", Path()))
+    run["model"].pop("variant")
+    return json.loads(json.dumps({
+        "generator_version": GENERATOR_VERSION, "data_seed": config.data_seed, "source_samples": config.source_samples,
+        "target_samples": config.target_samples, "touches_per_shard": config.touches_per_shard,
+        "pretrain": {k: run[k] for k in _RESULT_FIELDS},
+    }, default=str))
+
+
+def check_identity(config: PaperConfig, *, write: bool) -> None:
+    """Refuse an ``OUT`` whose evaluations came from a study of another config (``identity``), naming
+    what differs; ``write``: record this one where none is."""
+    path = config.out / "eval" / "study.json"
+    mine = identity(config)
+    if path.exists():
+        theirs = json.loads(path.read_text(encoding="utf-8"))
+        if theirs != mine:
+            differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+            if "pretrain" in differ:
+                differ.remove("pretrain")
+                a, b = mine["pretrain"], theirs.get("pretrain", {})
+                differ += [f"pretrain.{k}" for k in a if a.get(k) != b.get(k)]
+            raise ValueError(f"{config.out} holds the evaluations of a study of another config (differs in {', '.join(differ)}): "
+                             f"pass another --out, or move {config.out / 'eval'} away")
+    elif write:
+        if (config.out / "eval").is_dir() and any((config.out / "eval").glob("*.json")):
+            raise ValueError(f"{config.out / 'eval'} holds evaluations without a record of their study's config "
+                             "(an older version's): pass another --out, or move it away")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            tmp.write_text(json.dumps(mine, indent=1), encoding="utf-8")
 
 
 def datasets(config: PaperConfig) -> dict[str, Path]:
@@ -84,10 +143,25 @@ def datasets(config: PaperConfig) -> dict[str, Path]:
     return {name: root / name for name in specs}
 
 
+def _suffix(config: PaperConfig) -> str:
+    return "disp" if config.displacement_channels else ""
+
+
 def run_config(config: PaperConfig, variant: str, data: Path) -> PretrainConfig:
-    model = dataclasses.replace(config.pretrain.model, variant=variant)
-    return dataclasses.replace(config.pretrain, data=str(data), workdir=str(config.out / "runs" / variant), model=model,
+    model = dataclasses.replace(config.pretrain.model, variant=variant, displacement_channels=config.displacement_channels)
+    return dataclasses.replace(config.pretrain, data=str(data), workdir=str(config.out / "runs" / "_".join(filter(None, (variant, _suffix(config))))), model=model,
                                seed=config.seed, seeds=config.seeds)
+
+
+def check_reused(run: PretrainConfig) -> None:
+    """A clear error where a finished run in ``run.workdir`` was trained with another model config (an
+    older study's folder, say): its rows would be reported under this config's name."""
+    for one in seed_configs(run):
+        recorded = config_of(one.workdir).model
+        if recorded != one.model:
+            fields = [f.name for f in dataclasses.fields(recorded) if getattr(recorded, f.name) != getattr(one.model, f.name)]
+            raise ValueError(f"{one.workdir} holds a run of another model config (differs in {', '.join(fields)}): "
+                             f"move it away or pass another --out")
 
 
 def features_of(config: PaperConfig, variant: str, data: dict[str, Path]) -> FeatureCache:
@@ -97,9 +171,10 @@ def features_of(config: PaperConfig, variant: str, data: dict[str, Path]) -> Fea
 
 def rows(config: PaperConfig, variant: str) -> list[str]:
     """The report rows of ``variant``: the variant itself, or one a seed, ``<variant> s<seed>``."""
+    name = f"{variant} {_suffix(config)}".rstrip()
     if config.seeds == 1:
-        return [variant]
-    return [f"{variant} s{s}" for s in seed_values(config.seed, config.seeds)]
+        return [name]
+    return [f"{name} s{s}" for s in seed_values(config.seed, config.seeds)]
 
 
 def row_features(config: PaperConfig, variant: str, data: dict[str, Path]) -> dict[str, FeatureCache]:
@@ -115,7 +190,8 @@ def stages(config: PaperConfig, variant: str) -> list[tuple[str, tuple[registry.
     is selected; the stage is named as its row), then one per evaluator of its encoder alone. A stage's
     file is ``OUT/eval/<name>.json`` (a row's spaces as dots)."""
     evaluators = [registry.get(name) for name in config.evals]
-    shared = tuple(e for e in evaluators if e.variant is None)
+    aligned_with_text = "text" in ModelConfig(variant=variant).modalities
+    shared = tuple(e for e in evaluators if e.variant is None and (aligned_with_text or not e.needs.text))
     own = [(row, shared) for row in rows(config, variant)] if shared else []
     return own + [(e.name, (e,)) for e in evaluators if e.variant == variant]
 
@@ -179,7 +255,8 @@ def saved_results(config: PaperConfig) -> dict:
 
 def write_report(config: PaperConfig, results: dict) -> str:
     evaluators = [registry.get(name) for name in config.evals]
-    return paper_report.write_report(config.out / "report", results, evaluators, [row for v in config.variants for row in rows(config, v)])
+    return paper_report.write_report(config.out / "report", results, evaluators, [row for v in config.variants for row in rows(config, v)],
+                                     reference=f"fgcltp {_suffix(config)}".rstrip())
 
 
 def describe_one(config: PaperConfig, data: dict[str, Path]) -> str:
@@ -201,6 +278,7 @@ def describe_one(config: PaperConfig, data: dict[str, Path]) -> str:
 def run(config: PaperConfig) -> dict:
     for name in config.evals:
         registry.get(name)  # an unknown name fails before any stage runs
+    check_identity(config, write=not config.report_only)
     if config.report_only:
         results = saved_results(config)
         print(write_report(config, results))
@@ -219,6 +297,7 @@ def run(config: PaperConfig) -> dict:
         if not _pending(config, variant):
             print(f"  not needed: {variant}'s evaluation stages are done")
         elif finished(run_cfg):
+            check_reused(run_cfg)
             print(f"  reusing {run_cfg.workdir}")
         else:
             train(run_cfg)

@@ -1,15 +1,27 @@
 """The FG-CLTP model: tactile point, tactile image and text towers projected into one space.
 
-Variants (one config field, ``ModelConfig.variant``):
+Variants (one config field, ``ModelConfig.variant``; ``VARIANT_SPECS`` is the one table of them). The
+paper's three rows and image2d, then the cells that complete the captions x regression factorial, then
+two controls:
 
-=================  ==================  =====================  ==========  ===========================
-variant            captions            towers aligned          regression  paper
-=================  ==================  =====================  ==========  ===========================
-``fgcltp``         numeric tokens      points, image, text     yes         FG-CLTP
-``fgcltp_notoken`` plain numbers       points, image, text     yes         "w/o token" ablation
-``cltp``           qualitative words   points, image, text     no          CLTP baseline
-``image2d``        qualitative words   image, text             no          TVL / UniTouch / AnyTouch
-=================  ==================  =====================  ==========  ===========================
+========================  ==================  =====================  ==========  ===================
+variant                   captions            towers aligned          regression  paper
+========================  ==================  =====================  ==========  ===================
+``fgcltp``                numeric tokens      points, image, text     yes         FG-CLTP
+``fgcltp_notoken``        plain numbers       points, image, text     yes         "w/o token" ablation
+``cltp``                  qualitative words   points, image, text     no          CLTP baseline
+``image2d``               qualitative words   image, text             no          TVL / UniTouch / AnyTouch
+``fgcltp_noreg``          numeric tokens      points, image, text     no          (factorial cell)
+``fgcltp_notoken_noreg``  plain numbers       points, image, text     no          (factorial cell)
+``cltp_reg``              qualitative words   points, image, text     yes         (factorial cell)
+``touch_image``           none                points, image           no          (control: no language)
+``random_init``           none                (untrained)             no          (control: the floor)
+========================  ==================  =====================  ==========  ===================
+
+"w/o token" reads two ways (plain numbers in place of tokens, with or without the regression loss);
+the factorial holds both. ``touch_image`` aligns the point and image towers only: what language adds
+at all. ``random_init`` is the point tower at its random initialisation, never trained (the run takes
+no step): what training adds at all.
 
 The regression head reads the tactile feature of the point tower (of the image tower for
 ``image2d``, which has no point tower). One learnable ``logit_scale`` starts at log(1/0.07).
@@ -29,17 +41,44 @@ from fgcltp_jax.models.image_encoder import IMAGE_PRESETS, ImageEncoder
 from fgcltp_jax.models.point_encoder import POINT_PRESETS, PointEncoder
 from fgcltp_jax.models.text_clip import CLIPTextConfig, CLIPTextTransformer, vit_b_32_text
 from fgcltp_jax.models.text_minilm import MiniLMConfig, MiniLMEncoder
-from fgcltp_jax.models.transformer import check_gelu
+from fgcltp_jax.models.transformer import check_attention, check_gelu
 
 LOGIT_SCALE_INIT = math.log(1.0 / 0.07)
 """CLIP's initial temperature, as open_clip: the logit scale is a parameter of the model."""
 
-VARIANTS = ("fgcltp", "fgcltp_notoken", "cltp", "image2d")
+
+
+@dataclasses.dataclass(frozen=True)
+class VariantSpec:
+    captions: str | None
+    """The caption style of its text loss (``data.language.STYLES``); None: no text loss."""
+    regression: bool
+    tactile: bool = True
+    """Whether it has the point tower (image2d reads the tactile image alone)."""
+    trained: bool = True
+
+
+VARIANT_SPECS = {
+    "fgcltp": VariantSpec("tokens", True),
+    "fgcltp_notoken": VariantSpec("numbers", True),
+    "cltp": VariantSpec("words", False),
+    "image2d": VariantSpec("words", False, tactile=False),
+    "fgcltp_noreg": VariantSpec("tokens", False),
+    "fgcltp_notoken_noreg": VariantSpec("numbers", False),
+    "cltp_reg": VariantSpec("words", True),
+    "touch_image": VariantSpec(None, False),
+    "random_init": VariantSpec(None, False, trained=False),
+}
+VARIANTS = tuple(VARIANT_SPECS)
+PAPER_VARIANTS = ("fgcltp", "fgcltp_notoken", "cltp", "image2d")
+"""The paper's rows (Fig. 5, Tables II and III) and image2d: the study's default."""
+FACTORIAL = {(spec.captions, spec.regression): name for name, spec in VARIANT_SPECS.items()
+             if spec.trained and spec.tactile and spec.captions}
+"""``{(caption style, regression): variant}``: the 3 x 2 captions x regression factorial."""
 TEXT_TOWERS = ("minilm", "clip")
 # The CLIP tower reads the project's tokenizer (MiniLM WordPiece ids, numeric tokens after them); with
 # an attention mask it pools at the last attended position, the [SEP].
 CLIP_ON_PROJECT_TOKENIZER = vit_b_32_text(vocab_size=MiniLMConfig().vocab_size, eos_token_id=102, projection_dim=None)
-CAPTION_STYLE = {"fgcltp": "tokens", "fgcltp_notoken": "numbers", "cltp": "words", "image2d": "words"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +101,9 @@ class ModelConfig:
     """Compute the towers in bfloat16 (parameters, losses and the optimizer stay float32)."""
     gelu: str = "erf"
     """The point and image towers' GELU: ``erf`` (exact, as PointBERT and ViT) or ``tanh``."""
+    attention: str = "xla"
+    """The point and image towers' attention kernel: ``xla`` (any device) or ``cudnn`` (cuDNN's fused
+    kernel: GPU and ``bf16`` only)."""
     num_targets: int = 8
     """Outputs of the regression head (angles as sin, cos pairs): the training loop checks it against
     ``data.targets``."""
@@ -73,22 +115,37 @@ class ModelConfig:
         if self.point_preset not in POINT_PRESETS:
             raise ValueError(f"unknown point preset {self.point_preset!r}; choose from {sorted(POINT_PRESETS)}")
         check_gelu(self.gelu)
+        check_attention(self.attention)
+        if self.attention == "cudnn" and not self.bf16:
+            raise ValueError("attention 'cudnn' needs bf16 (cuDNN's fused kernel takes half precision only)")
         if self.text_tower not in TEXT_TOWERS:
             raise ValueError(f"unknown text tower {self.text_tower!r}; choose from {TEXT_TOWERS}")
         if self.image_preset not in IMAGE_PRESETS:
             raise ValueError(f"unknown image preset {self.image_preset!r}; choose from {sorted(IMAGE_PRESETS)}")
 
     @property
+    def spec(self) -> VariantSpec:
+        return VARIANT_SPECS[self.variant]
+
+    @property
     def caption_style(self) -> str:
-        return CAPTION_STYLE[self.variant]
+        """The captions its loader builds (the words of a variant without a text loss: its evaluators'
+        prompts, never a training signal)."""
+        return self.spec.captions or "words"
 
     @property
     def regression(self) -> bool:
-        return self.variant in ("fgcltp", "fgcltp_notoken")
+        return self.spec.regression
+
+    @property
+    def trained(self) -> bool:
+        return self.spec.trained
 
     @property
     def modalities(self) -> tuple[str, ...]:
-        return ("image", "text") if self.variant == "image2d" else ("tactile", "image", "text")
+        """The towers its loss aligns (``random_init``: those it would, untrained)."""
+        towers = ("tactile", "image") if self.spec.tactile else ("image",)
+        return towers + ("text",) if self.spec.captions is not None or not self.spec.trained else towers
 
 
 class FGCLTP(nn.Module):
@@ -98,10 +155,10 @@ class FGCLTP(nn.Module):
         c = self.config
         dtype = jnp.bfloat16 if c.bf16 else jnp.float32
         if "tactile" in c.modalities:
-            point = dataclasses.replace(POINT_PRESETS[c.point_preset], in_channels=6 if c.displacement_channels else 3, dtype=dtype, gelu=c.gelu)
+            point = dataclasses.replace(POINT_PRESETS[c.point_preset], in_channels=6 if c.displacement_channels else 3, dtype=dtype, gelu=c.gelu, attention=c.attention)
             self.point = PointEncoder(point)
             self.proj_tactile = ProjectionHead(c.embed_dim)
-        image = dataclasses.replace(IMAGE_PRESETS[c.image_preset], image_size=tuple(c.image_size), dtype=dtype, gelu=c.gelu)
+        image = dataclasses.replace(IMAGE_PRESETS[c.image_preset], image_size=tuple(c.image_size), dtype=dtype, gelu=c.gelu, attention=c.attention)
         self.image = ImageEncoder(image)
         self.proj_image = ProjectionHead(c.embed_dim)
         if c.text_tower == "clip":
@@ -118,7 +175,8 @@ class FGCLTP(nn.Module):
         out = {"logit_scale": self.logit_scale}
         image_feature = self.image(batch["image"]).astype(jnp.float32)
         out["image"] = self.proj_image(image_feature)
-        out["text"] = self.embed_text(batch["input_ids"], batch["attention_mask"])
+        if "text" in c.modalities:
+            out["text"] = self.embed_text(batch["input_ids"], batch["attention_mask"])
         tactile_feature = image_feature
         if "tactile" in c.modalities:
             tactile_feature = self.point(batch["points"]).astype(jnp.float32)

@@ -30,7 +30,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from fgcltp_jax.models.transformer import TransformerBlock, check_gelu
+from fgcltp_jax.models.transformer import TransformerBlock, check_attention, check_gelu
 
 IMAGE_MEAN = 0.5
 IMAGE_STD = 0.5
@@ -46,9 +46,12 @@ class ImageEncoderConfig:
     dtype: Any = jnp.float32
     gelu: str = "erf"
     """``erf`` (exact, ViT) or ``tanh`` (its tanh approximation)."""
+    attention: str = "xla"
+    """``xla`` or ``cudnn`` (GPU, bfloat16): :func:`~fgcltp_jax.models.transformer.attention`."""
 
     def __post_init__(self):
         check_gelu(self.gelu)
+        check_attention(self.attention)
         h, w = self.image_size
         if h % self.patch or w % self.patch:
             raise ValueError(f"image_size {self.image_size} is not divisible by patch {self.patch}")
@@ -98,5 +101,5 @@ class ImageEncoder(nn.Module):
         pos = self.param("pos_embed", init, (1, 1 + c.num_patches, c.width), jnp.float32)
         x = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, c.width)).astype(x.dtype), x], axis=1) + pos.astype(x.dtype)
         for i in range(c.depth):
-            x = TransformerBlock(c.width, c.heads, dtype=c.dtype, gelu=c.gelu, name=f"block_{i}")(x)
+            x = TransformerBlock(c.width, c.heads, dtype=c.dtype, gelu=c.gelu, attention=c.attention, name=f"block_{i}")(x)
         return nn.LayerNorm(dtype=c.dtype, name="final_ln")(x[:, 0]).astype(jnp.float32)

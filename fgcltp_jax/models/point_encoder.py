@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from fgcltp_jax.models.transformer import TransformerBlock, check_gelu, gelu
+from fgcltp_jax.models.transformer import TransformerBlock, check_attention, check_gelu, gelu
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,9 +66,12 @@ class PointEncoderConfig:
     dtype: Any = jnp.float32
     gelu: str = "erf"
     """``erf`` (exact, PointBERT) or ``tanh`` (its tanh approximation)."""
+    attention: str = "xla"
+    """``xla`` or ``cudnn`` (GPU, bfloat16): :func:`~fgcltp_jax.models.transformer.attention`."""
 
     def __post_init__(self):
         check_gelu(self.gelu)
+        check_attention(self.attention)
         if self.width % self.heads:
             raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
         if self.in_channels < 3:
@@ -213,6 +216,6 @@ class PointEncoder(nn.Module):
         x = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, c.width)).astype(tokens.dtype), tokens], axis=1)
         x = x + jnp.concatenate([jnp.broadcast_to(cls_pos, (b, 1, c.width)).astype(pos.dtype), pos], axis=1)
         for i in range(c.depth):
-            x = TransformerBlock(c.width, c.heads, dtype=c.dtype, gelu=c.gelu, name=f"block_{i}")(x)
+            x = TransformerBlock(c.width, c.heads, dtype=c.dtype, gelu=c.gelu, attention=c.attention, name=f"block_{i}")(x)
         x = nn.LayerNorm(dtype=c.dtype, name="final_ln")(x).astype(jnp.float32)
         return jnp.concatenate([x[:, 0], x[:, 1:].max(axis=1)], axis=-1)

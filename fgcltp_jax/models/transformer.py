@@ -14,9 +14,11 @@ Two choices made for speed, neither changing the function's family:
   ``"tanh"`` its tanh approximation (``nn.GELU(approximate="tanh")``, at most ~1e-3 apart), the form
   cuBLAS epilogues implement.
 
-cuDNN's fused attention (``jax.nn.dot_product_attention(implementation="cudnn")``) is not used: jax
-0.11.2 rejects these sequences on GPU (64 groups or patches plus CLS = 65 tokens), and attention is
-a small part of the step anyway (kernel profile in docs/results.md).
+``attention``: ``"xla"`` is the einsum form above (XLA fuses it; any device, any dtype); ``"cudnn"``
+is cuDNN's fused kernel (``jax.nn.dot_product_attention``, GPU, bfloat16 only). cuDNN has no backward
+pass for odd sequence lengths (64 groups or patches plus CLS = 65 tokens), so the sequence is padded
+to a multiple of 8 and the padded keys are masked by length: every real query sees exactly the keys
+it had, and the padded query rows are dropped.
 
 Parameter tree of one block::
 
@@ -33,6 +35,8 @@ import jax
 import jax.numpy as jnp
 
 GELU_FORMS = ("erf", "tanh")
+ATTENTION_FORMS = ("xla", "cudnn")
+PAD_MULTIPLE = 8  # cuDNN trains even lengths only; 8 also keeps its tiles aligned
 
 
 def gelu(x, form: str = "erf"):
@@ -47,18 +51,43 @@ def check_gelu(form: str) -> None:
         raise ValueError(f"unknown gelu form {form!r}; choose from {GELU_FORMS}")
 
 
-def attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-    """Unmasked softmax attention of (..., L, heads, head) queries, keys and values; logits in float32."""
+def check_attention(form: str) -> None:
+    """A clear error for an unknown attention form (config validation)."""
+    if form not in ATTENTION_FORMS:
+        raise ValueError(f"unknown attention form {form!r}; choose from {ATTENTION_FORMS}")
+
+
+def attention(q: jax.Array, k: jax.Array, v: jax.Array, form: str = "xla") -> jax.Array:
+    """Unmasked softmax attention of (..., L, heads, head) queries, keys and values; logits in float32
+    (``"xla"``) or cuDNN's fused kernel (``"cudnn"``, see the module's docstring)."""
+    check_attention(form)
+    if form == "cudnn":
+        return padded_attention(q, k, v, implementation="cudnn")
     scale = q.shape[-1] ** -0.5
     logits = jnp.einsum("...qhd,...khd->...hqk", q, k).astype(jnp.float32) * scale
     weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
     return jnp.einsum("...hqk,...khd->...qhd", weights, v)
 
 
+def padded_attention(q: jax.Array, k: jax.Array, v: jax.Array, implementation: str) -> jax.Array:
+    """``jax.nn.dot_product_attention`` over (..., L, heads, head) arrays with L padded to a multiple of
+    ``PAD_MULTIPLE``: the padded keys masked by length, the padded query rows sliced off."""
+    lead, length = q.shape[:-3], q.shape[-3]
+    q, k, v = (x.reshape(-1, *x.shape[-3:]) for x in (q, k, v))
+    pad = -length % PAD_MULTIPLE
+    lengths = None
+    if pad:
+        q, k, v = (jnp.pad(x, ((0, 0), (0, pad), (0, 0), (0, 0))) for x in (q, k, v))
+        lengths = jnp.full((q.shape[0],), length, jnp.int32)
+    out = jax.nn.dot_product_attention(q, k, v, key_value_seq_lengths=lengths, implementation=implementation)
+    return out[:, :length].reshape(*lead, length, *out.shape[-2:])
+
+
 class SelfAttention(nn.Module):
     width: int
     heads: int
     dtype: Any = jnp.float32
+    form: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -67,7 +96,7 @@ class SelfAttention(nn.Module):
         head = self.width // self.heads
         qkv = nn.Dense(3 * self.width, dtype=self.dtype, name="qkv")(x)
         qkv = qkv.reshape(*x.shape[:-1], 3, self.heads, head)  # (..., L, 3, H, D), as timm
-        out = attention(qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :])
+        out = attention(qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :], self.form)
         return nn.Dense(self.width, dtype=self.dtype, name="out")(out.reshape(x.shape))
 
 
@@ -92,9 +121,10 @@ class TransformerBlock(nn.Module):
     layer_norm_eps: float = 1e-6
     dtype: Any = jnp.float32
     gelu: str = "erf"
+    attention: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         ln = lambda name: nn.LayerNorm(epsilon=self.layer_norm_eps, dtype=self.dtype, name=name)  # noqa: E731
-        x = x + SelfAttention(self.width, self.heads, self.dtype, name="attn")(ln("ln1")(x))
+        x = x + SelfAttention(self.width, self.heads, self.dtype, self.attention, name="attn")(ln("ln1")(x))
         return x + MLP(self.width, self.mlp_ratio * self.width, self.dtype, self.gelu, name="mlp")(ln("ln2")(x))

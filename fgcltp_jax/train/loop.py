@@ -173,7 +173,7 @@ def build(config: PretrainConfig, sample_batch: dict):
     one = jax.tree.map(lambda x: jnp.asarray(x)[:1], _model_batch(sample_batch))
     init = jax.jit(model.init)
     every = [jax.tree.map(lambda x: x, init(jax.random.key(s), one)["params"]) for s in seed_values(config.seed, config.seeds)]
-    if config.pretrained_text:
+    if config.pretrained_text and "text" in config.model.modalities:
         from fgcltp_jax.models.text_minilm import load_minilm
 
         _, text_params, _ = load_minilm()
@@ -262,6 +262,8 @@ def read_startup(workdir: str | Path) -> list[dict]:
 
 
 def _total_steps(config: PretrainConfig, steps_per_epoch: int) -> int:
+    if not config.model.trained:
+        return 0  # the untrained control: its run is its initial state
     total = steps_per_epoch * config.epochs
     return total if config.max_steps is None else min(total, config.max_steps)
 
@@ -346,6 +348,8 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     stop = DeferredInterrupt().install()  # Ctrl-C from here on stops at a step boundary
     try:
         step = start
+        if total_steps == 0 and restored is None:  # nothing to train: the initial state is the run
+            _save(checkpoints, 0, state, runs, None)
         for epoch in itertools.count(start // steps_per_epoch):
             if step >= total_steps or (stop_after is not None and step - start >= stop_after):
                 break

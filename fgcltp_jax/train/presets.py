@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fgcltp_jax.data.generate import GENERATOR_PRESETS, GeneratorConfig, generate
+from fgcltp_jax.data.generate import GENERATOR_PRESETS, GeneratorConfig, ensure_generated
 from fgcltp_jax.models.fgcltp import ModelConfig
 from fgcltp_jax.train.loop import PretrainConfig
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig
@@ -42,9 +42,9 @@ PRETRAIN_PRESETS = {
 
 
 def ensure_data(config: PretrainConfig, generator: GeneratorConfig = GENERATOR_PRESETS["cpu-small"]) -> None:
-    """Generate the dataset ``generator`` describes (by default the small one a CPU preset needs) in
-    ``config.data``, if that folder holds none."""
-    if (Path(config.data) / "manifest.json").exists():
-        return
-    print(f"no dataset at {config.data}: generating {generator.num_samples} samples")
-    generate(generator, config.data)
+    """The dataset ``generator`` describes (by default the small one a CPU preset needs) in
+    ``config.data``: generated where the folder holds none, regenerated where it holds that config's
+    dataset from an older generator version (``data.generate.ensure_generated``)."""
+    if not (Path(config.data) / "manifest.json").exists():
+        print(f"no dataset at {config.data}: generating {generator.num_samples} samples")
+    ensure_generated(generator, config.data)

@@ -1,0 +1,138 @@
+"""Reading contact quantities from text alone: zero-shot regression and text-to-touch retrieval, the
+evaluations where only numeric text can win.
+
+For each slot (``zero_shot.SLOTS``: depth, area, position, axis, slide) the candidates are one prompt
+per value the variant's captions can write in that slot, inside the slot's fixed clause
+(``zero_shot.slot_prompt``): every numeric token of the kind (``tokens``), the same grid printed as
+numbers (``numbers``), or each word class with its representative value (``words``: a word variant
+cannot say more than its bins).
+
+* **Zero-shot regression.** A test touch's similarities to the candidates, times the model's learnt
+  temperature, are a softmax over the values: its argmax is a point estimate, its expectation (a
+  circular mean for angles) another. Errors are physical: mm of depth, percentage points of the face
+  for area, % of the face for position (Euclidean, in normalised coordinates), degrees for the angles
+  (circular: axis period 180, slide 360). Spearman's rho between the expectation and the truth for the
+  linear slots (position: the mean of u's and v's); none for the angles.
+* **Text-to-touch retrieval.** Each candidate prompt whose value lies inside the test split's range
+  retrieves its ``k`` most similar test touches; the error is the physical distance of their true
+  values from the query's, averaged over the touches and the queries. ``chance`` is the same for k
+  touches drawn at random (the mean distance over all test touches): the floor a text embedding
+  that knows nothing reaches.
+
+Only touches in contact (``position_valid``) count, and for axis and slide only those with a valid
+label. ``score_slot`` is the pure scoring of one slot on given embeddings (tested on a planted
+embedding); ``zero_shot_regression`` runs it over a loader; the candidates are ``zero_shot.candidates``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy import stats
+
+from fgcltp_jax.eval import zero_shot
+from fgcltp_jax.models.fgcltp import FGCLTP
+
+PERIODS = {"axis": 180.0, "slide": 360.0}
+UNITS = {"depth": "mm", "area": "% of the face", "position": "% of the face", "axis": "deg", "slide": "deg"}
+SCALE = {"depth": 1.0, "area": 100.0, "position": 100.0, "axis": 1.0, "slide": 1.0}
+TOP_K = 10
+MAX_TEMPERATURE = 100.0  # CLIP's clamp of exp(logit_scale)
+
+
+def distance(slot: str, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The physical distance of values ``a`` and ``b`` of ``slot`` (broadcast), in its unit."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if slot in PERIODS:
+        period = PERIODS[slot]
+        d = np.mod(a - b, period)
+        return np.minimum(d, period - d)
+    if slot == "position":
+        return SCALE[slot] * np.linalg.norm(a - b, axis=-1)
+    return SCALE[slot] * np.abs(a - b)
+
+
+def _expectation(slot: str, probs: np.ndarray, values: np.ndarray) -> np.ndarray:
+    if slot in PERIODS:
+        angle = np.deg2rad(values) * (360.0 / PERIODS[slot])
+        mean = np.arctan2(probs @ np.sin(angle), probs @ np.cos(angle))
+        return np.mod(np.rad2deg(mean) * (PERIODS[slot] / 360.0), PERIODS[slot])
+    return probs @ values
+
+
+def score_slot(slot: str, touch: np.ndarray, text: np.ndarray, values: np.ndarray, truth: np.ndarray, *,
+               temperature: float, k: int = TOP_K) -> dict:
+    """Zero-shot regression and retrieval of one slot from L2-normalised ``touch`` (N, D) and ``text``
+    (K, D) embeddings, the candidates' ``values`` (K,) or (K, 2) and the touches' ``truth``."""
+    touch, text = np.asarray(touch, np.float64), np.asarray(text, np.float64)
+    values, truth = np.asarray(values, np.float64), np.asarray(truth, np.float64)
+    if touch.ndim != 2 or text.ndim != 2 or touch.shape[1] != text.shape[1] or len(values) != len(text) or len(truth) != len(touch):
+        raise ValueError(f"score_slot({slot}): touch (N, D), text (K, D), values (K, ...) and truth (N, ...), got "
+                         f"{touch.shape}, {text.shape}, {values.shape}, {truth.shape}")
+    n = len(touch)
+    if n == 0:
+        return {"count": 0, "unit": UNITS[slot], "candidates": len(values)}
+    sim = touch @ text.T
+    logits = temperature * sim
+    probs = np.exp(logits - logits.max(axis=1, keepdims=True))
+    probs /= probs.sum(axis=1, keepdims=True)
+    argmax = values[np.argmax(sim, axis=1)]
+    expected = _expectation(slot, probs, values)
+    out = {"count": n, "unit": UNITS[slot], "candidates": len(values),
+           "argmax_error": float(distance(slot, argmax, truth).mean()),
+           "expected_error": float(distance(slot, expected, truth).mean())}
+    if slot in PERIODS:
+        out["spearman"] = None
+    elif slot == "position":
+        out["spearman"] = float(np.mean([stats.spearmanr(expected[:, j], truth[:, j]).statistic for j in range(2)]))
+    else:
+        out["spearman"] = float(stats.spearmanr(expected, truth).statistic)
+    # retrieval: queries inside the truth's range (every angle is), the k nearest touches of each
+    if slot in PERIODS:
+        inside = np.ones(len(values), bool)
+    else:
+        low, high = truth.min(axis=0), truth.max(axis=0)
+        inside = np.all((values >= low) & (values <= high), axis=-1) if values.ndim == 2 else (values >= low) & (values <= high)
+    k = min(k, n)
+    queries = np.flatnonzero(inside)
+    if queries.size:
+        top = np.argsort(-sim[:, queries].T, axis=1)[:, :k]  # (Q, k) touches
+        found = distance(slot, truth[top], values[queries][:, None])
+        chance = distance(slot, truth[None, :], values[queries][:, None])
+        out.update({f"retrieval_error@{k}": float(found.mean()), "retrieval_chance": float(chance.mean()), "queries": int(queries.size)})
+    return out
+
+
+def truths(batch_labels: dict[str, np.ndarray], image_size: Sequence[int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{slot: (truth, valid)}`` from label fields (as loader batches carry them)."""
+    h, w = (float(s) for s in image_size)
+    contact = np.asarray(batch_labels["position_valid"], bool)
+    position = np.asarray(batch_labels["position_px"], np.float64) / np.array([w, h])
+    return {
+        "depth": (np.asarray(batch_labels["depth"], np.float64), contact),
+        "area": (np.asarray(batch_labels["area"], np.float64), contact),
+        "position": (np.where(contact[:, None], position, 0.0), contact),
+        "axis": (np.nan_to_num(np.asarray(batch_labels["axis_deg"], np.float64)), contact & np.asarray(batch_labels["axis_valid"], bool)),
+        "slide": (np.nan_to_num(np.asarray(batch_labels["slide_deg"], np.float64)), contact & np.asarray(batch_labels["slide_valid"], bool)),
+    }
+
+
+def zero_shot_regression(model: FGCLTP, params, loader, tokenizer, style: str | None = None, *, k: int = TOP_K) -> dict:
+    """Every slot's zero-shot regression and retrieval over one pass of ``loader`` (module notes)."""
+    style = style or model.config.caption_style
+    fields = ("depth", "area", "position_px", "position_valid", "axis_deg", "axis_valid", "slide_deg", "slide_valid")
+    touch, kept = [], {f: [] for f in fields}
+    for batch in loader.epoch(0):
+        touch.append(zero_shot.embed_touches(model, params, batch))
+        for f in fields:
+            kept[f].append(np.asarray(batch[f]))
+    touch = np.concatenate(touch)
+    labels = {f: np.concatenate(v) for f, v in kept.items()}
+    temperature = float(min(np.exp(float(np.asarray(params["logit_scale"]))), MAX_TEMPERATURE))
+    out: dict = {"style": style, "temperature": temperature}
+    for slot, (truth, valid) in truths(labels, loader.image_size).items():
+        prompts, values = zero_shot.candidates(slot, style)
+        text = zero_shot.embed_texts(model, params, tokenizer, prompts)
+        out[slot] = score_slot(slot, touch[valid], text, values, truth[valid], temperature=temperature, k=k)
+    return out
