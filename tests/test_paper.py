@@ -238,9 +238,9 @@ def test_a_newly_selected_evaluator_is_added_to_a_finished_stage(paper, tmp_path
 
 def test_the_registry():
     assert registry.names()[:4] == ("probes", "regression", "zero_shot", "transfer")
-    assert [name for name in registry.names() if registry.get(name).needs.model] == ["zero_shot", "zero_shot_regression"]
+    assert [name for name in registry.names() if registry.get(name).needs.model] == ["zero_shot", "zero_shot_regression", "describe"]
     assert registry.get("transfer").variant is None and registry.get("probes").variant is None
-    assert [name for name in registry.names() if registry.get(name).needs.text] == ["zero_shot", "zero_shot_regression"]
+    assert [name for name in registry.names() if registry.get(name).needs.text] == ["zero_shot", "zero_shot_regression", "describe"]
     assert set(registry.get("transfer").needs.features) >= {("gelstereo2", "train"), ("dmtac", "test")}
 
     class Another(registry.Evaluator):
@@ -288,3 +288,16 @@ def test_rows_and_runs_of_the_extension_and_of_seeds():
     assert study.dataset_specs(dataclasses.replace(config, data_seed=5))["gelstereo2"].seed == 5  # apart from the pretraining seed
     assert [name for name, _ in study.stages(config, "touch_image")] == ["touch_image disp s3", "touch_image disp s4"]
     assert [e.name for e in study.stages(config, "touch_image")[0][1]] == ["probes", "regression", "transfer"]  # no text: no zero-shot
+
+
+def test_the_extra_evaluators_run_on_a_finished_study(paper, tmp_path, monkeypatch):
+    # fine probes, label efficiency and the slot-by-slot description scores, added to the finished stages
+    monkeypatch.setattr(study, "train", lambda *a, **k: pytest.fail("trained again"))
+    config = dataclasses.replace(copy_of(paper, tmp_path, "data", "eval", "runs"), evals=("fine_probes", "label_efficiency", "describe"))
+    results = study.run(config)
+    fgcltp, image2d = results["variants"]["fgcltp"], results["variants"]["image2d"]
+    assert fgcltp["fine_probes"]["depth"].get("classes", 16) == 16
+    assert set(fgcltp["label_efficiency"]) == {"0.01", "0.1"} and len(fgcltp["label_efficiency"]["0.1"]["draws"]) == 5
+    assert fgcltp["describe"]["style"] == "tokens" and image2d["describe"]["style"] == "words"
+    for stem in ("fine_probes", "label_efficiency", "describe"):
+        assert (config.out / "report" / f"{stem}.md").exists(), stem

@@ -176,3 +176,26 @@ def test_features_from_worker_processes_equal_in_process(run):
     assert got[0].keys() == got[1].keys() and len(got[0]["features"]) == 48
     for key in got[0]:
         np.testing.assert_array_equal(got[0][key], got[1][key], err_msg=key)
+
+
+def test_fair_zero_shot_and_description_scores(run):
+    from fgcltp_jax.eval.describe_scores import score_descriptions
+
+    config, model, params, loader = run
+    fair = zero_shot(model, params, loader, loader.tokenizer, fair=True)
+    assert [len(p) for p in fair["depth"]["prompts"]] == [5, 7, 10, 19] and len(fair["twist"]["prompts"][0]) == 1
+    plain = zero_shot(model, params, loader, loader.tokenizer)
+    assert fair["twist"]["accuracy"] == plain["twist"]["accuracy"]  # one prompt a class: the same task
+    scores = score_descriptions(model, params, loader, loader.tokenizer)
+    batches = list(loader.epoch(0))
+    contact = np.concatenate([b["position_valid"] for b in batches])
+    assert scores["count"] == contact.sum() > 0 and scores["style"] == "tokens"
+    # the depth class accuracy by hand, from the decoder's own slots
+    decoded = [s for b in batches if b["position_valid"].any()
+               for _, s in describe_touch(model, params, loader.tokenizer, {"points": b["points"][b["position_valid"]]})]
+    truth = np.concatenate([b["depth"] for b in batches])[contact]
+    by_hand = np.mean(labels.bin_index([s["depth"] for s in decoded], labels.DEPTH_CUTS_MM) == labels.bin_index(truth, labels.DEPTH_CUTS_MM))
+    assert scores["depth"]["accuracy"] == pytest.approx(by_hand)
+    assert scores["depth"]["error"] == pytest.approx(np.mean(np.abs(np.array([s["depth"] for s in decoded]) - truth)))
+    for slot in ("axis", "slide", "twist"):
+        assert 0 <= scores[slot]["presence"] <= 1

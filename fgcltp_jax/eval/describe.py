@@ -52,12 +52,6 @@ _CACHE: list[tuple[Any, Any, str, dict]] = []
 _CACHE_SIZE = 4
 
 
-def _region(u: float, v: float) -> int:
-    col = min(int(u * 3), 2)
-    row = min(int(v * 3), 2)
-    return row * 3 + col
-
-
 BASE: dict[str, Any] = {
     "depth": 0.8, "area": 0.04, "pos_x": 0.5, "pos_y": 0.5, "position": None, "axis": None, "slide": None,
     "twist": None, "shape": "irregular", "texture": None,
@@ -68,7 +62,7 @@ def record(slots: dict[str, Any]) -> language.LabelRecord:
     """The ``LabelRecord`` of decoded slot values (``IMAGE_SIZE`` pixels)."""
     h, w = IMAGE_SIZE
     u, v = float(slots["pos_x"]), float(slots["pos_y"])
-    region = labels.REGION_CLASSES.index(slots["position"]) if slots.get("position") else _region(u, v)
+    region = labels.REGION_CLASSES.index(slots["position"]) if slots.get("position") else int(labels.region_index(u, v))
     twist = slots["twist"]
     tex = slots["texture"]
     return language.LabelRecord(
@@ -155,7 +149,7 @@ def decode(embedding: np.ndarray, bank: dict, style: str) -> tuple[str, dict]:
         r = labels.REGION_CLASSES.index(slots["position"])
         slots["pos_x"], slots["pos_y"] = (0.15, 0.5, 0.85)[r % 3], (0.15, 0.5, 0.85)[r // 3]
     else:
-        slots["position"] = labels.REGION_CLASSES[_region(slots["pos_x"], slots["pos_y"])]
+        slots["position"] = labels.REGION_CLASSES[int(labels.region_index(slots["pos_x"], slots["pos_y"]))]
     text = sentence(slots, style)
     slots["scores"] = scores
     return text, slots

@@ -1,7 +1,7 @@
 """The built-in evaluators (registered in ``fgcltp_jax.eval``): linear probes (Fig. 5), MLP regression
 (Table II; and a ridge readout beside it), zero-shot classification from prompts, zero-shot regression and
-text-to-touch retrieval, cross-sensor transfer (Table III), and readouts on a share of the labels, each of
-every variant's encoder.
+text-to-touch retrieval, cross-sensor transfer (Table III), readouts on a share of the labels, probes on
+finer bins and touch-to-text decoding scored slot by slot, each of every variant's encoder.
 
 The dataset names are those of the paper's data stage (``eval.study.dataset_specs``): ``gelstereo2``
 (the source every variant trains on), ``gelstereo2_proxy`` (its real-proxy twin) and ``dmtac``.
@@ -16,6 +16,8 @@ import numpy as np
 
 from fgcltp_jax.eval import Column, Evaluator, Inputs, Needs, Table, at, register, report
 from fgcltp_jax.eval import probes as probes_lib
+from fgcltp_jax.eval import describe_scores as describe_scores_lib
+from fgcltp_jax.eval import fine_probes as fine_probes_lib
 from fgcltp_jax.eval import label_efficiency as label_efficiency_lib
 from fgcltp_jax.eval import regression as regression_lib
 from fgcltp_jax.eval import zero_shot as zero_shot_lib
@@ -204,3 +206,39 @@ class ZeroShotRegression(Evaluator):
                             "value the captions can write, and Spearman's rho", ("method",), regression, _by_variant(results)),
                 Table.build("text_to_touch", f"Text-to-touch retrieval: error of the top {k} touches of a one-value caption, and of "
                             "random touches", ("method",), retrieval, _by_variant(results))]
+
+
+@register
+class FineProbes(Evaluator):
+    """Linear probes on finer bins than the paper's (0.25 mm depth, area deciles, a 5 x 5 grid, 15-degree
+    sectors), with the predicted bin's error in physical units (``eval.fine_probes``)."""
+
+    name = "fine_probes"
+    needs = Needs(features=_SOURCE_SPLITS)
+
+    def run(self, inputs: Inputs) -> dict:
+        return fine_probes_lib.fine_probes(inputs.features[SOURCE, "train"], inputs.features[SOURCE, "test"], seed=inputs.seed)
+
+    def tables(self, results):
+        units = {t: zero_shot_regression_lib.UNITS[t] for t in fine_probes_lib.FINE_TASKS}
+        columns = [c for t in fine_probes_lib.FINE_TASKS for c in (at(f"{t} acc", t, "accuracy"), at(f"{t} error ({units[t]})", t, "error"))]
+        return [Table.build("fine_probes", "Linear probes on fine bins: accuracy and the predicted bin's error", ("method",), columns, _by_variant(results))]
+
+
+@register
+class Describe(Evaluator):
+    """The touch-to-text decoder over the whole test split, slot by slot (``eval.describe_scores``)."""
+
+    name = "describe"
+    needs = Needs(model=True, text=True)
+
+    def run(self, inputs: Inputs) -> dict:
+        return describe_scores_lib.score_descriptions(inputs.model, inputs.params, inputs.loader(SOURCE, "test"), inputs.tokenizer,
+                                                      inputs.caption_style)
+
+    def tables(self, results):
+        columns = [at(f"{s} acc", s, "accuracy") for s in describe_scores_lib.CLASS_SLOTS]
+        columns += [at(f"{s} stated", s, "presence") for s in describe_scores_lib.PRESENCE_SLOTS]
+        columns += [at("depth error (mm)", "depth", "error"), at("position error (% of the face)", "position", "error")]
+        return [Table.build("describe", "Touch to text, decoded slot by slot over the test split: class accuracy, whether "
+                            "a motion clause is stated when the touch has it, and errors", ("method",), columns, _by_variant(results))]

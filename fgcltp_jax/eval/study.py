@@ -44,7 +44,7 @@ class PaperConfig:
     regression factorial's other cells and two controls)."""
     evals: tuple[str, ...] = EVALS
     """The evaluations, by name from ``fgcltp_jax.eval``'s registry (probes, regression, zero_shot,
-    zero_shot_regression, transfer, label_efficiency)."""
+    zero_shot_regression, transfer, label_efficiency, fine_probes, describe)."""
     pretrain: PretrainConfig = dataclasses.replace(PRETRAIN_PRESETS["cpu-small"], epochs=1, log_every=10, checkpoint_every=100)
     """The pretraining of every variant (its data and workdir are set per run)."""
     eval_batch: int = 64
@@ -75,7 +75,7 @@ PAPER_PRESETS = {
         target_samples=20_000,
         touches_per_shard=512,
         variants=VARIANTS,
-        evals=(*EVALS, "label_efficiency"),
+        evals=(*EVALS, "label_efficiency", "fine_probes", "describe"),
         pretrain=PRETRAIN_PRESETS["gpu-full"],
         eval_batch=512,
     ),
