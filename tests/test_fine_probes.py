@@ -18,7 +18,7 @@ def test_fine_bins_are_the_documented_ones():
     area, valid, _ = classes["area"]
     counts = np.bincount(area[valid], minlength=10)
     assert counts.size == 10 and counts.min() >= 0.08 * valid.sum()  # deciles: about a tenth each
-    position, valid, uv = classes["position"]
+    position, valid, _ = classes["position"]
     u, v = sample["position_px"][valid].T / np.array(IMAGE[::-1])[:, None]
     np.testing.assert_array_equal(position[valid], np.minimum((v * 5).astype(int), 4) * 5 + np.minimum((u * 5).astype(int), 4))
     slide, valid, _ = classes["slide"]

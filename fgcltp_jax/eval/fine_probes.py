@@ -49,7 +49,7 @@ def _values(sample: Mapping[str, np.ndarray]) -> dict[str, tuple[np.ndarray, np.
 
 
 def _sector(angle: np.ndarray, period: float) -> np.ndarray:
-    count = int(round(period / SECTOR_DEG))
+    count = round(period / SECTOR_DEG)
     return np.floor(np.mod(angle + SECTOR_DEG / 2, period) / SECTOR_DEG).astype(np.int64) % count
 
 
