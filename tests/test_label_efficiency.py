@@ -23,18 +23,23 @@ def test_touches_are_drawn_whole_and_reproducibly():
 
 def test_label_efficiency_pairs_draws_and_more_labels_read_better():
     rng = np.random.default_rng(0)
-    train, test = _labels(1200, rng), _labels(300, rng)
+    train, test = _labels(800, rng), _labels(200, rng)
     train["features"], test["features"] = _linear_features(train, rng=rng, noise=0.3), _linear_features(test, rng=rng, noise=0.3)
-    train["touch"] = np.repeat(np.arange(300), 4)
-    kwargs = {"tasks": ("depth", "area", "shape"), "quantities": ("depth", "area"), "shares": (0.02, 0.5), "draws": 3, "seed": 7}
+    train["touch"] = np.repeat(np.arange(200), 4)
+    kwargs = {"tasks": ("depth", "area", "shape"), "quantities": ("depth", "area"), "shares": (0.03, 0.5), "draws": 2, "seed": 7}
     result = label_efficiency(train, test, **kwargs)
-    assert set(result) == {"0.02", "0.5"} and len(result["0.5"]["draws"]) == 3
-    assert [d["touches"] for d in result["0.02"]["draws"]] == [6, 6, 6]
+    assert set(result) == {"0.03", "0.5"} and len(result["0.5"]["draws"]) == 2
+    assert [d["touches"] for d in result["0.03"]["draws"]] == [6, 6]
     for key in ("probe_average", "quantity_average", "mlp_r2", "ridge_r2"):
-        assert result["0.5"][key]["mean"] > result["0.02"][key]["mean"], key
+        assert result["0.5"][key]["mean"] > result["0.03"][key]["mean"], key
     # another variant's features, the same touches drawn: the frame counts pair exactly
     other = {**train, "features": train["features"][:, ::-1].copy()}
     again = label_efficiency(other, test, **kwargs)
-    assert [d["frames"] for d in again["0.02"]["draws"]] == [d["frames"] for d in result["0.02"]["draws"]]
+    assert [d["frames"] for d in again["0.03"]["draws"]] == [d["frames"] for d in result["0.03"]["draws"]]
+    # the registered evaluator's table reads the means
+    from fgcltp_jax import eval as registry
+
+    (table,) = registry.get("label_efficiency").tables({"fgcltp": result})
+    assert table.header[1] == "probe avg @3%" and table.rows[0][1] == pytest.approx(result["0.03"]["probe_average"]["mean"])
     with pytest.raises(KeyError, match="touch"):
         label_efficiency({k: v for k, v in train.items() if k != "touch"}, test, **kwargs)

@@ -87,7 +87,8 @@ def test_the_tables_show_the_results(paper):
     table2 = csv_rows(report / "table2_regression.csv")
     for variant, result in paper.results["variants"].items():
         probes = result["probes"]
-        expected = [probes[t].get("accuracy") for t in PROBE_TASKS] + [probes["average"]["accuracy"]]
+        quantities = [probes[t]["accuracy"] for t in ("depth", "area", "position", "slide", "twist") if probes[t].get("accuracy") is not None]
+        expected = [probes[t].get("accuracy") for t in PROBE_TASKS] + [probes["average"]["accuracy"], float(np.mean(quantities))]
         assert fig5[variant] == ["" if v is None else str(round(v, 6)) for v in expected]
         assert float(table2[variant][-3]) == pytest.approx(result["regression"]["macro"]["mae"], abs=1e-6)
     header = csv_table(report / "table2_regression.csv")[0]
@@ -291,13 +292,13 @@ def test_rows_and_runs_of_the_extension_and_of_seeds():
 
 
 def test_the_extra_evaluators_run_on_a_finished_study(paper, tmp_path, monkeypatch):
-    # fine probes, label efficiency and the slot-by-slot description scores, added to the finished stages
+    # fine probes and the slot-by-slot description scores, added to the finished stages (label
+    # efficiency: its own test)
     monkeypatch.setattr(study, "train", lambda *a, **k: pytest.fail("trained again"))
-    config = dataclasses.replace(copy_of(paper, tmp_path, "data", "eval", "runs"), evals=("fine_probes", "label_efficiency", "describe"))
+    config = dataclasses.replace(copy_of(paper, tmp_path, "data", "eval", "runs"), evals=("fine_probes", "describe"))
     results = study.run(config)
     fgcltp, image2d = results["variants"]["fgcltp"], results["variants"]["image2d"]
     assert fgcltp["fine_probes"]["depth"].get("classes", 16) == 16
-    assert set(fgcltp["label_efficiency"]) == {"0.01", "0.1"} and len(fgcltp["label_efficiency"]["0.1"]["draws"]) == 5
     assert fgcltp["describe"]["style"] == "tokens" and image2d["describe"]["style"] == "words"
-    for stem in ("fine_probes", "label_efficiency", "describe"):
+    for stem in ("fine_probes", "describe"):
         assert (config.out / "report" / f"{stem}.md").exists(), stem

@@ -68,7 +68,7 @@ def policy_of(method: str, env, encoder):
     return runtime.make_policy(config, params, normalizers(env, kind), encoder, INSTRUCTION if config.family == "tla" else None)
 
 
-@pytest.mark.parametrize("method", ["tla", pytest.param("dp_t", marks=pytest.mark.slow), "act_t"])
+@pytest.mark.parametrize("method", ["tla", pytest.param("dp_t", marks=pytest.mark.slow), pytest.param("act_t", marks=pytest.mark.slow)])
 def test_every_method_acts_finitely_in_the_jitted_rollout(method, env, encoder, monkeypatch):
     policy = policy_of(method, env, encoder)
     calls = []

@@ -38,8 +38,17 @@ def average_accuracy(result: Mapping):
     return avg.get("accuracy") if isinstance(avg, Mapping) else avg
 
 
-ACCURACY = (*(at(task, task, "accuracy") for task in PROBE_TASKS), Column("average", average_accuracy))
-"""An accuracy table's columns: one per probe task, then the mean over the evaluated tasks."""
+def quantity_accuracy(result: Mapping):
+    """The mean accuracy over the quantity tasks a result scored (NaN-free; None where it scored none)."""
+    values = [result[t].get("accuracy") for t in QUANTITY_TASKS if isinstance(result.get(t), Mapping)]
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(values)) if values else None
+
+
+ACCURACY = (*(at(task, task, "accuracy") for task in PROBE_TASKS), Column("average", average_accuracy),
+            Column("quantity average", quantity_accuracy))
+"""An accuracy table's columns: one per probe task, the mean over the evaluated tasks, and the mean over
+the five quantity tasks alone (shape and texture, near chance, weigh on the first)."""
 _METRICS = (("MAE", "mae"), ("RMSE", "rmse"), ("R2", "r2"))
 REGRESSION = (
     *(at(f"{q} {label}", q, key) for q in regression_lib.QUANTITIES for label, key in _METRICS),
