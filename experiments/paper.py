@@ -6,7 +6,9 @@ Stages, each written to OUT and reused when run again (delete a stage's output t
 whose evaluation JSON files are in ``OUT/eval`` is not trained again, so a run can move machines with
 the data stage and that folder alone):
 1. data: a gelstereo2 dataset (the source), its real-proxy twin (the same touches, perturbed
-   observations) and a dmtac dataset (another sensor, never seen in training);
+   observations) and a dmtac dataset (another sensor, never seen in training); split by touch as the
+   paper's, or with ``--split-by-object`` whole objects held out for the test splits (run it into its
+   own ``--out``);
 2. pretraining of the variants on the source (``--variants``; ``cpu-small``: fgcltp, fgcltp_notoken,
    cltp and image2d; ``gpu-full``: those, the other cells of the captions x regression factorial and
    the touch-image and random-init controls, ``models.fgcltp.VARIANTS``), the point towers on xyz

@@ -19,6 +19,7 @@ from pathlib import Path
 from fgcltp_jax.cli import parse_with_presets
 from fgcltp_jax.eval import Table, study
 from fgcltp_jax.eval.evaluators import ACCURACY, PROBE_TASKS
+from fgcltp_jax.train.seeds import recorded_seeds
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,7 +46,10 @@ def paper_run(config: AblationConfig) -> study.PaperConfig:
     if config.paper_preset not in study.PAPER_PRESETS:
         raise ValueError(f"unknown paper preset {config.paper_preset!r}: one of {sorted(study.PAPER_PRESETS)}")
     run = study.PAPER_PRESETS[config.paper_preset]
-    return run if config.paper_out is None else dataclasses.replace(run, out=Path(config.paper_out))
+    run = run if config.paper_out is None else dataclasses.replace(run, out=Path(config.paper_out))
+    seeds = recorded_seeds(run.out / "runs" / config.variant)
+    # a study of several seeds: the encoder of its first seed
+    return run if seeds is None else dataclasses.replace(run, seed=seeds[0], seeds=len(seeds))
 
 
 def ablation_table(config: AblationConfig, run: study.PaperConfig, out: Path) -> dict:

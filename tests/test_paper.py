@@ -287,6 +287,8 @@ def test_rows_and_runs_of_the_extension_and_of_seeds():
     plain = study.run_config(study.PAPER_PRESETS["cpu-small"], "cltp", study.Path("data"))
     assert plain.workdir.endswith("runs/cltp") and not plain.model.displacement_channels
     assert study.dataset_specs(dataclasses.replace(config, data_seed=5))["gelstereo2"].seed == 5  # apart from the pretraining seed
+    assert all(spec.split_by_object for spec in study.dataset_specs(dataclasses.replace(config, split_by_object=True)).values())
+    assert not any(spec.split_by_object for spec in study.dataset_specs(config).values())
     assert [name for name, _ in study.stages(config, "touch_image")] == ["touch_image disp s3", "touch_image disp s4"]
     assert [e.name for e in study.stages(config, "touch_image")[0][1]] == ["probes", "regression", "transfer"]  # no text: no zero-shot
 

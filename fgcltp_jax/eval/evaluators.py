@@ -85,7 +85,7 @@ class Probes(Evaluator):
             for task in ("shape", "depth"):
                 if "confusion" in result.get(task, {}):
                     report.plot_confusion(np.asarray(result[task]["confusion"]), result[task]["classes"],
-                                          out / f"confusion_{variant}_{task}.png", f"{variant}: {task}")
+                                          out / f"confusion_{variant.replace(' ', '_')}_{task}.png", f"{variant}: {task}")
 
 
 @register
@@ -112,7 +112,7 @@ class Regression(Evaluator):
             pairs = {q: (np.ravel(result[q]["truth"]), np.ravel(result[q]["prediction"]))
                      for q in ("depth", "area") if result.get(q, {}).get("n", 0)}
             if pairs:
-                report.plot_scatter(pairs, out / f"regression_{variant}.png", f"{variant}: regression (normalised targets)")
+                report.plot_scatter(pairs, out / f"regression_{variant.replace(' ', '_')}.png", f"{variant}: regression (normalised targets)")
 
 
 @register

@@ -54,6 +54,9 @@ class PaperConfig:
     (529 x 3), the default."""
     data_seed: int = 0
     """The seed of the three datasets, apart from the pretraining seeds: paired seeds train on one data."""
+    split_by_object: bool = False
+    """Hold out whole objects for the test splits (``GeneratorConfig.split_by_object``) instead of the
+    paper's split by touch: a test of objects never touched in training. Run it into its own ``--out``."""
     seed: int = 0
     seeds: int = 1
     """Pretraining seeds of every variant (seed, seed + 1, ...), trained as one program (``train.seeds``);
@@ -84,10 +87,11 @@ PAPER_PRESETS = {
 
 def dataset_specs(config: PaperConfig) -> dict[str, GeneratorConfig]:
     """The three datasets of the data stage, by name (their folders are ``OUT/data/<name>``)."""
+    common = {"touches_per_shard": config.touches_per_shard, "split_by_object": config.split_by_object}
     return {
-        "gelstereo2": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.data_seed),
-        "gelstereo2_proxy": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, touches_per_shard=config.touches_per_shard, seed=config.data_seed, real_proxy=True),
-        "dmtac": GeneratorConfig(profile="dmtac", num_samples=config.target_samples, touches_per_shard=config.touches_per_shard, seed=config.data_seed + 1),
+        "gelstereo2": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, seed=config.data_seed, **common),
+        "gelstereo2_proxy": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, seed=config.data_seed, real_proxy=True, **common),
+        "dmtac": GeneratorConfig(profile="dmtac", num_samples=config.target_samples, seed=config.data_seed + 1, **common),
     }
 
 
@@ -104,7 +108,8 @@ def identity(config: PaperConfig) -> dict:
     run = dataclasses.asdict(run_config(config, "fgcltp", Path()))
     run["model"].pop("variant")
     return json.loads(json.dumps({
-        "generator_version": GENERATOR_VERSION, "data_seed": config.data_seed, "source_samples": config.source_samples,
+        "generator_version": GENERATOR_VERSION, "data_seed": config.data_seed, "split_by_object": config.split_by_object,
+        "source_samples": config.source_samples,
         "target_samples": config.target_samples, "touches_per_shard": config.touches_per_shard,
         "pretrain": {k: run[k] for k in _RESULT_FIELDS},
     }, default=str))
