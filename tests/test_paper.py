@@ -293,6 +293,7 @@ def test_rows_and_runs_of_the_extension_and_of_seeds():
     assert [e.name for e in study.stages(config, "touch_image")[0][1]] == ["probes", "regression", "transfer"]  # no text: no zero-shot
 
 
+@pytest.mark.slow  # the evaluators' own tests cover them in the default run
 def test_the_extra_evaluators_run_on_a_finished_study(paper, tmp_path, monkeypatch):
     # fine probes and the slot-by-slot description scores, added to the finished stages (label
     # efficiency: its own test)
