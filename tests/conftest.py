@@ -48,7 +48,12 @@ def pretrain_data(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def _session_compilation_cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("jax_cache")
+    """One cache folder for the whole run, shared by the xdist workers (their temporary folders are
+    siblings), so a program one worker compiled is read back by the other."""
+    base = tmp_path_factory.getbasetemp()
+    path = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "jax_cache_shared"
+    path.mkdir(exist_ok=True)
+    return path
 
 
 @pytest.fixture(autouse=True)
@@ -66,6 +71,7 @@ def _compilation_cache(_session_compilation_cache):
     def use_session_cache():
         if jax.config.jax_compilation_cache_dir != str(_session_compilation_cache):
             compilation_cache.enable(_session_compilation_cache)
+            jax.config.update("jax_compilation_cache_max_size", 1 << 34)  # a size bound turns on the file lock: two workers share it
             jax_cache.reset_cache()
 
     use_session_cache()

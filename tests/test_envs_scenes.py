@@ -59,6 +59,7 @@ def test_nan_action_holds_and_exploded_state_is_caught(insert_env, insert_step):
     assert np.isfinite(np.asarray(after.obs["tactile_markers"])).all()
 
 
+@pytest.mark.slow  # two 110-step rollout compiles; the experts' success over 1,024 seeds is in docs/results.md
 def test_insert_expert_succeeds_and_needs_the_in_hand_offset(insert_env):
     seeds = range(6)
     expert = experts.expert_for(insert_env.task)

@@ -2,7 +2,7 @@
 
     sensor -> text -> objects -> data, models, envs -> train -> eval -> policy -> scripts
 
-(``io_utils`` and ``cli`` sit under everything.) Scripts (``experiments``, ``data_tools``,
+(``io_utils``, ``cli`` and ``shapes`` sit under everything.) Scripts (``experiments``, ``data_tools``,
 ``benchmarks``) may import the package and their own helper modules, never another script.
 """
 
@@ -16,7 +16,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = "fgcltp_jax"
 RANKS = {
-    "io_utils": 0, "cli": 0,
+    "io_utils": 0, "cli": 0, "shapes": 0,
     "sensor": 1,
     "text": 2,
     "objects": 3,

@@ -38,8 +38,9 @@ def tiny_paper(out) -> study.PaperConfig:
         max_steps=6,
         progress=False,
     )
+    # compilation_cache off: the study compiles through the tests' session cache (conftest), not its own folder
     return dataclasses.replace(base, out=out, source_samples=96, target_samples=192, touches_per_shard=8,
-                               variants=("fgcltp", "image2d"), pretrain=pretrain, eval_batch=32)
+                               variants=("fgcltp", "image2d"), pretrain=pretrain, eval_batch=32, compilation_cache=False)
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +80,21 @@ def test_every_stage_writes_its_tables_plots_and_results(paper):
     assert set(paper.results["variants"]["fgcltp"]) == {"probes", "regression", "zero_shot", "zero_shot_regression", "transfer", "seconds"}
     assert json.dumps(paper.returned, sort_keys=True) == json.dumps(paper.results, sort_keys=True)
     assert "Table III" in paper.printed and "decoded:" in paper.printed
+
+
+def test_the_probes_difference_has_a_bootstrap_interval_over_test_touches(paper):
+    """One seed a variant still gets the test-set interval of its difference from fgcltp, in a table,
+    a plot and results.json; the difference on the whole test split is the tables' own."""
+    report = paper.config.out / "report"
+    assert (report / "fig5_classification_bootstrap_vs_fgcltp.md").is_file() and (report / "fig5_classification_bootstrap_vs_fgcltp.png").is_file()
+    got = paper.results["intervals"]["probes"]["image2d"]
+    probes = {v: paper.results["variants"][v]["probes"] for v in ("fgcltp", "image2d")}
+    for task in ("depth", "average"):
+        acc = lambda v: probes[v][task]["accuracy"]  # noqa: E731
+        assert got[task]["mean"] == pytest.approx(acc("image2d") - acc("fgcltp"))
+        assert got[task]["low"] <= got[task]["mean"] <= got[task]["high"]
+    touches = probes["fgcltp"]["depth"]["by_touch"]
+    assert sum(touches["count"]) == probes["fgcltp"]["depth"]["num_test"] and len(touches["touch"]) < sum(touches["count"])
 
 
 def test_the_tables_show_the_results(paper):
@@ -262,6 +278,7 @@ def test_seeds_train_as_one_program_and_report_a_row_each(paper, tmp_path, capsy
     assert a != b  # two encoders, not one evaluated twice
     table = csv_table(config.out / "report" / "fig5_classification.csv")
     assert "fgcltp s0" in str(table) and "fgcltp s1" in str(table)
+    assert (config.out / "report" / "fig5_classification_seeds.png").is_file()  # the mean and its sd over seeds, plotted
     capsys.readouterr()
     study.run(config)  # a rerun trains and evaluates nothing again
     out = capsys.readouterr().out

@@ -66,7 +66,7 @@ def dp():
     models = {}
     for use_touch in (False, True):
         model = DiffusionPolicy(dataclasses.replace(DP_TINY, use_touch=use_touch))
-        models[use_touch] = (model, model.init(_key(0), *batch))
+        models[use_touch] = (model, jax.jit(model.init)(_key(0), *batch))  # jitted: one compile, not one per op
     return models, batch
 
 
@@ -77,7 +77,7 @@ def act():
     models = {}
     for use_touch in (False, True):
         model = ACT(dataclasses.replace(ACT_TINY, use_touch=use_touch))
-        models[use_touch] = (model, model.init(_key(1), obs))  # no actions
+        models[use_touch] = (model, jax.jit(model.init)(_key(1), obs))  # no actions; jitted: one compile
     return models, (obs, actions)
 
 

@@ -39,31 +39,41 @@ def env():
 def encoder():
     config = ModelConfig(variant="fgcltp", point_preset="tiny", displacement_channels=True)
     points = jnp.zeros((1, 529, 6))
-    params = FGCLTP(config).init(jax.random.PRNGKey(0), {"points": points}, method=FGCLTP.encode)["params"]
+    params = jax.jit(lambda k: FGCLTP(config).init(k, {"points": points}, method=FGCLTP.encode)["params"])(jax.random.PRNGKey(0))
     return TouchEncoder.from_params(params, config)
 
 
+_START: dict[int, np.ndarray] = {}
+
+
 def normalizers(env, kind: str) -> dict:
-    """Normalisers around the scene's start pose, so that random networks act near the hand."""
+    """Normalisers around the scene's start pose, so that random networks act near the hand (the
+    reset jitted once: run op by op, MJX's forward pass compiles over a thousand small programs)."""
     rng = np.random.default_rng(0)
-    start = np.asarray(env.reset(jax.random.key(0)).action)
+    if id(env) not in _START:
+        _START[id(env)] = np.asarray(jax.jit(env.reset)(jax.random.key(0)).action)
+    start = _START[id(env)]
     rows = start + rng.normal(0, 0.01, (64, 10))
     rows[:, 9] = 1.0  # the grip never moves: a constant dim
     return {"action": fit(rows, kind), "proprio": fit(rows, kind)}
 
 
-def policy_of(method: str, env, encoder):
+def policy_of(method: str, env, encoder, *, abstract: bool = False):
+    """A policy of ``method`` with random weights (``abstract``: their shapes alone, nothing compiled)."""
     config = ptrain.preset(method, size="cpu-small", tla=TLAConfig.tiny(touch_dim=128, vocab_size=64, instruction_length=8, horizon=16))
     net = config.model_config(encoder.dim)
     key = jax.random.PRNGKey(1)
     frame = {"image": jnp.zeros((1, 16, 16)), "proprio": jnp.zeros((1, 10)), "touch": jnp.zeros((1, 2, encoder.dim))}
-    if config.family == "tla":
-        params = TLA(net).init_params(key)
-    elif config.family == "dp":
-        window = jax.tree.map(lambda x: jnp.stack([x, x], 1), frame)
-        params = DiffusionPolicy(net).init(key, window, jnp.zeros((1, net.horizon, 10)), jnp.zeros(1, jnp.int32))["params"]
-    else:
-        params = ACT(net).init(key, frame)["params"]
+
+    def init(key):
+        if config.family == "tla":
+            return TLA(net).init_params(key)
+        if config.family == "dp":
+            window = jax.tree.map(lambda x: jnp.stack([x, x], 1), frame)
+            return DiffusionPolicy(net).init(key, window, jnp.zeros((1, net.horizon, 10)), jnp.zeros(1, jnp.int32))["params"]
+        return ACT(net).init(key, frame)["params"]
+
+    params = jax.eval_shape(init, key) if abstract else jax.jit(init)(key)  # one compile, not one per op
     kind = NORMALIZER_KIND[method]
     return runtime.make_policy(config, params, normalizers(env, kind), encoder, INSTRUCTION if config.family == "tla" else None)
 
@@ -128,7 +138,7 @@ def test_nan_observations_hold_the_action_and_flag_the_episode(env, encoder):
 
 
 def test_a_policy_refuses_a_missing_encoder_or_one_of_another_width(env, encoder):
-    policy = policy_of("dp_t", env, encoder)
+    policy = policy_of("dp_t", env, encoder, abstract=True)  # the checks read shapes alone
     assert runtime.touch_width(policy.params) == encoder.dim == 128
     config = ptrain.preset("dp_t", size="cpu-small")
     norms = normalizers(env, "minmax")

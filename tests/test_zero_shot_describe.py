@@ -16,9 +16,9 @@ from fgcltp_jax.data import generate as gen
 from fgcltp_jax.data.touches import TouchConfig
 from fgcltp_jax.eval import describe as describe_mod
 from fgcltp_jax.eval.describe import describe_touch
-from fgcltp_jax.eval.features import eval_loader
+from fgcltp_jax.eval.features import eval_loader, extract
 from fgcltp_jax.train import restore
-from fgcltp_jax.eval.zero_shot import TASKS, prompts, zero_shot
+from fgcltp_jax.eval.zero_shot import TASKS, embed_touches, prompts, touch_embeddings, zero_shot
 from fgcltp_jax.text.tokenizer import TextTokenizer, check_numeric_tokens
 from fgcltp_jax.train.loop import train
 from tests.conftest import tiny_config
@@ -41,9 +41,15 @@ def run(tmp_path_factory):
     return config, model, params, loader
 
 
-def test_zero_shot_accuracies_and_class_counts(run):
+@pytest.fixture(scope="module")
+def split(run):
+    config, model, params, _ = run
+    return extract(model, params, eval_loader(config, config.data, "all", batch_size=16))
+
+
+def test_zero_shot_accuracies_and_class_counts(run, split):
     config, model, params, loader = run
-    result = zero_shot(model, params, loader, loader.tokenizer)
+    result = zero_shot(model, params, split, loader.tokenizer)
     assert set(TASKS) <= set(result)
     expected = {"depth": 4, "area": 4, "position": 9, "slide": 8, "twist": 2, "shape": len(labels.SHAPE_CLASSES),
                 "texture": len(vocab.TEXTURE_CLASSES), "object": len(vocab.SHAPE_CLASSES)}
@@ -167,10 +173,6 @@ def test_describe_cli(run):
 def test_features_from_worker_processes_equal_in_process(run):
     """Eval loaders build batches in the run's loader workers: the same features and labels, in order,
     the last partial batch included (48 samples in batches of 20)."""
-    import dataclasses
-
-    from fgcltp_jax.eval.features import extract
-
     config, model, params, _ = run
     got = [extract(model, params, eval_loader(dataclasses.replace(config, loader_workers=w), config.data, "all", batch_size=20)) for w in (0, 2)]
     assert got[0].keys() == got[1].keys() and len(got[0]["features"]) == 48
@@ -178,15 +180,29 @@ def test_features_from_worker_processes_equal_in_process(run):
         np.testing.assert_array_equal(got[0][key], got[1][key], err_msg=key)
 
 
-def test_fair_zero_shot_and_description_scores(run):
+def test_touch_embeddings_from_features_equal_the_towers_own(run, split):
+    """The text evaluators project the probes' features instead of running the tower again: the same
+    embeddings as the tower's own forward pass, batch by batch."""
+    config, model, params, loader = run
+    got = touch_embeddings(model, params, split)
+    own = np.concatenate([embed_touches(model, params, b) for b in loader.epoch(0)])
+    np.testing.assert_allclose(got, own, atol=1e-5)
+    with pytest.raises(ValueError, match="non-finite"):
+        touch_embeddings(model, params, {"features": np.full_like(split["features"], np.nan)})
+
+
+def test_fair_zero_shot_and_description_scores(run, split):
     from fgcltp_jax.eval.describe_scores import score_descriptions
+    from fgcltp_jax.eval.zero_shot import FAIR_FORMS
 
     config, model, params, loader = run
-    fair = zero_shot(model, params, loader, loader.tokenizer, fair=True)
-    assert [len(p) for p in fair["depth"]["prompts"]] == [5, 7, 10, 19] and len(fair["twist"]["prompts"][0]) == 1
-    plain = zero_shot(model, params, loader, loader.tokenizer)
-    assert fair["twist"]["accuracy"] == plain["twist"]["accuracy"]  # one prompt a class: the same task
-    scores = score_descriptions(model, params, loader, loader.tokenizer)
+    fair = zero_shot(model, params, split, loader.tokenizer, fair=True)
+    assert [len(p) for p in fair["depth"]["prompts"]] == [FAIR_FORMS * n for n in (5, 7, 10, 19)]
+    assert len(fair["twist"]["prompts"][0]) == FAIR_FORMS
+    plain = zero_shot(model, params, split, loader.tokenizer)
+    one_form = zero_shot(model, params, split, loader.tokenizer, fair=True, forms=1)
+    assert one_form["twist"]["accuracy"] == plain["twist"]["accuracy"]  # one prompt a class: the same task
+    scores = score_descriptions(model, params, split, loader.tokenizer, loader.image_size)
     batches = list(loader.epoch(0))
     contact = np.concatenate([b["position_valid"] for b in batches])
     assert scores["count"] == contact.sum() > 0 and scores["style"] == "tokens"

@@ -59,9 +59,26 @@ def test_truths_normalise_position_and_mask_invalid_angles():
 
 
 def test_fair_prompt_sets_hold_every_value_of_a_class_bin():
-    sets = prompt_sets("tokens")
+    sets = prompt_sets("tokens", forms=1)
     depth = sets["depth"]  # light < 0.5 <= shallow < 1.2 <= moderate < 2.2 <= deep
     assert [len(g) for g in depth] == [5, 7, 10, 19] and depth[1][0] == "An object, pressed <depth_0.5>."
     assert sum(len(g) for g in sets["position"]) == 441 and sum(len(g) for g in sets["slide"]) == 72
-    assert all(len(g) == 1 for g in sets["twist"]) and all(len(g) == 1 for g in prompt_sets("words")["depth"])
+    assert all(len(g) == 1 for g in sets["twist"]) and all(len(g) == 1 for g in prompt_sets("words", forms=1)["depth"])
     assert "An object sliding towards <slide_20>." in sets["slide"][0] and "An object sliding towards <slide_25>." in sets["slide"][1]
+    with pytest.raises(ValueError, match="forms"):
+        prompt_sets("tokens", forms=0)
+
+
+@pytest.mark.parametrize("style", ["tokens", "numbers", "words"])
+def test_fair_prompt_sets_cross_every_value_with_the_sentence_forms(style):
+    """Each value of a class in each of the first few forms of the grammar: distinct sentences, the
+    base clause first, the class's own value in every one, several voices."""
+    one, four = prompt_sets(style, forms=1), prompt_sets(style, forms=4)
+    for task in one:
+        for single, crossed in zip(one[task], four[task]):
+            assert len(crossed) == 4 * len(single) == len(set(crossed)), task
+            assert crossed[::4] == single  # every value's base clause leads its forms
+    deep = four["depth"][3]
+    assert any(p.startswith("The sensor") for p in deep) and any(" is pressed " in p for p in deep)
+    phrase = "<depth_3.0>" if style == "tokens" else ("3.0 mm" if style == "numbers" else "deeply")
+    assert sum(phrase in p for p in deep) == 4

@@ -39,6 +39,7 @@ import numpy as np
 
 from fgcltp_jax.data.labels import REGION_GRID
 from fgcltp_jax.sensor.unified import DISPLACEMENT_UNIT_MM, unify
+from fgcltp_jax.shapes import padded_size, pad_rows
 
 MIN_KEPT_MARKERS = 4
 """Marker dropout never leaves fewer markers than this (``unify`` needs 4)."""
@@ -108,7 +109,8 @@ class Lattice:
 @functools.lru_cache(maxsize=16)
 def cloud_kernel(displacement_channels: bool) -> Callable:
     """jit(vmap(rotate + drop + unify)) of (rest, markers (B, N, 3), keep (B, N), angle (B,) rad,
-    anchors, box_lo, box_hi) -> (B, 529, C); jax.jit keeps one compiled program per batch shape."""
+    anchors, box_lo, box_hi) -> (B, 529, C); jax.jit keeps one compiled program per batch shape
+    (``clouds`` pads a batch to ``shapes.padded_size``)."""
 
     def one(rest, markers, keep, angle, anchors, box_lo, box_hi):
         c, s = jnp.cos(angle), jnp.sin(angle)
@@ -170,15 +172,18 @@ def clouds(lattice: Lattice, markers: np.ndarray, keep: np.ndarray, angle: np.nd
     """Unified clouds (B, 529, C) float32 of deformed ``markers`` (B, N, 3) on ``lattice``, keeping
     the markers ``keep`` (B, N) and rotated by ``angle`` (B,) float32 radians."""
     kernel = cloud_kernel(bool(displacement_channels))
-    points = kernel(lattice.rest, markers, keep, angle, lattice.anchors, lattice.box_lo, lattice.box_hi)
-    return np.asarray(points, np.float32)
+    b = len(markers)
+    size = padded_size(b)  # a short last batch reuses the full batches' program
+    points = kernel(lattice.rest, pad_rows(markers, size), pad_rows(keep, size), pad_rows(angle, size), lattice.anchors, lattice.box_lo, lattice.box_hi)
+    return np.asarray(points, np.float32)[:b]
 
 
 def images(image_u8: np.ndarray, angle: np.ndarray, config: AugmentConfig, image_size: tuple[int, int], face: tuple[float, float]) -> np.ndarray:
     """Images (B, H, W, 3) float32 in [0, 1] of stored uint8 ones, rotated by ``angle`` (B,) radians
     where ``config`` rotates images."""
     if config.rotates and config.rotate_image and np.any(angle != 0.0):
-        return np.asarray(image_kernel(image_size, face)(image_u8, angle))
+        size = padded_size(len(image_u8))
+        return np.asarray(image_kernel(image_size, face)(pad_rows(image_u8, size), pad_rows(angle, size)))[: len(image_u8)]
     return image_u8.astype(np.float32) * np.float32(1.0 / 255.0)
 
 

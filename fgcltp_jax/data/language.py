@@ -566,6 +566,45 @@ def paraphrases(
     return out
 
 
+CLAUSE_SLOTS = ("depth", "position", "area", "axis", "slide", "twist", "object")
+
+
+def _interleave(banks: Sequence[Sequence[str]]) -> list[str]:
+    """The first of every bank, then the second of every bank, ...: any first k spread over the voices."""
+    out = [b[i] for i in range(max(len(b) for b in banks)) for b in banks if i < len(b)]
+    return list(dict.fromkeys(out))
+
+
+def clause_sentences(slot: str, phrase: str) -> list[str]:
+    """Every sentence form the caption grammar has for one clause alone: ``phrase`` in ``slot`` on a
+    bare object ("an object"), the other values left out (the zero-shot prompts). The first is the
+    base description's clause ("An object, pressed <depth_0.8>."); the rest come from the grammar's
+    own banks, interleaved voice by voice (fragment, passive, the object / sensor / gel as subject),
+    so any first few spread over the voices. ``slot`` "object": ``phrase`` is the object's noun
+    phrase with its article ("a smooth object"), and the press is stated without values."""
+    if slot not in CLAUSE_SLOTS:
+        raise ValueError(f"unknown clause slot {slot!r}; choose from {CLAUSE_SLOTS}")
+    obj = "an object"
+    if slot in ("depth", "position"):
+        def fill(t: str) -> str:
+            t = t.replace(" at {p}", "").replace("{d}", phrase) if slot == "depth" else t.replace(" {d}", "").replace("{p}", phrase)
+            return t.replace("{o}", obj)
+        banks = [[f"An object, {fill(t)}." for t in _PRESS_PART], [f"An object {fill(t)}." for t in _PRESS_PASSIVE],
+                 [f"An object {fill(t)}." for t in _PRESS_ACTIVE], [f"{fill(t)}." for t in _PRESS_SENSOR],
+                 [f"{fill(t)}." for t in _PRESS_GEL]]
+    elif slot == "area":
+        with_area = f"{article(phrase)} {phrase}"
+        banks = [[f"An object {t.format(a=with_area)}." for t in _AREA_WITH], [f"{t.format(phrase)}." for t in _AREA_SENTENCE]]
+    elif slot == "object":
+        bare = lambda t: t.replace(" {d}", "").replace(" at {p}", "").replace("{o}", phrase)  # noqa: E731
+        banks = [[f"{upper_first(phrase)}."], [f"{upper_first(phrase)} {bare(t)}." for t in _PRESS_ACTIVE],
+                 [f"{bare(t)}." for t in _PRESS_SENSOR], [f"{bare(t)}." for t in _PRESS_GEL]]
+    else:
+        comma = "," if slot == "axis" else ""  # the zero-shot's base prompts, as they always were
+        banks = [[f"An object{comma} {t.format(phrase)}." for t in _MOTION_PART[slot]], [f"An object {t.format(phrase)}." for t in _MOTION_FIN[slot]]]
+    return _interleave(banks)
+
+
 def describe_sample(
     sample: LabelRecord | Mapping[str, Any],
     style: str,

@@ -67,6 +67,13 @@ def _image_hw(image_size: Sequence[int]) -> tuple[float, float]:
     return h, w
 
 
+def position_fraction(position_px, image_size: Sequence[int]) -> np.ndarray:
+    """Contact positions (..., 2) in pixels (u right, v down) as fractions of the image, (u / W, v / H):
+    the one normalisation of position (targets, captions' numbers, the evaluation's errors)."""
+    h, w = _image_hw(image_size)
+    return np.asarray(position_px, np.float64) / np.array([w, h])
+
+
 def targets_from_labels(batch: Mapping[str, np.ndarray], image_size: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
     """``(targets (B, K) float32 in [0, 1], valid (B, K) bool)`` from a batch of label arrays.
 
@@ -76,11 +83,10 @@ def targets_from_labels(batch: Mapping[str, np.ndarray], image_size: Sequence[in
     missing = [k for k in REQUIRED_LABELS if k not in batch]
     if missing:
         raise KeyError(f"targets_from_labels: missing label field(s) {missing}")
-    h, w = _image_hw(image_size)
     depth = np.asarray(batch["depth"], np.float64).reshape(-1)
     b = depth.shape[0]
     area = np.asarray(batch["area"], np.float64).reshape(b)
-    pos = np.asarray(batch["position_px"], np.float64).reshape(b, 2)
+    pos = position_fraction(np.asarray(batch["position_px"], np.float64).reshape(b, 2), image_size)
     axis = np.deg2rad(np.asarray(batch["axis_deg"], np.float64).reshape(b))
     slide = np.deg2rad(np.asarray(batch["slide_deg"], np.float64).reshape(b))
     masks = {k: np.asarray(batch[k]).reshape(b).astype(bool) for k in ("position_valid", "axis_valid", "slide_valid")}
@@ -88,8 +94,8 @@ def targets_from_labels(batch: Mapping[str, np.ndarray], image_size: Sequence[in
     columns = {
         "depth": np.clip(depth / DEPTH_SCALE_MM, 0.0, 1.0),
         "area": np.clip(area, 0.0, 1.0),
-        "pos_x": pos[:, 0] / w,
-        "pos_y": pos[:, 1] / h,
+        "pos_x": pos[:, 0],
+        "pos_y": pos[:, 1],
         "axis_cos": 0.5 * (1.0 + np.cos(2.0 * axis)),
         "axis_sin": 0.5 * (1.0 + np.sin(2.0 * axis)),
         "slide_cos": 0.5 * (1.0 + np.cos(slide)),

@@ -113,6 +113,11 @@ class Evaluator(abc.ABC):
     def plots(self, results: Mapping[str, dict], out: Path) -> None:
         return None
 
+    def intervals(self, results: Mapping[str, dict], reference: str) -> tuple[list[Table], dict]:
+        """Tables of intervals its tables' figures alone cannot give (the test-set bootstrap of
+        ``eval.bootstrap``), against the ``reference`` variant, and their numbers; none by default."""
+        return [], {}
+
 
 _REGISTRY: dict[str, Evaluator] = {}
 

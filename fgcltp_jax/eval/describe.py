@@ -33,7 +33,8 @@ embeddings are computed once per (model, params, style) in jitted batches of 128
 ``area`` (fraction), ``pos_x`` / ``pos_y`` (normalised image coordinates, u right, v down),
 ``position`` (region name), ``axis`` / ``slide`` (degrees or None), ``twist`` ("clockwise" /
 "counter-clockwise" / None), ``shape`` (a ``labels.SHAPE_CLASSES`` name), ``texture`` (name or None),
-and ``scores`` (each slot's cosine).
+and ``scores`` (each slot's cosine). ``describe_many(model, params, tokenizer, embeddings, style=None)``
+decodes (B, D) embeddings and always returns a list.
 """
 
 from __future__ import annotations
@@ -155,20 +156,23 @@ def decode(embedding: np.ndarray, bank: dict, style: str) -> tuple[str, dict]:
     return text, slots
 
 
-def describe_touch(model, params, tokenizer, touch, style: str | None = None):
-    """Describe one touch (or each of a batch) in ``style`` (default: the run's caption style)."""
+def describe_many(model, params, tokenizer, embeddings, style: str | None = None) -> list[tuple[str, dict]]:
+    """``(sentence, slots)`` of each of ``embeddings`` (B, D) (normalised here), always a list."""
     style = style or model.config.caption_style
-    if isinstance(touch, dict):
-        emb = embed_touches(model, params, touch)
-    else:
-        emb = normalize(np.atleast_2d(np.asarray(touch, np.float32)))
+    emb = normalize(np.asarray(embeddings, np.float32))
     if emb.ndim != 2 or emb.shape[1] != model.config.embed_dim:
-        raise ValueError(f"touch embedding must be (D,) or (B, D) with D = {model.config.embed_dim}, got {np.shape(touch)}")
+        raise ValueError(f"touch embedding must be (D,) or (B, D) with D = {model.config.embed_dim}, got {np.shape(embeddings)}")
     if not np.all(np.isfinite(emb)):
         raise ValueError("touch embedding has non-finite values")
     bank = _bank(model, params, tokenizer, style)
-    out = [decode(e, bank, style) for e in emb]
+    return [decode(e, bank, style) for e in emb]
+
+
+def describe_touch(model, params, tokenizer, touch, style: str | None = None):
+    """Describe one touch (or each of a batch) in ``style`` (default: the run's caption style)."""
+    emb = embed_touches(model, params, touch) if isinstance(touch, dict) else np.atleast_2d(np.asarray(touch, np.float32))
+    out = describe_many(model, params, tokenizer, emb, style)
     return out[0] if len(out) == 1 else out
 
 
-__all__ = ["describe_touch", "candidates", "slot_values", "decode", "record", "sentence", "BASE"]
+__all__ = ["describe_touch", "describe_many", "candidates", "slot_values", "decode", "record", "sentence", "BASE"]

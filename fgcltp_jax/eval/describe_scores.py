@@ -17,12 +17,17 @@ Only touches in contact count (a description of no contact has no slots to decod
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+
 import numpy as np
 
-from fgcltp_jax.data import labels
-from fgcltp_jax.eval.describe import describe_touch, record
+from fgcltp_jax.data import labels, targets
+from fgcltp_jax.eval.describe import describe_many, record
+from fgcltp_jax.eval.zero_shot import touch_embeddings
 from fgcltp_jax.eval.zero_shot_regression import UNITS, distance
 
+_TRUE_FIELDS = ("depth", "area", "position_px", "position_valid", "position_region", "axis_deg", "axis_valid", "slide_deg",
+                "slide_valid", "twist_sign", "twist_valid", "shape", "shape_valid", "object_class", "texture", "texture_valid")
 CLASS_SLOTS = ("depth", "area", "position", "slide", "twist", "shape", "texture")
 PRESENCE_SLOTS = ("axis", "slide", "twist")
 
@@ -36,26 +41,16 @@ def _decoded_fields(slots: list[dict]) -> dict[str, np.ndarray]:
     return out
 
 
-def score_descriptions(model, params, loader, tokenizer, style: str | None = None) -> dict:
-    """Slot-by-slot accuracy, presence and error of the decoded descriptions of ``loader``'s touches."""
-    keep = ("depth", "area", "position_px", "position_valid", "position_region", "axis_deg", "axis_valid", "slide_deg",
-            "slide_valid", "twist_sign", "twist_valid", "shape", "shape_valid", "object_class", "texture", "texture_valid")
-    truth, decoded = {k: [] for k in keep}, []
-    for batch in loader.epoch(0):
-        contact = np.asarray(batch["position_valid"], bool)
-        if not contact.any():
-            continue
-        inputs = {k: np.asarray(batch[k])[contact] for k in ("points", "image") if k in batch}
-        described = describe_touch(model, params, tokenizer, inputs, style)
-        described = [described] if isinstance(described, tuple) else described
-        decoded += [slots for _, slots in described]
-        for k in keep:
-            truth[k].append(np.asarray(batch[k])[contact])
-    if not decoded:
+def score_descriptions(model, params, split: Mapping, tokenizer, image_size: Sequence[int], style: str | None = None) -> dict:
+    """Slot-by-slot accuracy, presence and error of the decoded descriptions of a split's touches
+    (``split``: ``eval.features.extract``'s dict, features and labels; ``image_size``: (H, W))."""
+    contact = np.asarray(split["position_valid"], bool)
+    if not contact.any():
         return {"count": 0}
-    true = {k: np.concatenate(v) for k, v in truth.items()}
-    h, w = loader.image_size
-    true["position"] = np.asarray(true["position_px"], np.float64) / np.array([w, h])
+    embeddings = touch_embeddings(model, params, split)[contact]
+    decoded = [slots for _, slots in describe_many(model, params, tokenizer, embeddings, style)]
+    true = {k: np.asarray(split[k])[contact] for k in _TRUE_FIELDS}
+    true["position"] = targets.position_fraction(true["position_px"], image_size)
     got = _decoded_fields(decoded)
     true_classes, got_classes = labels.classes(true), labels.classes(got)
     out: dict = {"count": len(decoded), "style": style or model.config.caption_style}

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from fgcltp_jax.eval import Column, Evaluator, Inputs, Needs, Table, at, register, report
+from fgcltp_jax.eval import bootstrap
 from fgcltp_jax.eval import probes as probes_lib
 from fgcltp_jax.eval import describe_scores as describe_scores_lib
 from fgcltp_jax.eval import fine_probes as fine_probes_lib
@@ -30,6 +31,7 @@ SOURCE = "gelstereo2"
 TARGETS = ("gelstereo2_proxy", "dmtac")
 DOMAINS = ((SOURCE, "gelstereo2 (source)"), ("gelstereo2_proxy", "gelstereo2 real-proxy"), ("dmtac", "dmtac (unseen sensor)"))
 _SOURCE_SPLITS = ((SOURCE, "train"), (SOURCE, "test"))
+_SOURCE_TEST = ((SOURCE, "test"),)  # the text evaluators project the probes' test features: no second pass of the tower
 
 
 def average_accuracy(result: Mapping):
@@ -71,13 +73,21 @@ class Probes(Evaluator):
     needs = Needs(features=_SOURCE_SPLITS)
 
     def run(self, inputs: Inputs) -> dict:
-        result = probes_lib.probe_all(inputs.features[SOURCE, "train"], inputs.features[SOURCE, "test"], tasks=PROBE_TASKS)
+        result = probes_lib.probe_all(inputs.features[SOURCE, "train"], inputs.features[SOURCE, "test"], tasks=PROBE_TASKS, by_touch=True)
         result.pop("_probes", None)
         return result
 
     def tables(self, results):
         return [Table.build("fig5_classification", "Contact-state classification, linear-probe accuracy (Fig. 5)",
                             ("method",), ACCURACY, _by_variant(results))]
+
+    def intervals(self, results, reference):
+        table, numbers = bootstrap.paired_table(
+            f"fig5_classification_bootstrap_vs_{reference.replace(' ', '')}",
+            f"Linear-probe accuracy: difference from {reference}, mean over paired seeds, with the {bootstrap.LEVEL:.0%} interval "
+            f"of a bootstrap over test touches (test-set noise; * where it excludes zero)",
+            results, PROBE_TASKS, reference, averages={"average": PROBE_TASKS, "quantity average": QUANTITY_TASKS})
+        return ([table] if table else []), numbers
 
     def plots(self, results, out: Path) -> None:
         report.plot_bars({v: _accuracies(r) for v, r in results.items()}, out / "fig5_classification.png", "Linear-probe accuracy", "accuracy")
@@ -118,10 +128,10 @@ class Regression(Evaluator):
 @register
 class ZeroShot(Evaluator):
     name = "zero_shot"
-    needs = Needs(model=True, text=True)
+    needs = Needs(features=_SOURCE_TEST, model=True, text=True)
 
     def run(self, inputs: Inputs) -> dict:
-        run = lambda fair: zero_shot_lib.zero_shot(inputs.model, inputs.params, inputs.loader(SOURCE, "test"), inputs.tokenizer,  # noqa: E731
+        run = lambda fair: zero_shot_lib.zero_shot(inputs.model, inputs.params, inputs.features[SOURCE, "test"], inputs.tokenizer,  # noqa: E731
                                                    inputs.caption_style, fair=fair)
         result = run(False)
         fair = run(True)
@@ -199,20 +209,22 @@ class ZeroShotRegression(Evaluator):
     value the variant's captions can write, and text-to-touch retrieval, errors in physical units."""
 
     name = "zero_shot_regression"
-    needs = Needs(model=True, text=True)
+    needs = Needs(features=_SOURCE_TEST, model=True, text=True)
 
     def run(self, inputs: Inputs) -> dict:
-        return zero_shot_regression_lib.zero_shot_regression(inputs.model, inputs.params, inputs.loader(SOURCE, "test"),
-                                                             inputs.tokenizer, inputs.caption_style)
+        return zero_shot_regression_lib.zero_shot_regression(inputs.model, inputs.params, inputs.features[SOURCE, "test"], inputs.tokenizer,
+                                                             inputs.loader(SOURCE, "test").image_size, inputs.caption_style)
 
     def tables(self, results):
         slots = zero_shot_lib.SLOTS
         units = {s: zero_shot_regression_lib.UNITS[s] for s in slots}
-        regression = [c for s in slots for c in (at(f"{s} error ({units[s]})", s, "expected_error"), at(f"{s} rho", s, "spearman"))]
+        regression = [c for s in slots for c in (at(f"{s} error ({units[s]})", s, "expected_error"), at(f"{s} argmax", s, "argmax_error"),
+                                                 at(f"{s} rho", s, "spearman"))]
         k = zero_shot_regression_lib.TOP_K
         retrieval = [c for s in slots for c in (at(f"{s} top-{k} ({units[s]})", s, f"retrieval_error@{k}"), at(f"{s} chance", s, "retrieval_chance"))]
         return [Table.build("zero_shot_regression", "Zero-shot regression from text: error of the softmax expectation over every "
-                            "value the captions can write, and Spearman's rho", ("method",), regression, _by_variant(results)),
+                            "value the captions can write, of its argmax (free of the temperature), and Spearman's rho",
+                            ("method",), regression, _by_variant(results)),
                 Table.build("text_to_touch", f"Text-to-touch retrieval: error of the top {k} touches of a one-value caption, and of "
                             "random touches", ("method",), retrieval, _by_variant(results))]
 
@@ -239,11 +251,11 @@ class Describe(Evaluator):
     """The touch-to-text decoder over the whole test split, slot by slot (``eval.describe_scores``)."""
 
     name = "describe"
-    needs = Needs(model=True, text=True)
+    needs = Needs(features=_SOURCE_TEST, model=True, text=True)
 
     def run(self, inputs: Inputs) -> dict:
-        return describe_scores_lib.score_descriptions(inputs.model, inputs.params, inputs.loader(SOURCE, "test"), inputs.tokenizer,
-                                                      inputs.caption_style)
+        return describe_scores_lib.score_descriptions(inputs.model, inputs.params, inputs.features[SOURCE, "test"], inputs.tokenizer,
+                                                      inputs.loader(SOURCE, "test").image_size, inputs.caption_style)
 
     def tables(self, results):
         columns = [at(f"{s} acc", s, "accuracy") for s in describe_scores_lib.CLASS_SLOTS]

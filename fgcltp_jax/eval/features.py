@@ -20,6 +20,7 @@ import numpy as np
 from fgcltp_jax.data.augment import AugmentConfig
 from fgcltp_jax.data.loader import BATCH_LABELS, LoaderConfig, TactileLoader
 from fgcltp_jax.models.fgcltp import FGCLTP
+from fgcltp_jax.shapes import pad_rows, padded_size
 from fgcltp_jax.train.runs import PretrainConfig
 
 
@@ -68,8 +69,10 @@ def extract(model: FGCLTP, params, loader: TactileLoader, *, seeds: bool = False
     chunks: dict[str, list] = {"features": []}
     try:
         for batch in loader.epoch(0):
-            inputs = {k: jnp.asarray(batch[k]) for k in ("points", "image") if k in batch}
-            chunks["features"].append(encode(params, inputs))  # fetched at the end: the device runs ahead
+            b = len(batch["index"])
+            size = padded_size(b)  # the short last batch runs the full batches' program
+            inputs = {k: jnp.asarray(pad_rows(batch[k], size)) for k in ("points", "image") if k in batch}
+            chunks["features"].append(encode(params, inputs)[..., :b, :])  # fetched at the end: the device runs ahead
             for name in BATCH_LABELS:
                 if name in batch:
                     chunks.setdefault(name, []).append(np.asarray(batch[name]))

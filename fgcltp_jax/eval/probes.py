@@ -1,7 +1,8 @@
 """Linear probes on frozen features (paper section V-A, Fig. 5).
 
 A probe is a multinomial logistic regression on standardised features, trained full-batch with
-optax adam (jitted, the whole loop one ``lax.scan``). Class bins come only from
+optax adam (jitted, the whole loop one ``lax.scan``; samples and classes padded to powers of two, so
+one compiled fit serves every task and split of a size class). Class bins come only from
 ``data.labels.classes`` (one place for the rules); only valid samples of each task count.
 
 API
@@ -38,6 +39,8 @@ import numpy as np
 import optax
 
 from fgcltp_jax.data import labels as labels_lib
+from fgcltp_jax.eval import bootstrap
+from fgcltp_jax.shapes import padded_size
 
 _STD_FLOOR = 1e-6
 
@@ -82,16 +85,16 @@ class Skipped:
 def _train_fn(steps: int, lr: float):
     opt = optax.adam(lr)
 
-    def loss_fn(params, x, y, l2):
-        logits = x @ params["w"] + params["b"]
-        nll = optax.softmax_cross_entropy_with_integer_labels(logits, y).mean()
-        return nll + l2 * jnp.sum(params["w"] ** 2)
+    def loss_fn(params, x, y, weight, class_mask, l2):
+        logits = jnp.where(class_mask, x @ params["w"] + params["b"], -1e9)  # padded classes never win
+        nll = optax.softmax_cross_entropy_with_integer_labels(logits, y)
+        return jnp.sum(weight * nll) / jnp.sum(weight) + l2 * jnp.sum(jnp.where(class_mask, params["w"], 0.0) ** 2)
 
     @jax.jit
-    def train(params, x, y, l2):
+    def train(params, x, y, weight, class_mask, l2):
         def step(carry, _):
             params, state = carry
-            loss, grads = jax.value_and_grad(loss_fn)(params, x, y, l2)
+            loss, grads = jax.value_and_grad(loss_fn)(params, x, y, weight, class_mask, l2)
             updates, state = opt.update(grads, state, params)
             return (optax.apply_updates(params, updates), state), loss
 
@@ -103,7 +106,8 @@ def _train_fn(steps: int, lr: float):
 
 def fit_linear_probe(x, y, num_classes: int, *, l2: float = 1e-3, steps: int = 300, lr: float = 1e-2,
                      seed: int = 0) -> LinearProbe:
-    """Fit a probe on features ``x`` (N, D) and integer classes ``y`` (N,) in ``[0, num_classes)``."""
+    """Fit a probe on features ``x`` (N, D) and integer classes ``y`` (N,) in ``[0, num_classes)``.
+    Samples and classes are padded to ``padded_size`` (weight 0, masked logits): the same fit."""
     x = np.asarray(x, np.float32)
     y = np.asarray(y, np.int64)
     if x.ndim != 2 or y.shape != (x.shape[0],):
@@ -114,13 +118,19 @@ def fit_linear_probe(x, y, num_classes: int, *, l2: float = 1e-3, steps: int = 3
         raise ValueError(f"fit_linear_probe: classes must lie in [0, {num_classes}), got [{y.min()}, {y.max()}]")
     mean = x.mean(axis=0)
     std = np.maximum(x.std(axis=0), _STD_FLOOR).astype(np.float32)
-    xs = (x - mean) / std
-    d = x.shape[1]
-    key = jax.random.PRNGKey(seed)
-    params = {"w": 0.01 * jax.random.normal(key, (d, num_classes), jnp.float32), "b": jnp.zeros((num_classes,), jnp.float32)}
-    params, _ = _train_fn(int(steps), float(lr))(params, jnp.asarray(xs), jnp.asarray(y, jnp.int32), jnp.float32(l2))
-    return LinearProbe(mean=mean.astype(np.float32), std=std, w=np.asarray(params["w"]), b=np.asarray(params["b"]),
-                       num_classes=int(num_classes), num_train=int(x.shape[0]))
+    n, d = x.shape
+    rows, classes = padded_size(n), padded_size(num_classes)
+    xs = np.zeros((rows, d), np.float32)
+    xs[:n] = (x - mean) / std
+    ys = np.zeros(rows, np.int32)
+    ys[:n] = y
+    weight = (np.arange(rows) < n).astype(np.float32)
+    init = np.random.default_rng(seed).standard_normal((d, classes)).astype(np.float32)
+    params = {"w": jnp.asarray(0.01 * init), "b": jnp.zeros((classes,), jnp.float32)}
+    params, _ = _train_fn(int(steps), float(lr))(params, jnp.asarray(xs), jnp.asarray(ys), jnp.asarray(weight),
+                                                 jnp.asarray(np.arange(classes) < num_classes), jnp.float32(l2))
+    return LinearProbe(mean=mean.astype(np.float32), std=std, w=np.asarray(params["w"])[:, :num_classes],
+                       b=np.asarray(params["b"])[:num_classes], num_classes=int(num_classes), num_train=int(n))
 
 
 def _task_list(available: Sequence[str], tasks: Sequence[str] | None) -> list[str]:
@@ -149,8 +159,12 @@ def fit_probes(train: Mapping[str, np.ndarray], *, tasks: Sequence[str] | None =
     return out
 
 
-def evaluate_probes(probes: Mapping[str, LinearProbe | Skipped], test: Mapping[str, np.ndarray]) -> dict:
-    """Accuracy, confusion, ... of fitted probes on ``test`` (any domain with the same feature size)."""
+def evaluate_probes(probes: Mapping[str, LinearProbe | Skipped], test: Mapping[str, np.ndarray], *, by_touch: bool = False) -> dict:
+    """Accuracy, confusion, ... of fitted probes on ``test`` (any domain with the same feature size).
+    ``by_touch``: each task also keeps its right and scored frames per test touch
+    (``bootstrap.touch_counts``, from ``test["touch"]``), for the interval of the test-set noise."""
+    if by_touch and "touch" not in test:
+        raise ValueError("evaluate_probes(by_touch=True): the test split has no 'touch' field (the touch id of each frame)")
     x = np.asarray(test["features"], np.float32)
     per_task = labels_lib.classes(test)
     result: dict = {}
@@ -183,6 +197,8 @@ def evaluate_probes(probes: Mapping[str, LinearProbe | Skipped], test: Mapping[s
             "confusion": confusion,
             "classes": tuple(names),
         }
+        if by_touch:
+            result[task]["by_touch"] = bootstrap.touch_counts(pred == truth, np.asarray(test["touch"])[valid])
         evaluated.append(task)
     result["average"] = {
         "accuracy": float(np.mean([result[t]["accuracy"] for t in evaluated])) if evaluated else float("nan"),
@@ -196,9 +212,9 @@ apply_probes = evaluate_probes
 
 
 def probe_all(train: Mapping[str, np.ndarray], test: Mapping[str, np.ndarray], *, tasks: Sequence[str] | None = None,
-              **fit_kwargs) -> dict:
+              by_touch: bool = False, **fit_kwargs) -> dict:
     """Fit on ``train``, evaluate on ``test``; the fitted probes are under ``result["_probes"]``."""
     probes = fit_probes(train, tasks=tasks, **fit_kwargs)
-    result = evaluate_probes(probes, test)
+    result = evaluate_probes(probes, test, by_touch=by_touch)
     result["_probes"] = probes
     return result

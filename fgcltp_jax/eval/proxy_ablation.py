@@ -31,6 +31,7 @@ from fgcltp_jax.data.loader import SPLITS
 from fgcltp_jax.sensor import real_proxy
 from fgcltp_jax.sensor.profiles import SensorProfile, get_profile
 from fgcltp_jax.sensor.real_proxy import RealProxyConfig, perturb_arrays
+from fgcltp_jax.shapes import pad_rows, padded_size
 
 EFFECTS: dict[str, dict] = {
     "tracking noise": {"marker_std": (0.0, 0.0, 0.0)},
@@ -50,13 +51,18 @@ def ablation_configs(base: RealProxyConfig = RealProxyConfig()) -> dict[str, Rea
     return rows
 
 
+def _config_numbers(config: RealProxyConfig) -> dict[str, jax.Array]:
+    """The config's fields as arrays: every ablation row then runs one compiled program."""
+    return {f.name: jnp.asarray(getattr(config, f.name), jnp.float32) for f in dataclasses.fields(config)}
+
+
 @functools.lru_cache(maxsize=16)
-def _perturb_fn(profile: SensorProfile, config: RealProxyConfig):
-    def one(markers, rest, depth_map, wrench, image, key, calibration):
-        seen = perturb_arrays(profile, markers, markers - rest, depth_map, wrench, image, key, config, calibration)
+def _perturb_fn(profile: SensorProfile):
+    def one(markers, rest, depth_map, wrench, image, key, calibration, numbers):
+        seen = perturb_arrays(profile, markers, markers - rest, depth_map, wrench, image, key, RealProxyConfig(**numbers), calibration)
         return seen.markers, seen.image, seen.wrench
 
-    return jax.jit(jax.vmap(one, in_axes=(0, None, 0, 0, 0, 0, 0)))
+    return jax.jit(jax.vmap(one, in_axes=(0, None, 0, 0, 0, 0, 0, None)))
 
 
 def perturbed_test_copy(source: str | Path, out: str | Path, config: RealProxyConfig, seed: int = 0,
@@ -77,7 +83,7 @@ def perturbed_test_copy(source: str | Path, out: str | Path, config: RealProxyCo
     shards = [s for s in range(src.num_finished_shards) if np.any(np.asarray(src.shard(s)["split"]) == test_code)]
     if not shards:
         raise ValueError(f"{source}: no test frames to perturb")
-    fn = _perturb_fn(profile, config)
+    fn, numbers = _perturb_fn(profile), _config_numbers(config)
 
     def make_shard(i: int) -> dict[str, np.ndarray]:
         s = shards[i]
@@ -88,11 +94,14 @@ def perturbed_test_copy(source: str | Path, out: str | Path, config: RealProxyCo
         image = jnp.asarray(arrays["image"], jnp.float32) / 255.0
         arrays["sensor_unit"] = real_proxy.unit_of_touch(arrays["touch"], units).astype(SENSOR_UNIT_FIELD.dtype)
         calibration = jax.tree.map(lambda table: table[arrays["sensor_unit"]], calibrations)
-        markers, image, wrench = fn(jnp.asarray(arrays["markers"]), rest, jnp.asarray(arrays["depth_map"], jnp.float32),
-                                    jnp.asarray(arrays["wrench"]), image, keys, calibration)
-        arrays["markers"] = np.asarray(markers, np.float32)
-        arrays["image"] = np.asarray(jnp.clip(jnp.round(image * 255.0), 0.0, 255.0), np.uint8)
-        arrays["wrench"] = np.asarray(wrench, np.float32)
+        n, size = len(keep), padded_size(len(keep))  # shards of other test counts share a program
+        pad = lambda x: jnp.asarray(pad_rows(np.asarray(x), size))  # noqa: E731
+        markers, image, wrench = fn(pad(arrays["markers"]), rest, pad(np.asarray(arrays["depth_map"], np.float32)), pad(arrays["wrench"]),
+                                    pad(image), jax.random.wrap_key_data(pad(jax.random.key_data(keys))),
+                                    jax.tree.map(pad, calibration), numbers)
+        arrays["markers"] = np.asarray(markers[:n], np.float32)
+        arrays["image"] = np.asarray(jnp.clip(jnp.round(image[:n] * 255.0), 0.0, 255.0), np.uint8)
+        arrays["wrench"] = np.asarray(wrench[:n], np.float32)
         return arrays
 
     metadata = {**md, "sensor_units": real_proxy.unit_records(profile, calibrations),

@@ -55,6 +55,7 @@ import optax
 
 from fgcltp_jax.data import targets as targets_lib
 from fgcltp_jax.data.targets import NUM_TARGETS, TARGET_INDEX
+from fgcltp_jax.shapes import padded_size
 
 QUANTITIES: tuple[str, ...] = ("depth", "position", "area", "axis", "slide")
 _LINEAR = {"depth": ("depth",), "area": ("area",), "position": ("pos_x", "pos_y")}
@@ -147,7 +148,11 @@ def fit_regressor(train: Mapping[str, np.ndarray], *, steps: int = 1000, lr: flo
     params = head.init(init_key, jnp.zeros((1, x.shape[1]), jnp.float32))["params"]
     bs = None if batch_size is None or batch_size >= x.shape[0] else int(batch_size)
     fn = _train_fn(head, int(steps), float(lr), float(weight_decay), bs)
-    params, _ = fn(params, jnp.asarray((x - mean) / std), jnp.asarray(t), jnp.asarray(v, jnp.float32), train_key)
+    xs, t, v = (x - mean) / std, np.asarray(t, np.float32), np.asarray(v, np.float32)
+    if bs is None:  # full batch: rows padded to a power of two with no valid target, so one compile serves a size class
+        pad = padded_size(len(xs)) - len(xs)
+        xs, t, v = (np.concatenate([a, np.zeros((pad, a.shape[1]), np.float32)]) for a in (xs, t, v))
+    params, _ = fn(params, jnp.asarray(xs), jnp.asarray(t), jnp.asarray(v), train_key)
     return Regressor(head=head, params=jax.device_get(params), mean=mean, std=std)
 
 

@@ -59,18 +59,29 @@ def _save(fig, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_bars(values: dict[str, dict[str, float]], path: Path, title: str, ylabel: str) -> None:
-    """Grouped bars: one group per task (inner keys), one bar per method (outer keys)."""
+def plot_bars(values: dict[str, dict[str, float]], path: Path, title: str, ylabel: str,
+              errors: dict[str, dict[str, float | tuple[float, float]]] | None = None) -> None:
+    """Grouped bars: one group per task (inner keys), one bar per method (outer keys). ``errors``, in
+    the same layout: a symmetric error bar (an sd) or ``(low, high)`` (an interval's ends) per bar."""
     methods = list(values)
     tasks = list(dict.fromkeys(t for m in methods for t in values[m]))
     x = np.arange(len(tasks))
     width = 0.8 / max(len(methods), 1)
     fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(tasks) + 2), 4))
     for i, m in enumerate(methods):
-        ax.bar(x + i * width, [values[m].get(t, np.nan) for t in tasks], width, label=m)
+        heights = np.array([values[m].get(t, np.nan) for t in tasks], float)
+        yerr = None
+        if errors is not None:
+            bars = [errors.get(m, {}).get(t) for t in tasks]
+            lower = [np.nan if e is None else (h - e[0] if isinstance(e, tuple) else e) for h, e in zip(heights, bars)]
+            upper = [np.nan if e is None else (e[1] - h if isinstance(e, tuple) else e) for h, e in zip(heights, bars)]
+            yerr = np.nan_to_num(np.array([lower, upper], float))
+        ax.bar(x + i * width, heights, width, label=m, yerr=yerr, capsize=2 if yerr is not None else 0)
     ax.set_xticks(x + width * (len(methods) - 1) / 2, tasks, rotation=20)
+    if errors is not None and any(np.nanmin([values[m].get(t, 0.0) for t in tasks] or [0.0]) < 0 for m in methods):
+        ax.axhline(0.0, color="k", linewidth=0.6)
     ax.set_ylabel(ylabel)
-    ax.set_title(title)
+    ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     _save(fig, path)

@@ -258,7 +258,8 @@ def saved_results(config: PaperConfig) -> dict:
     return results
 
 
-def write_report(config: PaperConfig, results: dict) -> str:
+def write_report(config: PaperConfig, results: dict) -> tuple[str, dict]:
+    """The report's markdown and the results as ``OUT/report/results.json`` holds them."""
     evaluators = [registry.get(name) for name in config.evals]
     return paper_report.write_report(config.out / "report", results, evaluators, [row for v in config.variants for row in rows(config, v)],
                                      reference=f"fgcltp {_suffix(config)}".rstrip())
@@ -285,8 +286,8 @@ def run(config: PaperConfig) -> dict:
         registry.get(name)  # an unknown name fails before any stage runs
     check_identity(config, write=not config.report_only)
     if config.report_only:
-        results = saved_results(config)
-        print(write_report(config, results))
+        text, results = write_report(config, saved_results(config))
+        print(text)
         if results.get("not_evaluated"):
             print(f"not evaluated yet, left out of the report: {', '.join(results['not_evaluated'])}")
         print(f"report: {config.out / 'report'}")
@@ -309,7 +310,8 @@ def run(config: PaperConfig) -> dict:
         features = row_features(config, variant, data)
         evaluate(config, variant, features, results)
         del features  # a variant's features are not kept past its stages
-    print(write_report(config, results))
+    text, results = write_report(config, results)
+    print(text)
     if "fgcltp" in config.variants:
         if finished(run_config(config, "fgcltp", data["gelstereo2"])):
             print(describe_one(config, data))

@@ -26,7 +26,8 @@ texture   "A {texture word} object." ("A smooth object.", "A knurled object."); 
 object    "A {object word} object." (``language.OBJECT_WORDS``: "A spherical object.", "A U-shaped ...")
 ========  ==========================================  ============================  ===========================
 
-``zero_shot(model, params, loader, tokenizer, style=None)`` returns, per task, ``{"accuracy": float
+``zero_shot(model, params, split, tokenizer, style=None)`` (``split``: a split's frozen features and
+labels, ``eval.features.extract``'s dict, so the tower runs once for every evaluator) returns, per task, ``{"accuracy": float
 (NaN when the split has no valid label of the task), "confusion": (C, C) int64 counts (row = true,
 column = predicted), "classes": names, "count": valid samples}`` and ``"average"``: the mean accuracy
 over the paper's tasks (``labels.PAPER_TASKS``: all but ``object``, whose words no caption carries)
@@ -36,6 +37,7 @@ with at least one valid sample.
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
@@ -45,12 +47,15 @@ from fgcltp_jax.data import labels, language
 from fgcltp_jax.objects import vocab
 from fgcltp_jax.text import numeric_tokens
 from fgcltp_jax.models.fgcltp import FGCLTP
+from fgcltp_jax.shapes import pad_rows, padded_size
 
 TASKS = ("depth", "area", "position", "slide", "twist", "shape", "texture", "object")
 DEPTH_REPRESENTATIVE_MM = (0.2, 0.8, 1.7, 3.0)
 AREA_REPRESENTATIVE = (0.01, 0.04, 0.10, 0.30)
 POSITION_THIRDS = (0.15, 0.5, 0.85)
 PROMPT_LENGTH = 32
+FAIR_FORMS = 4
+"""Sentence forms a class's prompts take in the fair zero-shot (``language.clause_sentences``)."""
 
 
 def _tok(kind: str, v: float) -> str:
@@ -67,14 +72,10 @@ SLOTS = ("depth", "area", "position", "axis", "slide")
 
 def slot_prompt(slot: str, phrase: str) -> str:
     """The prompt of ``slot`` with ``phrase`` (a token, a printed value or words) in it: the clause of
-    the base description that carries it."""
-    if slot == "area":
-        return f"An object with {language.article(phrase)} {phrase} contact area."
-    templates = {"depth": "An object, pressed {}.", "position": "An object, pressed at {}.",
-                 "axis": "An object, oriented along {}.", "slide": "An object sliding {}."}
-    if slot not in templates:
+    the base description that carries it (``language.clause_sentences``' first form)."""
+    if slot not in SLOTS:
         raise ValueError(f"unknown slot {slot!r}; choose from {SLOTS}")
-    return templates[slot].format(phrase)
+    return language.clause_sentences(slot, phrase)[0]
 
 
 def numeric_phrase(slot: str, style: str, value) -> str:
@@ -111,6 +112,19 @@ def word_phrases(slot: str) -> tuple[list[str], list]:
     raise ValueError(f"unknown slot {slot!r}; choose from {SLOTS}")
 
 
+def candidate_values(slot: str) -> list:
+    """Every value a numeric caption can write in ``slot``: the kind's token grid (position: the
+    (u, v) pairs; an axis has no sign, so below 180 degrees only)."""
+    if slot == "position":
+        grid = numeric_tokens.KINDS["pos_x"].values()
+        return [(u, v) for v in numeric_tokens.KINDS["pos_y"].values() for u in grid]
+    if slot == "axis":
+        return [a for a in numeric_tokens.KINDS["principal"].values() if a < 180.0]
+    if slot not in SLOTS:
+        raise ValueError(f"unknown slot {slot!r}; choose from {SLOTS}")
+    return list(numeric_tokens.KINDS[slot].values())
+
+
 def candidates(slot: str, style: str) -> tuple[list[str], np.ndarray]:
     """``(prompts, values)``: one prompt per value the captions of ``style`` can write in ``slot``
     (every numeric token of the kind, the same grid printed as numbers, or each word class with its
@@ -118,13 +132,7 @@ def candidates(slot: str, style: str) -> tuple[list[str], np.ndarray]:
     if style == "words":
         phrases, values = word_phrases(slot)
         return [slot_prompt(slot, p) for p in phrases], np.asarray(values, np.float64)
-    if slot == "position":
-        grid = numeric_tokens.KINDS["pos_x"].values()
-        values = [(u, v) for v in numeric_tokens.KINDS["pos_y"].values() for u in grid]
-    elif slot == "axis":
-        values = [a for a in numeric_tokens.KINDS["principal"].values() if a < 180.0]  # an axis has no sign
-    else:
-        values = list(numeric_tokens.KINDS[slot].values())
+    values = candidate_values(slot)
     return [slot_prompt(slot, numeric_phrase(slot, style, v)) for v in values], np.asarray(values, np.float64)
 
 
@@ -142,42 +150,51 @@ def value_class(slot: str, values) -> np.ndarray:
     raise ValueError(f"slot {slot!r} is not a classification task")
 
 
-def prompt_sets(style: str) -> dict[str, list[list[str]]]:
-    """Per task, the prompts of each class for the fair zero-shot: with numeric text, one prompt per
-    value the captions can write inside the class's bin (every depth token from 0.5 to 1.1 mm for
-    "shallow"), so no class rests on one chosen value; with words, and for the tasks without a
-    value, the class's one prompt."""
-    out = {task: [[p] for p in ps] for task, ps in prompts(style).items()}
-    if style == "words":
-        return out
-    for slot in ("depth", "area", "position", "slide"):
-        texts, values = candidates(slot, style)
-        of = value_class(slot, values)
-        sets = [[t for t, c in zip(texts, of) if c == k] for k in range(len(out[slot]))]
-        out[slot] = [found or single for found, single in zip(sets, out[slot])]  # a bin no value falls in keeps its prompt
-    return out
-
-
-def prompts(style: str) -> dict[str, list[str]]:
-    """Per task, one prompt per class (the order of ``labels.classes``' class names)."""
+def class_phrases(style: str, *, every_value: bool = False) -> dict[str, tuple[str, list[list[str]]]]:
+    """Per task (``TASKS``), the clause slot of ``language.clause_sentences`` its prompts fill and, per
+    class (``labels.classes``' order), the phrases the class is written with: its representative value
+    alone, or with ``every_value`` (numeric captions) every value the captions can write inside the
+    class's bin (every depth token from 0.5 to 1.1 mm for "shallow"); a bin no value falls in keeps
+    its representative."""
     language.check_style(style)
-    out: dict[str, list[str]] = {}
+    out: dict[str, tuple[str, list[list[str]]]] = {}
     if style == "words":
         for slot in ("depth", "area", "position", "slide"):
-            out[slot] = [slot_prompt(slot, phrase) for phrase in word_phrases(slot)[0]]
+            out[slot] = (slot, [[phrase] for phrase in word_phrases(slot)[0]])
     else:
         _, centres = word_phrases("position")
         values = {"depth": DEPTH_REPRESENTATIVE_MM, "area": AREA_REPRESENTATIVE, "position": centres, "slide": [45.0 * k for k in range(8)]}
         for slot, vals in values.items():
-            out[slot] = [slot_prompt(slot, numeric_phrase(slot, style, v)) for v in vals]
-    out["twist"] = [f"An object twisting {w}." for w in labels.TWIST_CLASSES]
-    out["shape"] = [f"{language.upper_first(language.with_article(language.SHAPE_WORDS[s] + ' object'))}." for s in labels.SHAPE_CLASSES]
-    out["object"] = [f"{language.upper_first(language.with_article(language.OBJECT_WORDS[s] + ' object'))}." for s in vocab.SHAPE_CLASSES]
-    out["texture"] = [
-        f"{language.upper_first(language.with_article(language.TEXTURE_WORDS[t] + ' object'))}." if language.TEXTURE_WORDS[t] else "An object."
-        for t in vocab.TEXTURE_CLASSES
-    ]
-    return out
+            classes = [[numeric_phrase(slot, style, v)] for v in vals]
+            if every_value:
+                grid = candidate_values(slot)
+                of = value_class(slot, grid)
+                found = [[numeric_phrase(slot, style, v) for v, c in zip(grid, of) if c == k] for k in range(len(vals))]
+                classes = [f or one for f, one in zip(found, classes)]
+            out[slot] = (slot, classes)
+    out["twist"] = ("twist", [[w] for w in labels.TWIST_CLASSES])
+    noun = lambda word: language.with_article(f"{word} object") if word else "an object"  # noqa: E731
+    out["shape"] = ("object", [[noun(language.SHAPE_WORDS[s])] for s in labels.SHAPE_CLASSES])
+    out["object"] = ("object", [[noun(language.OBJECT_WORDS[s])] for s in vocab.SHAPE_CLASSES])
+    out["texture"] = ("object", [[noun(language.TEXTURE_WORDS[t])] for t in vocab.TEXTURE_CLASSES])
+    return {task: out[task] for task in TASKS}
+
+
+def prompt_sets(style: str, forms: int = FAIR_FORMS) -> dict[str, list[list[str]]]:
+    """Per task, the prompts of each class for the fair zero-shot: every phrase of ``class_phrases(style,
+    every_value=True)`` in the first ``forms`` sentence forms of ``language.clause_sentences`` (the
+    forms spread over the grammar's voices), so no class rests on one chosen value or one wording."""
+    if isinstance(forms, bool) or not isinstance(forms, int) or forms < 1:
+        raise ValueError(f"forms must be a positive int, got {forms!r}")
+    return {task: [[s for p in phrases for s in language.clause_sentences(slot, p)[:forms]] for phrases in classes]
+            for task, (slot, classes) in class_phrases(style, every_value=True).items()}
+
+
+def prompts(style: str) -> dict[str, list[str]]:
+    """Per task, one prompt per class (the order of ``labels.classes``' class names): the
+    representative value in the base description's clause."""
+    return {task: [language.clause_sentences(slot, phrases[0])[0] for phrases in classes]
+            for task, (slot, classes) in class_phrases(style).items()}
 
 
 @functools.lru_cache(maxsize=8)
@@ -186,14 +203,22 @@ def _text_fn(model: FGCLTP):
 
 
 def _touch(module: FGCLTP, batch: dict) -> jax.Array:
-    if "tactile" in module.config.modalities:
-        return module.proj_tactile(module.point(batch["points"]).astype(jnp.float32))
-    return module.proj_image(module.image(batch["image"]).astype(jnp.float32))
+    return _project(module, module.encode(batch))
+
+
+def _project(module: FGCLTP, features: jax.Array) -> jax.Array:
+    head = module.proj_tactile if "tactile" in module.config.modalities else module.proj_image
+    return head(features)
 
 
 @functools.lru_cache(maxsize=8)
 def _touch_fn(model: FGCLTP):
     return jax.jit(lambda params, batch: model.apply({"params": params}, batch, method=_touch))
+
+
+@functools.lru_cache(maxsize=8)
+def _project_fn(model: FGCLTP):
+    return jax.jit(lambda params, features: model.apply({"params": params}, features, method=_project))
 
 
 def normalize(x) -> np.ndarray:
@@ -222,25 +247,36 @@ def embed_touches(model: FGCLTP, params, batch: dict) -> np.ndarray:
     return normalize(_touch_fn(model)(params, {key: jnp.asarray(batch[key])}))
 
 
-def zero_shot(model: FGCLTP, params, loader, tokenizer, style: str | None = None, *, fair: bool = False) -> dict:
-    """Zero-shot accuracy and confusion per task over one pass of ``loader`` (module notes). ``fair``:
-    each class's text embedding is the mean over its ``prompt_sets`` (renormalised)."""
+def touch_embeddings(model: FGCLTP, params, split: Mapping) -> np.ndarray:
+    """L2-normalised touch embeddings (N, D) of a split's frozen features (``eval.features.extract``'s
+    ``features`` (N, F)): the projection the contrastive loss compares with text, so the text
+    evaluators read the features the probes read and run no tower again."""
+    features = np.asarray(split["features"], np.float32)
+    width = model.config.embed_dim
+    if features.ndim != 2 or len(features) == 0:
+        raise ValueError(f"touch_embeddings: features must be (N, F) with N >= 1, got {features.shape}")
+    if not np.all(np.isfinite(features)):
+        raise ValueError(f"touch_embeddings: {int((~np.isfinite(features)).any(axis=1).sum())} touches have non-finite features")
+    out = normalize(_project_fn(model)(params, jnp.asarray(pad_rows(features, padded_size(len(features)))))[: len(features)])
+    assert out.shape == (len(features), width), (out.shape, width)
+    return out
+
+
+def zero_shot(model: FGCLTP, params, split: Mapping, tokenizer, style: str | None = None, *, fair: bool = False,
+              forms: int = FAIR_FORMS) -> dict:
+    """Zero-shot accuracy and confusion per task on a split's frozen features and labels (``split``:
+    ``eval.features.extract``'s dict; module notes). ``fair``: each class's text embedding is the mean
+    over its ``prompt_sets(style, forms)`` (renormalised)."""
     style = style or model.config.caption_style
-    sets = prompt_sets(style) if fair else {t: [[p] for p in ps] for t, ps in prompts(style).items()}
+    sets = prompt_sets(style, forms) if fair else {t: [[p] for p in ps] for t, ps in prompts(style).items()}
     embedded = embed_texts(model, params, tokenizer, [p for t in TASKS for group in sets[t] for p in group])
     text, start = {}, 0
     for t in TASKS:
         sizes = [len(group) for group in sets[t]]
         text[t] = normalize(np.stack([embedded[start + a:start + a + n].mean(axis=0) for a, n in zip(np.cumsum([0, *sizes[:-1]]), sizes)]))
         start += sum(sizes)
-    touch, fields = [], {k: [] for k in labels.LABEL_FIELDS}
-    for batch in loader.epoch(0):
-        touch.append(embed_touches(model, params, batch))
-        for k in labels.LABEL_FIELDS:
-            fields[k].append(np.asarray(batch[k]))
-    touch = np.concatenate(touch)
-    sample = {k: np.concatenate(v) for k, v in fields.items()}
-    truth = labels.classes(sample)
+    touch = touch_embeddings(model, params, split)
+    truth = labels.classes({k: np.asarray(split[k]) for k in labels.LABEL_FIELDS})
     out: dict = {}
     accs = []
     for task in TASKS:

@@ -21,16 +21,17 @@ cannot say more than its bins).
 
 Only touches in contact (``position_valid``) count, and for axis and slide only those with a valid
 label. ``score_slot`` is the pure scoring of one slot on given embeddings (tested on a planted
-embedding); ``zero_shot_regression`` runs it over a loader; the candidates are ``zero_shot.candidates``.
+embedding); ``zero_shot_regression`` runs it on a split's frozen features; the candidates are ``zero_shot.candidates``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from scipy import stats
 
+from fgcltp_jax.data import targets
 from fgcltp_jax.eval import zero_shot
 from fgcltp_jax.models.fgcltp import FGCLTP
 
@@ -104,34 +105,28 @@ def score_slot(slot: str, touch: np.ndarray, text: np.ndarray, values: np.ndarra
     return out
 
 
-def truths(batch_labels: dict[str, np.ndarray], image_size: Sequence[int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """``{slot: (truth, valid)}`` from label fields (as loader batches carry them)."""
-    h, w = (float(s) for s in image_size)
-    contact = np.asarray(batch_labels["position_valid"], bool)
-    position = np.asarray(batch_labels["position_px"], np.float64) / np.array([w, h])
+def truths(split: Mapping[str, np.ndarray], image_size: Sequence[int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{slot: (truth, valid)}`` from label fields (as loader batches and extracted features carry them)."""
+    contact = np.asarray(split["position_valid"], bool)
+    position = targets.position_fraction(split["position_px"], image_size)
     return {
-        "depth": (np.asarray(batch_labels["depth"], np.float64), contact),
-        "area": (np.asarray(batch_labels["area"], np.float64), contact),
+        "depth": (np.asarray(split["depth"], np.float64), contact),
+        "area": (np.asarray(split["area"], np.float64), contact),
         "position": (np.where(contact[:, None], position, 0.0), contact),
-        "axis": (np.nan_to_num(np.asarray(batch_labels["axis_deg"], np.float64)), contact & np.asarray(batch_labels["axis_valid"], bool)),
-        "slide": (np.nan_to_num(np.asarray(batch_labels["slide_deg"], np.float64)), contact & np.asarray(batch_labels["slide_valid"], bool)),
+        "axis": (np.nan_to_num(np.asarray(split["axis_deg"], np.float64)), contact & np.asarray(split["axis_valid"], bool)),
+        "slide": (np.nan_to_num(np.asarray(split["slide_deg"], np.float64)), contact & np.asarray(split["slide_valid"], bool)),
     }
 
 
-def zero_shot_regression(model: FGCLTP, params, loader, tokenizer, style: str | None = None, *, k: int = TOP_K) -> dict:
-    """Every slot's zero-shot regression and retrieval over one pass of ``loader`` (module notes)."""
+def zero_shot_regression(model: FGCLTP, params, split: Mapping, tokenizer, image_size: Sequence[int], style: str | None = None, *,
+                         k: int = TOP_K) -> dict:
+    """Every slot's zero-shot regression and retrieval on a split's frozen features and labels (``split``:
+    ``eval.features.extract``'s dict; ``image_size``: (H, W) of its tactile images; module notes)."""
     style = style or model.config.caption_style
-    fields = ("depth", "area", "position_px", "position_valid", "axis_deg", "axis_valid", "slide_deg", "slide_valid")
-    touch, kept = [], {f: [] for f in fields}
-    for batch in loader.epoch(0):
-        touch.append(zero_shot.embed_touches(model, params, batch))
-        for f in fields:
-            kept[f].append(np.asarray(batch[f]))
-    touch = np.concatenate(touch)
-    labels = {f: np.concatenate(v) for f, v in kept.items()}
+    touch = zero_shot.touch_embeddings(model, params, split)
     temperature = float(min(np.exp(float(np.asarray(params["logit_scale"]))), MAX_TEMPERATURE))
     out: dict = {"style": style, "temperature": temperature}
-    for slot, (truth, valid) in truths(labels, loader.image_size).items():
+    for slot, (truth, valid) in truths(split, image_size).items():
         prompts, values = zero_shot.candidates(slot, style)
         text = zero_shot.embed_texts(model, params, tokenizer, prompts)
         out[slot] = score_slot(slot, touch[valid], text, values, truth[valid], temperature=temperature, k=k)

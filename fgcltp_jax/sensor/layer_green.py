@@ -58,12 +58,14 @@ class Compliance1D:
     def __call__(self, eta: np.ndarray) -> tuple[np.ndarray, ...]:
         """``(f_ll, f_tt, f_nn, f_ln)`` at ``eta`` (any shape, >= 0)."""
         eta = np.asarray(eta, dtype=np.float64)
+        near = eta <= _ETA_MAX
+        x = eta[near]  # only these need the table: beyond it the half-space limit holds (most of a thick layer's modes)
+        safe = np.where(near, 1.0, eta)
         out = []
-        far = eta > _ETA_MAX
-        safe = np.where(far, eta, 1.0)
         for table, limit in zip((self.ll, self.tt, self.nn, self.ln), self.half_space()):
-            near = np.interp(np.minimum(eta, _ETA_MAX), self.eta, table)
-            out.append(np.where(far, limit / safe, near))
+            value = np.array(limit / safe)  # a 0-d array for a scalar eta, assignable as the rest
+            value[near] = np.interp(x, self.eta, table)
+            out.append(value)
         return tuple(out)
 
 
