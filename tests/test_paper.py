@@ -87,7 +87,8 @@ def test_the_probes_difference_has_a_bootstrap_interval_over_test_touches(paper)
     a plot and results.json; the difference on the whole test split is the tables' own."""
     report = paper.config.out / "report"
     assert (report / "fig5_classification_bootstrap_vs_fgcltp.md").is_file() and (report / "fig5_classification_bootstrap_vs_fgcltp.png").is_file()
-    got = paper.results["intervals"]["probes"]["image2d"]
+    got = paper.results["intervals"]["fig5_classification_bootstrap_vs_fgcltp"]["image2d"]
+    assert (report / "zero_shot_fair_bootstrap_vs_fgcltp.md").is_file()  # the zero-shot's too, plain and fair
     probes = {v: paper.results["variants"][v]["probes"] for v in ("fgcltp", "image2d")}
     for task in ("depth", "average"):
         acc = lambda v: probes[v][task]["accuracy"]  # noqa: E731

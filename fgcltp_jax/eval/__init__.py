@@ -113,10 +113,11 @@ class Evaluator(abc.ABC):
     def plots(self, results: Mapping[str, dict], out: Path) -> None:
         return None
 
-    def intervals(self, results: Mapping[str, dict], reference: str) -> tuple[list[Table], dict]:
+    def intervals(self, results: Mapping[str, dict], reference: str) -> list[tuple[Table, dict]]:
         """Tables of intervals its tables' figures alone cannot give (the test-set bootstrap of
-        ``eval.bootstrap``), against the ``reference`` variant, and their numbers; none by default."""
-        return [], {}
+        ``eval.bootstrap``), against the ``reference`` variant, each with its numbers ``{variant:
+        {column: {"mean", "low", "high", "apart"}}}``; none by default."""
+        return []
 
 
 _REGISTRY: dict[str, Evaluator] = {}

@@ -87,7 +87,7 @@ class Probes(Evaluator):
             f"Linear-probe accuracy: difference from {reference}, mean over paired seeds, with the {bootstrap.LEVEL:.0%} interval "
             f"of a bootstrap over test touches (test-set noise; * where it excludes zero)",
             results, PROBE_TASKS, reference, averages={"average": PROBE_TASKS, "quantity average": QUANTITY_TASKS})
-        return ([table] if table else []), numbers
+        return [(table, numbers)] if table else []
 
     def plots(self, results, out: Path) -> None:
         report.plot_bars({v: _accuracies(r) for v, r in results.items()}, out / "fig5_classification.png", "Linear-probe accuracy", "accuracy")
@@ -137,6 +137,19 @@ class ZeroShot(Evaluator):
         fair = run(True)
         result["fair"] = {task: ({k: v for k, v in r.items() if k != "prompts"} if isinstance(r, dict) else r) for task, r in fair.items()}
         return result
+
+    def intervals(self, results, reference):
+        out = []
+        for stem, label, rows in (("zero_shot", "Zero-shot accuracy", results),
+                                  ("zero_shot_fair", "Fair zero-shot accuracy", {v: r.get("fair", {}) for v, r in results.items()})):
+            table, numbers = bootstrap.paired_table(
+                f"{stem}_bootstrap_vs_{reference.replace(' ', '')}",
+                f"{label}: difference from {reference}, mean over paired seeds, with the {bootstrap.LEVEL:.0%} interval of a "
+                f"bootstrap over test touches (* where it excludes zero)",
+                rows, PROBE_TASKS, reference, averages={"average": PROBE_TASKS, "quantity average": QUANTITY_TASKS})
+            if table:
+                out.append((table, numbers))
+        return out
 
     def tables(self, results):
         fair = [Column(c.header, lambda r, c=c: c.pick(r.get("fair", {}))) for c in ACCURACY]

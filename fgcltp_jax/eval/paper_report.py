@@ -53,7 +53,7 @@ def write_report(folder: Path, results: dict, evaluators: Sequence[Evaluator], v
                  reference: str = "fgcltp") -> tuple[str, dict]:
     """Every evaluator's tables and plots in ``folder``, then ``results.json``; returns the tables'
     markdown and the results as written (``over_seeds``: the seed summaries' numbers; ``intervals``:
-    the evaluators' own, by evaluator).
+    the evaluators' own, by table).
     ``reference``: the variant the seed-paired differences are taken against."""
     texts, summaries, intervals = [], {}, {}
     for evaluator in evaluators:
@@ -67,11 +67,9 @@ def write_report(folder: Path, results: dict, evaluators: Sequence[Evaluator], v
             if numbers:
                 summaries[table.stem] = numbers
                 plot_seed_summary(table, numbers, folder)
-        tables, numbers = evaluator.intervals(evaluated, reference)
-        texts += [write_table(t, folder) for t in tables]
-        if numbers:
-            intervals[evaluator.name] = numbers
-        for t in tables:
+        for t, numbers in evaluator.intervals(evaluated, reference):
+            texts.append(write_table(t, folder))
+            intervals[t.stem] = numbers
             differences = {v: {c: got[c]["mean"] for c in t.header[2:] if c in got} for v, got in numbers.items()}
             ends = {v: {c: (got[c]["low"], got[c]["high"]) for c in t.header[2:] if c in got} for v, got in numbers.items()}
             report.plot_bars(differences, folder / f"{t.stem}.png", t.title, f"difference from {reference}", errors=ends)

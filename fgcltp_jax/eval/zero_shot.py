@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fgcltp_jax.data import labels, language
+from fgcltp_jax.eval import bootstrap
 from fgcltp_jax.objects import vocab
 from fgcltp_jax.text import numeric_tokens
 from fgcltp_jax.models.fgcltp import FGCLTP
@@ -292,5 +293,7 @@ def zero_shot(model: FGCLTP, params, split: Mapping, tokenizer, style: str | Non
             accs.append(acc)
         out[task] = {"accuracy": acc, "confusion": confusion, "classes": tuple(class_names), "count": n,
                      "prompts": [group if fair else group[0] for group in sets[task]]}
+        if "touch" in split and n:  # right and scored frames per test touch, for the bootstrap of eval.bootstrap
+            out[task]["by_touch"] = bootstrap.touch_counts(pred[valid] == y[valid], np.asarray(split["touch"])[valid])
     out["average"] = float(np.mean(accs)) if accs else float("nan")
     return out
