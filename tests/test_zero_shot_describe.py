@@ -215,3 +215,20 @@ def test_fair_zero_shot_and_description_scores(run, split):
     assert scores["depth"]["error"] == pytest.approx(np.mean(np.abs(np.array([s["depth"] for s in decoded]) - truth)))
     for slot in ("axis", "slide", "twist"):
         assert 0 <= scores[slot]["presence"] <= 1
+
+
+def test_text_embeddings_cut_to_the_longest_text_equal_the_full_length_ones(run):
+    """embed_texts cuts the token axis to the longest prompt (rounded up to 8): padding is masked, so
+    the embeddings equal those of the full 32-token program."""
+    import jax.numpy as jnp
+
+    from fgcltp_jax.eval.zero_shot import _text_fn, embed_texts, normalize
+
+    config, model, params, loader = run
+    texts = ["An object, pressed <depth_0.8>.", "The sensor is pressed against an object at <pos_x_0.50> <pos_y_0.50>.", "A smooth object."]
+    got = embed_texts(model, params, loader.tokenizer, texts, chunk=2)
+    tok = loader.tokenizer.encode_batch(texts, max_length=32)
+    full = normalize(_text_fn(model)(params, jnp.asarray(tok["input_ids"]), jnp.asarray(tok["attention_mask"])))
+    assert np.asarray(tok["attention_mask"]).sum(axis=1).max() < 24  # the cut is real here
+    np.testing.assert_allclose(got, full, atol=1e-5)
+    assert embed_texts(model, params, loader.tokenizer, []).shape == (0, model.config.embed_dim)

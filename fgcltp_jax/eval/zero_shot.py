@@ -228,16 +228,20 @@ def normalize(x) -> np.ndarray:
 
 
 def embed_texts(model: FGCLTP, params, tokenizer, texts, max_length: int = PROMPT_LENGTH, chunk: int = 128) -> np.ndarray:
-    """L2-normalised text embeddings (N, D), in padded chunks of ``chunk`` (one compiled shape)."""
+    """L2-normalised text embeddings (N, D), in padded chunks of ``chunk``. The token axis is cut to the
+    longest text's length rounded up to 8 (padding is masked, so the embeddings are the same): a
+    few compiled shapes, and no attention spent on padding."""
     texts = list(texts)
+    if not texts:
+        return np.zeros((0, model.config.embed_dim), np.float32)
     max_length = min(max_length, model.config.text.max_position)
+    tok = tokenizer.encode_batch(texts + [""] * (-len(texts) % chunk), max_length=max_length)
+    ids, mask = np.asarray(tok["input_ids"]), np.asarray(tok["attention_mask"])
+    length = min(max_length, -(-int(mask.sum(axis=1).max()) // 8) * 8)
+    ids, mask = ids[:, :length], mask[:, :length]
     fn = _text_fn(model)
-    out = []
-    for s in range(0, len(texts), chunk):
-        part = texts[s : s + chunk]
-        tok = tokenizer.encode_batch(part + [""] * (chunk - len(part)), max_length=max_length)
-        out.append(np.asarray(fn(params, jnp.asarray(tok["input_ids"]), jnp.asarray(tok["attention_mask"])))[: len(part)])
-    return normalize(np.concatenate(out) if out else np.zeros((0, model.config.embed_dim), np.float32))
+    out = [np.asarray(fn(params, jnp.asarray(ids[s : s + chunk]), jnp.asarray(mask[s : s + chunk]))) for s in range(0, len(ids), chunk)]
+    return normalize(np.concatenate(out)[: len(texts)])
 
 
 def embed_touches(model: FGCLTP, params, batch: dict) -> np.ndarray:
