@@ -21,6 +21,9 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from fgcltp_jax.eval import Table
+from fgcltp_jax.eval.seed_summary import split_row
+
 DRAWS = 2000
 LEVEL = 0.95
 
@@ -97,8 +100,6 @@ def _summary(diff: np.ndarray, level: float) -> dict:
 def _by_variant(results: Mapping[str, Mapping]) -> dict[str, dict[int, Mapping]]:
     """``{variant: {seed: result}}`` of a table's rows: ``"<variant> s<k>"`` rows by seed, a plain
     variant row as its one seed."""
-    from fgcltp_jax.eval.seed_summary import split_row
-
     groups: dict[str, dict[int, Mapping]] = {}
     for label, result in results.items():
         variant, seed = split_row(label) or (label, -1)
@@ -111,8 +112,6 @@ def paired_table(stem: str, title: str, results: Mapping[str, Mapping], tasks: S
     """``(Table, numbers)`` of every variant's paired difference from ``reference`` with its touch-bootstrap
     interval, per task and average (``results``: a table's rows, ``{row label: {task: {"by_touch": ...}}}``);
     ``(None, {})`` where the reference or the per-touch counts are missing."""
-    from fgcltp_jax.eval import Table
-
     groups = _by_variant(results)
     counts = lambda result: {t: result[t]["by_touch"] for t in tasks if isinstance(result.get(t), Mapping) and "by_touch" in result[t]}  # noqa: E731
     if reference not in groups:

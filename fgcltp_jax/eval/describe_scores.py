@@ -34,9 +34,7 @@ PRESENCE_SLOTS = ("axis", "slide", "twist")
 
 def _decoded_fields(slots: list[dict]) -> dict[str, np.ndarray]:
     records = [record(s) for s in slots]
-    names = ("depth", "area", "position_valid", "position_region", "axis_deg", "axis_valid", "slide_deg", "slide_valid",
-             "twist_sign", "twist_valid", "shape", "shape_valid", "object_class", "texture", "texture_valid")
-    out = {n: np.asarray([getattr(r, n) for r in records]) for n in names}
+    out = {n: np.asarray([getattr(r, n) for r in records]) for n in _TRUE_FIELDS if n != "position_px"}
     out["position"] = np.asarray([(s["pos_x"], s["pos_y"]) for s in slots], np.float64)
     return out
 
