@@ -1,14 +1,16 @@
 """Train-step speed of FG-CLTP pretraining: samples/s and model FLOPs utilisation.
 
     python -m benchmarks.pretrain [--quick] [--preset tiny|base] [--batch N] [--bf16] [--breakdown]
-        [--gelu erf|tanh] [--attention xla|cudnn] [--seeds N] [--profile]
+        [--gelu erf|tanh] [--attention xla|cudnn] [--seeds N] [--variant NAME] [--profile]
 
 Synthetic batches of the real shapes (529-point clouds, 128 x 128 images, 64-token captions); the
 text tower has MiniLM's real size with random weights. FLOPs per step are the step's matrix-multiply
 FLOPs counted from its jaxpr (``benchmarks.flops``; XLA's cost analysis, also printed, misses the
 products handed to cuBLAS on GPU); MFU divides the achieved FLOP/s by the device's peak (bf16 dense:
 H100 SXM 989 TFLOP/s, H200 the same; unknown devices, the CPU among them, report FLOP/s only).
-``--breakdown`` also times each tower alone on the same batch (the point and image towers forward
+``--variant`` (default fgcltp) times that variant's step as a run trains it: a variant whose captions
+hold no numeric token freezes the numeric rows and skips the text tower's backward pass
+(``loop.optimizer_of``). ``--breakdown`` also times each tower alone on the same batch (the point and image towers forward
 and backward, the frozen text tower forward), with their matrix-multiply FLOPs: where a step's time
 goes. ``--profile`` traces a few steps and sums the GPU kernels by kind (``benchmarks.kernels``):
 matrix products, the rest (XLA's fused elementwise and reduction kernels), and the device's idle
@@ -76,7 +78,9 @@ def peak_flops() -> float | None:
 
 
 def measure(config: loop.PretrainConfig, quick: bool) -> dict:
-    """Compile and time ``config``'s train step on synthetic batches (one a seed, stacked for several)."""
+    """Compile and time ``config``'s train step on synthetic batches (one a seed, stacked for several),
+    with the optimizer config a run of it trains with (``loop.optimizer_of``)."""
+    config = dataclasses.replace(config, optimizer=loop.optimizer_of(config.optimizer, config))
     mesh = sharding.make_mesh(seeds=config.seeds)
     channels = 6 if config.model.displacement_channels else 3
     every = [synthetic_batch(config.batch_size, seed=k, channels=channels) for k in range(config.seeds)]
@@ -114,13 +118,14 @@ def main(argv=None) -> None:
     parser.add_argument("--gelu", default="erf", help="the towers' GELU: erf or tanh")
     parser.add_argument("--attention", default="xla", help="the towers' attention kernel: xla or cudnn (GPU, with --bf16)")
     parser.add_argument("--profile", action="store_true", help="also sum a few traced steps' GPU kernels by kind")
+    parser.add_argument("--variant", default="fgcltp", help="the variant whose step is timed (models.fgcltp.VARIANTS)")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
     preset = args.preset or ("tiny" if on_cpu else "base")
     batch_size = args.batch or (16 if on_cpu else 256)
     config = loop.PretrainConfig(
         model=ModelConfig(point_preset=preset, image_preset=preset, embed_dim=256 if preset == "tiny" else 512, bf16=args.bf16, gelu=args.gelu,
-                          attention=args.attention),
+                          attention=args.attention, variant=args.variant),
         batch_size=batch_size,
         pretrained_text=False,
     )
@@ -169,7 +174,7 @@ def main(argv=None) -> None:
         "pretrain",
         ["preset", "seeds", "batch", "dtype", "params", "compile s", "ms/step", "samples/s", "TFLOP/s", "MFU"],
         rows,
-        {"preset": preset, "batch": batch_size, "bf16": args.bf16, "gelu": args.gelu, "attention": args.attention, "params": int(params), "flops_per_step": flops, "xla_flops_per_step": xla_flops,
+        {"preset": preset, "variant": args.variant, "batch": batch_size, "bf16": args.bf16, "gelu": args.gelu, "attention": args.attention, "params": int(params), "flops_per_step": flops, "xla_flops_per_step": xla_flops,
          "samples_per_s": round(rate, 2), "compile_s": round(compile_s, 1), "tflops": round(achieved / 1e12, 4), "mfu": None if mfu is None else round(mfu, 4), **figures},
     )
 

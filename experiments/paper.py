@@ -1,6 +1,6 @@
 """The paper's evaluation, end to end: data, the pretrained variants, every evaluation, tables.
 
-    python -m experiments.paper [cpu-small | gpu-full] [--out DIR] [--evals probes transfer] ...
+    python -m experiments.paper [cpu-small | gpu-full | gpu-seeds] [--out DIR] [--evals probes transfer] ...
 
 Stages, each written to OUT and reused when run again (delete a stage's output to redo it; a variant
 whose evaluation JSON files are in ``OUT/eval`` is not trained again, so a run can move machines with
@@ -11,7 +11,8 @@ the data stage and that folder alone):
    own ``--out``);
 2. pretraining of the variants on the source (``--variants``; ``cpu-small``: fgcltp, fgcltp_notoken,
    cltp and image2d; ``gpu-full``: those, the other cells of the captions x regression factorial and
-   the touch-image and random-init controls, ``models.fgcltp.VARIANTS``), the point towers on xyz
+   the touch-image and random-init controls, ``models.fgcltp.VARIANTS``; ``gpu-seeds``: the 3-seed pilot of
+   fgcltp, fgcltp_notoken and cltp at gpu-full's data and towers, 3 epochs), the point towers on xyz
    alone as the paper's (``--displacement-channels``: the 6-channel extension, rows ``<variant> disp``);
    ``--seeds N`` trains each variant's N seeds as one program, on the data of ``--data-seed``;
 3. per variant (per seed): linear probes (Fig. 5), MLP regression (Table II), zero-shot classification

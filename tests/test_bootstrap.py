@@ -77,3 +77,23 @@ def test_paired_table_pairs_seed_rows_and_single_runs():
     table, numbers = bootstrap.paired_table("t", "title", {"fgcltp": row(0.5), "cltp": row(0.5)}, ["depth"], "fgcltp")
     assert table.rows[0][:2] == ("cltp", 1)
     assert bootstrap.paired_table("t", "title", {"cltp": row(0.5)}, ["depth"], "fgcltp") == (None, {})
+
+
+def test_touch_sums_and_a_statistic_of_them():
+    got = bootstrap.touch_sums([7, 7, 3], error=[1.0, 2.0, 4.0])
+    assert got == {"touch": [3, 7], "count": [1, 2], "error": [4.0, 3.0]}
+    with pytest.raises(ValueError, match="NaN"):
+        bootstrap.touch_sums([1, 2], error=[1.0, np.nan])
+    with pytest.raises(ValueError, match="differ in length"):
+        bootstrap.touch_sums([1, 2], error=[1.0])
+    mean_error = lambda task, s: s["error"] / s["count"]  # noqa: E731
+    rng = np.random.default_rng(5)
+    touch = np.repeat(np.arange(60), 3)
+    low, high = rng.random(180), rng.random(180) + 0.5
+    got = bootstrap.paired_difference([{"depth": bootstrap.touch_sums(touch, error=high)}], [{"depth": bootstrap.touch_sums(touch, error=low)}],
+                                      ["depth"], averages={}, statistic=mean_error)
+    assert got["depth"]["mean"] == pytest.approx(high.mean() - low.mean()) and got["depth"]["apart"] and set(got) == {"depth"}
+    with pytest.raises(ValueError, match="other fields"):
+        bootstrap.paired_difference([{"depth": bootstrap.touch_sums(touch, error=high)}] * 2,
+                                    [{"depth": bootstrap.touch_sums(touch, error=low)}, {"depth": bootstrap.touch_sums(touch, other=low)}],
+                                    ["depth"], statistic=mean_error)

@@ -9,9 +9,11 @@ import textwrap
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from fgcltp_jax.models.fgcltp import ModelConfig
 from fgcltp_jax.train.loop import PretrainConfig, finished, train
 from tests.conftest import tiny_config
 from fgcltp_jax.train.metrics import read_metrics
@@ -259,3 +261,55 @@ def test_factorial_cells_and_controls(dataset, tmp_path):
     _, _, init = loop.build(floor, next(iter(loop.loader_for(floor).epoch(0))))
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(init.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_pretrained_text_tower_is_loaded_not_initialised(dataset, tmp_path):
+    """With pretrained text the init leaves the text tower out (``FGCLTP(text=False)``): every other
+    parameter equals a full init's, and the text tower is MiniLM's own."""
+    from fgcltp_jax.models.fgcltp import FGCLTP
+    from fgcltp_jax.models.text_minilm import load_minilm
+    from fgcltp_jax.train.loop import MODEL_INPUTS, build, loader_for
+
+    config = tiny_config(dataset, tmp_path / "run", pretrained_text=True,
+                         model=ModelConfig(point_preset="tiny", image_preset="tiny", embed_dim=32))
+    first = next(iter(loader_for(config).epoch(0)))
+    _, _, state = build(config, first)
+    one = {k: jnp.asarray(first[k])[:1] for k in MODEL_INPUTS if k in first}
+    full = jax.jit(FGCLTP(config.model).init)(jax.random.key(config.seed), one)["params"]
+    _, text, _ = load_minilm()
+    got, want = flat(state.params), flat({**full, "text": text})
+    assert got.keys() == want.keys()
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+
+
+def test_numeric_rows_freeze_where_no_caption_holds_a_token(dataset, tmp_path):
+    """A words-captioned run never reads the numeric-token rows: they are frozen (so the step skips the
+    text tower's backward pass), and every other parameter moves exactly as with them trainable."""
+    from fgcltp_jax.train import optim, sharding
+    from fgcltp_jax.train.loop import MODEL_INPUTS, build, loader_for, make_train_step, optimizer_of
+
+    config = tiny_config(dataset, tmp_path / "run", model=dataclasses.replace(tiny_config(dataset, tmp_path).model, variant="cltp"))
+    assert optimizer_of(config.optimizer, config).frozen_rules[0] == optim.NUMERIC_ROWS_REGEX
+    tokens = tiny_config(dataset, tmp_path / "t")
+    assert optimizer_of(tokens.optimizer, tokens) == tokens.optimizer
+    assert optimizer_of(config.optimizer, dataclasses.replace(config, magnitude_order_weight=0.1)) == config.optimizer
+    batch = next(iter(loader_for(config).epoch(0)))
+    inputs = {k: batch[k] for k in MODEL_INPUTS if k in batch}
+    mesh = sharding.make_mesh(jax.devices()[:1])
+    after = {}
+    for name, opt in (("frozen", optimizer_of(config.optimizer, config)), ("trainable", config.optimizer)):
+        run = dataclasses.replace(config, optimizer=opt)
+        model, optimizer, state = build(run, batch)
+        mask = flat(optim.trainable_mask(state.params, opt))
+        numeric = [k for k in mask if "numeric" in k]
+        assert numeric and all(mask[k] == (name == "trainable") for k in numeric)
+        state = jax.device_put(state, sharding.replicated(mesh))
+        step = make_train_step(model, optimizer, run, mesh)
+        for _ in range(2):
+            state, _ = step(state, sharding.shard_batch(inputs, mesh))
+        after[name] = flat(jax.device_get(state.params))
+    for k, value in after["trainable"].items():
+        if "numeric" in k:  # no gradient, only the weight decay moved them
+            continue
+        np.testing.assert_allclose(after["frozen"][k], value, rtol=1e-5, atol=1e-6, err_msg=k)

@@ -6,7 +6,7 @@ import pytest
 from fgcltp_jax.data import labels as labels_lib
 from fgcltp_jax.objects import vocab
 from fgcltp_jax.data.targets import targets_from_labels
-from fgcltp_jax.eval import probes, regression
+from fgcltp_jax.eval import bootstrap, probes, regression
 
 IMAGE = (64, 80)  # (H, W)
 D = 96  # > the ~75 latent columns, so the map is injective
@@ -202,3 +202,28 @@ def test_regressor_targets_from_labels_when_absent(data):
         regression.fit_regressor(bare, steps=5)
     reg = regression.fit_regressor(bare, steps=5, image_size=IMAGE)
     assert np.isfinite(regression.evaluate_regression(reg, test)["macro"]["mae"])
+
+
+def test_per_touch_sums_rebuild_every_metric_and_pair_by_touch(data):
+    """The regression metrics rebuilt from the per-touch sums on the whole split equal the metrics
+    themselves (the angles' R^2 included); the paired difference of two readouts is their difference."""
+    _, test = data
+    t, v = test["targets"], test["target_valid"]
+    rng = np.random.default_rng(4)
+    touch = np.repeat(np.arange(len(t) // 4 + 1), 4)[: len(t)]
+    a, b = (np.clip(t + rng.normal(0, s, t.shape), 0, 1) for s in (0.05, 0.1))
+    got_a, got_b = (regression.regression_metrics(p, t, v, touch=touch) for p in (a, b))
+    for metric in ("mae", "rmse", "r2"):
+        stat = regression.touch_statistic(metric)
+        for q in regression.QUANTITIES:
+            sums = {k: np.asarray(x, float)[None] for k, x in got_a[q]["by_touch"].items() if k != "touch"}
+            assert stat(q, {k: x.sum(axis=1) for k, x in sums.items()}) == pytest.approx(got_a[q][metric], rel=1e-9), (metric, q)
+        diff = bootstrap.paired_difference([{q: got_b[q]["by_touch"] for q in regression.QUANTITIES}],
+                                           [{q: got_a[q]["by_touch"] for q in regression.QUANTITIES}],
+                                           regression.QUANTITIES, averages={"macro": regression.QUANTITIES}, statistic=stat, draws=200)
+        assert diff["macro"]["mean"] == pytest.approx(got_b["macro"][metric] - got_a["macro"][metric], rel=1e-9)
+    assert diff["depth"]["apart"] and diff["depth"]["high"] < 0  # more noise, lower R^2
+    with pytest.raises(ValueError, match="touch must be"):
+        regression.regression_metrics(a, t, v, touch=touch[:5])
+    with pytest.raises(ValueError, match="unknown metric"):
+        regression.touch_statistic("mape")

@@ -16,7 +16,8 @@ from fgcltp_jax.data import generate as gen
 from fgcltp_jax.data.touches import TouchConfig
 from fgcltp_jax.eval import describe as describe_mod
 from fgcltp_jax.eval.describe import describe_touch
-from fgcltp_jax.eval.features import eval_loader, extract
+from fgcltp_jax.data.loader import BATCH_LABELS
+from fgcltp_jax.eval.features import EvalBatches, eval_loader, extract
 from fgcltp_jax.train import restore
 from fgcltp_jax.eval.zero_shot import TASKS, embed_touches, prompts, touch_embeddings, zero_shot
 from fgcltp_jax.text.tokenizer import TextTokenizer, check_numeric_tokens
@@ -178,6 +179,24 @@ def test_features_from_worker_processes_equal_in_process(run):
     assert got[0].keys() == got[1].keys() and len(got[0]["features"]) == 48
     for key in got[0]:
         np.testing.assert_array_equal(got[0][key], got[1][key], err_msg=key)
+
+
+def test_eval_batches_replay_a_split_for_the_next_encoder(run, split):
+    """A study builds each split's clouds once: the second encoder reads a replay of the first pass,
+    and its features and labels equal a fresh loader's; a pass cut short is not kept."""
+    config, model, params, _ = run
+    batches = EvalBatches()
+    first = extract(model, params, batches.loader(config, config.data, "all", batch_size=16))
+    replay = batches.loader(config, config.data, "all", batch_size=16)
+    assert type(replay).__name__ == "_Replay" and len(replay.batches) == 3 and set(replay.batches[0]) == {"points", *BATCH_LABELS}
+    again = extract(model, params, replay)
+    for key in split:
+        np.testing.assert_array_equal(first[key], split[key], err_msg=key)
+        np.testing.assert_array_equal(again[key], split[key], err_msg=key)
+    other = batches.loader(config, config.data, "all", batch_size=20)  # another batch size: its own pass
+    next(iter(other.epoch(0)))
+    other.close()
+    assert type(batches.loader(config, config.data, "all", batch_size=20)).__name__ == "_Recording"
 
 
 def test_touch_embeddings_from_features_equal_the_towers_own(run, split):

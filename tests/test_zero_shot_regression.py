@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fgcltp_jax.eval.zero_shot import candidates, prompt_sets
-from fgcltp_jax.eval.zero_shot_regression import distance, score_slot, truths
+from fgcltp_jax.eval.zero_shot_regression import ESTIMATES, distance, error_statistic, score_slot, truths
 
 
 def test_candidates_are_the_values_each_style_can_write():
@@ -46,6 +46,22 @@ def test_a_planted_embedding_is_read_exactly(slot):
     assert blind["expected_error"] > 0.1 * out["retrieval_chance"]
     with pytest.raises(ValueError, match="score_slot"):
         score_slot(slot, touch, text[:, :3], values, truth, temperature=1.0)
+
+
+def test_per_touch_error_sums_average_to_the_errors():
+    _, values = candidates("depth", "tokens")
+    k = len(values)
+    rng = np.random.default_rng(1)
+    touch, truth = rng.normal(size=(3 * k, k)), rng.choice(values, 3 * k)
+    touch /= np.linalg.norm(touch, axis=1, keepdims=True)
+    ids = np.repeat(np.arange(k), 3)
+    out = score_slot("depth", touch, np.eye(k), values, truth, temperature=10.0, touch_ids=ids)
+    sums = {name: np.asarray(x, float).sum() for name, x in out["by_touch"].items() if name != "touch"}
+    for estimate in ESTIMATES:
+        assert error_statistic(estimate)("depth", sums) == pytest.approx(out[f"{estimate}_error"])
+    assert out["by_touch"]["touch"] == list(range(k)) and out["by_touch"]["count"] == [3] * k
+    with pytest.raises(ValueError, match="touch_ids"):
+        score_slot("depth", touch, np.eye(k), values, truth, temperature=10.0, touch_ids=ids[:4])
 
 
 def test_truths_normalise_position_and_mask_invalid_angles():

@@ -1,23 +1,25 @@
-"""Test-set noise of a paired accuracy difference: a bootstrap over test touches.
+"""Test-set noise of a paired difference: a bootstrap over test touches.
 
 The frames of one touch (its press, slide and twist frames, the same object and place) are not
 independent draws, so the resampling unit is the touch (the loader's ``touch`` field), not the frame.
-An evaluator stores, per task, its correct and scored counts for every test touch (``touch_counts``);
+An evaluator stores, per task, sums over the scored frames of every test touch: its correct and scored
+counts (``touch_counts``) for an accuracy, or any per-frame quantities (``touch_sums``: an error, its
+square) for a statistic built from sums (``statistic``: the regression readouts' MAE and R^2).
 ``paired_difference`` then draws the test touches with replacement, ``DRAWS`` times, the same draw for
 every variant and seed (they are scored on the one test split), and recomputes each figure on every
-draw:
+draw from the drawn touches' sums:
 
-    difference(draw) = mean over the paired seeds of (accuracy of the variant - accuracy of the reference)
+    difference(draw) = mean over the paired seeds of (statistic of the variant - statistic of the reference)
 
 Its 2.5 and 97.5 percentiles are the interval of the test-set noise, with the seeds averaged over;
 the seed-paired t-interval (``eval.seed_summary``) is the interval of the pretraining noise, on a fixed
 test set. A gap is called only where both exclude zero. An average over tasks is recomputed per draw
-from the tasks' own accuracies, as the tables average them.
+from the tasks' own figures, as the tables average them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -40,26 +42,56 @@ def touch_counts(correct, touch) -> dict[str, list[int]]:
             "count": np.bincount(inverse, minlength=len(ids)).astype(np.int64).tolist()}
 
 
-def _matrix(counts: Sequence[Mapping], universe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(correct (S, T), count (S, T)) of several seeds' ``touch_counts`` on the touch ids ``universe``."""
-    correct = np.zeros((len(counts), len(universe)))
-    count = np.zeros((len(counts), len(universe)))
+def touch_sums(touch, **values) -> dict[str, list]:
+    """``{"touch": ids, "count": frames, <name>: sums}``: per test touch (sorted ids) its number of frames
+    and the sum over them of each per-frame ``values[name]`` (N,), from the frames' ``touch`` (N,) ids."""
+    touch = np.asarray(touch).reshape(-1)
+    ids, inverse = np.unique(touch, return_inverse=True)
+    out: dict[str, list] = {"touch": ids.astype(np.int64).tolist(), "count": np.bincount(inverse, minlength=len(ids)).astype(np.int64).tolist()}
+    for name, value in values.items():
+        value = np.asarray(value, np.float64).reshape(-1)
+        if value.shape != touch.shape:
+            raise ValueError(f"touch_sums: {name} {value.shape} and touch {touch.shape} differ in length")
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"touch_sums: {name} holds NaN or inf")
+        out[name] = np.bincount(inverse, weights=value, minlength=len(ids)).tolist()
+    return out
+
+
+def accuracy(task: str, sums: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The statistic of ``touch_counts``: right frames over scored frames."""
+    return sums["correct"] / sums["count"]
+
+
+def _matrix(counts: Sequence[Mapping], universe: np.ndarray) -> dict[str, np.ndarray]:
+    """``{field: (S, T)}`` of several seeds' per-touch sums on the touch ids ``universe`` (0 where a
+    seed scored none of a touch's frames)."""
+    fields = [k for k in counts[0] if k != "touch"]
+    if any(sorted(k for k in c if k != "touch") != sorted(fields) for c in counts):
+        raise ValueError(f"paired_difference: the seeds' per-touch sums hold other fields ({[sorted(c) for c in counts]})")
+    out = {k: np.zeros((len(counts), len(universe))) for k in fields}
     for s, c in enumerate(counts):
         where = np.searchsorted(universe, np.asarray(c["touch"], np.int64))
-        correct[s, where] = c["correct"]
-        count[s, where] = c["count"]
-    return correct, count
+        for k in fields:
+            out[k][s, where] = c[k]
+    return out
+
+
+Statistic = Callable[[str, Mapping[str, np.ndarray]], np.ndarray]
+"""``statistic(task, sums)``: a task's figure from its weighted per-touch sums (``{field: (B, S)}``), (B, S)."""
 
 
 def paired_difference(variant: Sequence[Mapping[str, Mapping]], reference: Sequence[Mapping[str, Mapping]], tasks: Sequence[str], *,
-                      averages: Mapping[str, Sequence[str]] | None = None, draws: int = DRAWS, seed: int = 0,
-                      level: float = LEVEL) -> dict[str, dict]:
+                      averages: Mapping[str, Sequence[str]] | None = None, statistic: Statistic = accuracy, draws: int = DRAWS,
+                      seed: int = 0, level: float = LEVEL) -> dict[str, dict]:
     """Per task of ``tasks`` and per average of ``averages`` (name -> its tasks; default ``{"average":
-    tasks}``): the mean paired difference of accuracy ``variant - reference`` over seeds and its
-    touch-bootstrap interval (module notes), ``{"mean", "low", "high", "apart"}``.
+    tasks}``, ``{}`` for none): the mean paired difference of ``statistic`` (default: accuracy)
+    ``variant - reference`` over seeds and its touch-bootstrap interval (module notes),
+    ``{"mean", "low", "high", "apart"}``.
 
-    ``variant`` and ``reference``: per paired seed (the same order), ``{task: touch_counts(...)}``. A task
-    missing from any seed is left out (its absence is not a pair), and so from the averages."""
+    ``variant`` and ``reference``: per paired seed (the same order), ``{task: touch_counts(...)}`` or
+    ``touch_sums(...)``. A task missing from any seed is left out (its absence is not a pair), and so
+    from the averages."""
     if len(variant) != len(reference) or not variant:
         raise ValueError(f"paired_difference: the same non-zero number of paired seeds on both sides, got {len(variant)} and {len(reference)}")
     if draws < 100:
@@ -73,18 +105,18 @@ def paired_difference(variant: Sequence[Mapping[str, Mapping]], reference: Seque
     out: dict[str, dict] = {}
     per_task = {}
     for task in scored:
-        a_correct, a_count = _matrix([v[task] for v in variant], universe)
-        b_correct, b_count = _matrix([r[task] for r in reference], universe)
-        if not np.array_equal(a_count, b_count):
+        a = _matrix([v[task] for v in variant], universe)
+        b = _matrix([r[task] for r in reference], universe)
+        if not np.array_equal(a["count"], b["count"]):
             raise ValueError(f"paired_difference: task {task!r} scores other test frames for the variant than for the reference")
         with np.errstate(invalid="ignore", divide="ignore"):
-            accuracy = lambda correct, count: (weights @ correct.T) / (weights @ count.T)  # noqa: E731  (B + 1, S)
-            d = accuracy(a_correct, a_count) - accuracy(b_correct, b_count)
+            figure = lambda sums: statistic(task, {k: weights @ m.T for k, m in sums.items()})  # noqa: E731  (B + 1, S)
+            d = figure(a) - figure(b)
         scored_seeds = np.isfinite(d)  # a draw that holds none of a seed's scored frames scores no pair
         diff = np.where(scored_seeds.any(axis=1), np.where(scored_seeds, d, 0.0).sum(axis=1) / np.maximum(scored_seeds.sum(axis=1), 1), np.nan)
         per_task[task] = diff
         out[task] = _summary(diff, level)
-    for name, members in (averages or {"average": tasks}).items():
+    for name, members in ({"average": tasks} if averages is None else averages).items():
         members = [t for t in members if t in per_task]
         if members:
             out[name] = _summary(np.mean([per_task[t] for t in members], axis=0), level)
@@ -108,22 +140,23 @@ def _by_variant(results: Mapping[str, Mapping]) -> dict[str, dict[int, Mapping]]
 
 
 def paired_table(stem: str, title: str, results: Mapping[str, Mapping], tasks: Sequence[str], reference: str, *,
-                 averages: Mapping[str, Sequence[str]] | None = None, draws: int = DRAWS):
-    """``(Table, numbers)`` of every variant's paired difference from ``reference`` with its touch-bootstrap
-    interval, per task and average (``results``: a table's rows, ``{row label: {task: {"by_touch": ...}}}``);
-    ``(None, {})`` where the reference or the per-touch counts are missing."""
+                 averages: Mapping[str, Sequence[str]] | None = None, statistic: Statistic = accuracy, draws: int = DRAWS):
+    """``(Table, numbers)`` of every variant's paired difference of ``statistic`` from ``reference`` with
+    its touch-bootstrap interval, per task and average (``results``: a table's rows, ``{row label: {task:
+    {"by_touch": ...}}}``); ``(None, {})`` where the reference or the per-touch sums are missing."""
     groups = _by_variant(results)
     counts = lambda result: {t: result[t]["by_touch"] for t in tasks if isinstance(result.get(t), Mapping) and "by_touch" in result[t]}  # noqa: E731
     if reference not in groups:
         return None, {}
     base = groups[reference]
-    columns = [*tasks, *(averages or {"average": tasks})]
+    columns = [*tasks, *({"average": tasks} if averages is None else averages)]
     rows, numbers = [], {}
     for variant, seeds in groups.items():
         paired = sorted(set(seeds) & set(base))
         if variant == reference or not paired:
             continue
-        got = paired_difference([counts(seeds[s]) for s in paired], [counts(base[s]) for s in paired], tasks, averages=averages, draws=draws)
+        got = paired_difference([counts(seeds[s]) for s in paired], [counts(base[s]) for s in paired], tasks, averages=averages,
+                                statistic=statistic, draws=draws)
         if not got:
             continue
         numbers[variant] = {"pairs": len(paired), **got}

@@ -105,8 +105,8 @@ class Regression(Evaluator):
 
     def run(self, inputs: Inputs) -> dict:
         train, test = inputs.features[SOURCE, "train"], inputs.features[SOURCE, "test"]
-        result = regression_lib.evaluate_regression(regression_lib.fit_regressor(train, seed=inputs.seed), test)
-        ridge = regression_lib.evaluate_regression(regression_lib.fit_ridge(train), test)
+        result = regression_lib.evaluate_regression(regression_lib.fit_regressor(train, seed=inputs.seed), test, by_touch=True)
+        ridge = regression_lib.evaluate_regression(regression_lib.fit_ridge(train), test, by_touch=True)
         result["ridge"] = {q: {k: v for k, v in m.items() if k not in ("truth", "prediction", "error")} for q, m in ridge.items()}
         return result
 
@@ -116,6 +116,21 @@ class Regression(Evaluator):
                             ("method",), REGRESSION, _by_variant(results)),
                 Table.build("table2_regression_ridge", "The same with a ridge readout (linear, its penalty by GCV)",
                             ("method",), ridge, _by_variant(results))]
+
+    def intervals(self, results, reference):
+        out = []
+        for stem, label, rows in (("table2_regression", "MLP readout", results),
+                                  ("table2_regression_ridge", "Ridge readout", {v: r.get("ridge", {}) for v, r in results.items()})):
+            for metric, better in (("mae", "lower"), ("r2", "higher")):
+                table, numbers = bootstrap.paired_table(
+                    f"{stem}_{metric}_bootstrap_vs_{reference.replace(' ', '')}",
+                    f"{label}, {metric.upper()} on normalised targets ({better} is better): difference from {reference}, mean over "
+                    f"paired seeds, with the {bootstrap.LEVEL:.0%} interval of a bootstrap over test touches (* where it excludes zero)",
+                    rows, regression_lib.QUANTITIES, reference, averages={"macro": regression_lib.QUANTITIES},
+                    statistic=regression_lib.touch_statistic(metric))
+                if table:
+                    out.append((table, numbers))
+        return out
 
     def plots(self, results, out: Path) -> None:
         for variant, result in results.items():
@@ -216,6 +231,9 @@ class LabelEfficiency(Evaluator):
                             ("method",), columns, _by_variant(results))]
 
 
+ESTIMATE_NAMES = {"argmax": "argmax", "expected": "softmax expectation"}
+
+
 @register
 class ZeroShotRegression(Evaluator):
     """Each slot's value read from text alone (``eval.zero_shot_regression``): the softmax over every
@@ -240,6 +258,19 @@ class ZeroShotRegression(Evaluator):
                             ("method",), regression, _by_variant(results)),
                 Table.build("text_to_touch", f"Text-to-touch retrieval: error of the top {k} touches of a one-value caption, and of "
                             "random touches", ("method",), retrieval, _by_variant(results))]
+
+    def intervals(self, results, reference):
+        out = []
+        units = ", ".join(f"{s} {zero_shot_regression_lib.UNITS[s]}" for s in zero_shot_lib.SLOTS)
+        for estimate in zero_shot_regression_lib.ESTIMATES:
+            table, numbers = bootstrap.paired_table(
+                f"zero_shot_regression_{estimate}_bootstrap_vs_{reference.replace(' ', '')}",
+                f"Zero-shot regression, error of the {ESTIMATE_NAMES[estimate]} ({units}; lower is better): difference from {reference}, mean over "
+                f"paired seeds, with the {bootstrap.LEVEL:.0%} interval of a bootstrap over test touches (* where it excludes zero)",
+                results, zero_shot_lib.SLOTS, reference, averages={}, statistic=zero_shot_regression_lib.error_statistic(estimate))
+            if table:
+                out.append((table, numbers))
+        return out
 
 
 @register

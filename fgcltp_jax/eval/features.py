@@ -6,12 +6,18 @@ tower over a loader and returns the features with every label key of its batches
 (``loader.BATCH_LABELS``). Another sensor's tactile images, at its own resolution, are resampled
 (bilinear) to the size the run's image tower was trained on: the image-only variant can then be read
 across sensors as the point towers are.
+
+An eval loader is unshuffled and unaugmented, so its batches are the same for every variant that
+reads the same input (points of the same channels, or images): ``EvalBatches`` keeps each split's
+batches (the input the encoder reads and the labels) from the first pass in memory and replays them
+for the next encoder, so a study builds each split's clouds once rather than once a variant.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Iterator
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +44,62 @@ def eval_loader(config: PretrainConfig, data: str, split: str, batch_size: int =
     return TactileLoader(data, dataclasses.replace(loader_config, **changes), tokenizer=tokenizer)
 
 
+def input_name(model_config) -> str:
+    """The batch field ``FGCLTP.encode`` reads for a model config: its points, or the image of a
+    model without a point tower."""
+    return "points" if "tactile" in model_config.modalities else "image"
+
+
+class _Replay:
+    """A loader's ``epoch``/``close`` over batches already built."""
+
+    def __init__(self, batches: list[dict]):
+        self.batches = batches
+
+    def epoch(self, epoch: int = 0) -> Iterator[dict]:
+        return iter(self.batches)
+
+    def close(self) -> None:
+        return None
+
+
+class _Recording:
+    """A loader whose one pass is kept (the fields ``keep``) and handed to ``done`` once it is complete."""
+
+    def __init__(self, loader: TactileLoader, keep: tuple[str, ...], done):
+        self.loader, self.keep, self.done = loader, keep, done
+
+    def epoch(self, epoch: int = 0) -> Iterator[dict]:
+        kept = []
+        for batch in self.loader.epoch(epoch):
+            kept.append({k: batch[k] for k in self.keep if k in batch})
+            yield batch
+        self.done(kept)  # only a whole pass is kept
+
+    def close(self) -> None:
+        self.loader.close()
+
+
+class EvalBatches:
+    """The batches of the eval loaders of one process, by (dataset, split, batch size, point channels,
+    input): the first pass over a split is kept and every later encoder of the same input replays it
+    (module notes). Memory: one copy of each split's input and labels (for 100k frames of 529 x 3
+    points, 0.6 GB)."""
+
+    def __init__(self):
+        self._kept: dict[tuple, list[dict]] = {}
+
+    def loader(self, config: PretrainConfig, data: str, split: str, batch_size: int = 64):
+        """``eval_loader(config, data, split, batch_size)``'s batches (the encoder's input and the labels): a
+        replay where this split was read before, else the loader itself, its pass kept."""
+        name = input_name(config.model)
+        key = (str(data), split, int(batch_size), bool(config.model.displacement_channels), name)
+        if key in self._kept:
+            return _Replay(self._kept[key])
+        keep = (name, *BATCH_LABELS)
+        return _Recording(eval_loader(config, data, split, batch_size), keep, lambda kept: self._kept.setdefault(key, kept))
+
+
 def fit_images(batch: dict, size: tuple[int, int]) -> dict:
     """``batch`` with its ``image`` (B, H, W, 3) resampled to ``size`` where it differs."""
     image = batch.get("image")
@@ -61,7 +123,8 @@ def _encode_seeds_fn(model: FGCLTP):
 
 
 def extract(model: FGCLTP, params, loader: TactileLoader, *, seeds: bool = False) -> dict[str, np.ndarray]:
-    """Features (N, D) of the frozen tactile tower over one pass of ``loader``, plus label fields.
+    """Features (N, D) of the frozen tactile tower over one pass of ``loader`` (a ``TactileLoader`` or
+    ``EvalBatches.loader``), plus label fields.
 
     ``seeds``: ``params`` are several seeds' stacked on a leading axis (``train.seeds``); one pass over
     the data encodes every batch with all of them, and the features are (seeds, N, D)."""
@@ -71,7 +134,7 @@ def extract(model: FGCLTP, params, loader: TactileLoader, *, seeds: bool = False
         for batch in loader.epoch(0):
             b = len(batch["index"])
             size = padded_size(b)  # the short last batch runs the full batches' program
-            inputs = {k: jnp.asarray(pad_rows(batch[k], size)) for k in ("points", "image") if k in batch}
+            inputs = {k: jnp.asarray(pad_rows(batch[k], size)) for k in (input_name(model.config),)}
             chunks["features"].append(encode(params, inputs)[..., :b, :])  # fetched at the end: the device runs ahead
             for name in BATCH_LABELS:
                 if name in batch:

@@ -35,6 +35,10 @@ Metrics (all on targets normalised to [0, 1]; only valid samples of each quantit
   from the circular mean of the true angles (for the axis the mean of the doubled angles, halved).
 * R^2 is NaN where the truth has no spread; a quantity with no valid sample has ``n = 0`` and NaN
   metrics. ``result["macro"]`` = NaN-ignoring means of MAE, RMSE and R^2 over the five quantities.
+* With the frames' ``touch`` ids, each quantity also keeps per test touch the sums its metrics are
+  built from (``by_touch``: ``bootstrap.touch_sums`` of |e|, e^2, the truth and its square, or for the
+  angles c^2 about the whole split's circular mean), and ``touch_statistic(metric)`` rebuilds MAE,
+  RMSE or R^2 from them, for the touch bootstrap of a paired difference (``eval.bootstrap``).
 
 ``result[q]`` = ``{"mae", "rmse", "r2", "n", "truth", "prediction", "error"}``: truth / prediction
 in normalised units ((n, 2) for position) except the angles, which are in degrees; ``error`` is the
@@ -55,6 +59,7 @@ import optax
 
 from fgcltp_jax.data import targets as targets_lib
 from fgcltp_jax.data.targets import NUM_TARGETS, TARGET_INDEX
+from fgcltp_jax.eval import bootstrap
 from fgcltp_jax.shapes import padded_size
 
 QUANTITIES: tuple[str, ...] = ("depth", "position", "area", "axis", "slide")
@@ -247,11 +252,14 @@ def _empty(shape_tail=()) -> dict:
             "error": z.copy()}
 
 
-def regression_metrics(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict:
-    """Table II metrics from predicted and true target arrays (N, K) and the validity mask (N, K)."""
+def regression_metrics(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray, touch: np.ndarray | None = None) -> dict:
+    """Table II metrics from predicted and true target arrays (N, K) and the validity mask (N, K);
+    ``touch`` (N,): the frames' touch ids, to keep each quantity's per-touch sums (module notes)."""
     pred = np.asarray(pred, np.float64)
     truth = np.asarray(truth, np.float64)
     valid = np.asarray(valid, bool)
+    if touch is not None and np.shape(touch) != (len(pred),):
+        raise ValueError(f"regression_metrics: touch must be ({len(pred)},) ids, got {np.shape(touch)}")
     out: dict = {}
     for q in QUANTITIES:
         if q in _LINEAR:
@@ -268,6 +276,10 @@ def regression_metrics(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -
             shape = (-1, *tail)
             out[q] = {**m, "n": int(ok.sum()), "truth": t.reshape(shape), "prediction": p.reshape(shape),
                       "error": np.abs(e).reshape(shape)}
+            if touch is not None:
+                out[q]["by_touch"] = bootstrap.touch_sums(
+                    np.asarray(touch)[ok], abs=np.abs(e).sum(axis=1), sq=(e ** 2).sum(axis=1), entries=np.full(len(e), len(cols)),
+                    truth_sq=(t ** 2).sum(axis=1), **{f"truth_{j}": t[:, j] for j in range(len(cols))})
         else:
             cos_name, sin_name, key, period = _ANGULAR[q]
             ok = valid[:, TARGET_INDEX[cos_name]] & valid[:, TARGET_INDEX[sin_name]]
@@ -280,6 +292,8 @@ def regression_metrics(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -
             c = circular_error(t_deg, circular_mean(t_deg, period), period)
             m = _metrics(float(np.sum(e ** 2)), e, float(np.sum(c ** 2)))
             out[q] = {**m, "n": int(ok.sum()), "truth": t_deg, "prediction": p_deg, "error": e}
+            if touch is not None:
+                out[q]["by_touch"] = bootstrap.touch_sums(np.asarray(touch)[ok], abs=e, sq=e ** 2, entries=np.ones(len(e)), c2=c ** 2)
     out["macro"] = {
         k: float(np.nanmean(vals)) if np.isfinite(vals := np.array([out[q][k] for q in QUANTITIES])).any() else float("nan")
         for k in ("mae", "rmse", "r2")
@@ -287,7 +301,34 @@ def regression_metrics(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -
     return out
 
 
-def evaluate_regression(reg: Regressor | Ridge, test: Mapping[str, np.ndarray], *, image_size: Sequence[int] | None = None) -> dict:
-    """Table II metrics of ``reg`` on ``test`` (see the module notes)."""
+def evaluate_regression(reg: Regressor | Ridge, test: Mapping[str, np.ndarray], *, image_size: Sequence[int] | None = None,
+                        by_touch: bool = False) -> dict:
+    """Table II metrics of ``reg`` on ``test`` (see the module notes); ``by_touch``: with each quantity's
+    per-touch sums, from ``test["touch"]``."""
+    if by_touch and "touch" not in test:
+        raise ValueError("evaluate_regression(by_touch=True): the test split has no 'touch' field (the touch id of each frame)")
     t, v = targets_of(test, image_size)
-    return regression_metrics(reg.predict(test["features"]), t, v)
+    return regression_metrics(reg.predict(test["features"]), t, v, touch=np.asarray(test["touch"]) if by_touch else None)
+
+
+def touch_statistic(metric: str) -> bootstrap.Statistic:
+    """``statistic(quantity, sums)`` of ``metric`` (``mae``, ``rmse`` or ``r2``) from the per-touch sums
+    ``regression_metrics`` keeps, for ``bootstrap.paired_difference``: on the whole split it equals the
+    metric as ``regression_metrics`` computes it."""
+    def mae(task, s):
+        return s["abs"] / s["entries"]
+
+    def rmse(task, s):
+        return np.sqrt(s["sq"] / s["entries"])
+
+    def r2(task, s):
+        if "c2" in s:  # an angle: the spread about the whole split's circular mean
+            total = s["c2"]
+        else:
+            total = s["truth_sq"] - sum(s[k] ** 2 for k in s if k.startswith("truth_") and k[6:].isdigit()) / s["count"]
+        return 1.0 - s["sq"] / np.where(total > 1e-12, total, np.nan)
+
+    statistics = {"mae": mae, "rmse": rmse, "r2": r2}
+    if metric not in statistics:
+        raise ValueError(f"touch_statistic: unknown metric {metric!r}; one of {sorted(statistics)}")
+    return statistics[metric]

@@ -73,13 +73,16 @@ class FeatureCache:
     evaluators of one variant share its source features. The trained parameters are read on first
     use, so a run whose evaluation stages are all done reads nothing.
 
-    ``data``: dataset name -> folder (more can be added before they are asked for)."""
+    ``data``: dataset name -> folder (more can be added before they are asked for); ``batches``: the
+    study's ``features.EvalBatches``, so that a split's clouds are built once for every variant."""
 
-    def __init__(self, run: PretrainConfig, data: dict[str, Path], batch_size: int, *, shared: tuple[SeedFeatures, int] | None = None):
+    def __init__(self, run: PretrainConfig, data: dict[str, Path], batch_size: int, *, shared: tuple[SeedFeatures, int] | None = None,
+                 batches: feats.EvalBatches | None = None):
         self.run, self.data, self.batch_size = run, data, batch_size
         self._trained = None
         self._done: dict[tuple[str, str], dict] = {}
         self._shared = shared  # (the features of all seeds of its run, this seed's index)
+        self._batches = batches
 
     @property
     def model(self):
@@ -104,7 +107,9 @@ class FeatureCache:
             every = group(dataset, split)
             return {**every, "features": every["features"][k]}
         if (dataset, split) not in self._done:
-            self._done[dataset, split] = feats.extract(self.model, self.params, self.loader(dataset, split))
+            loader = (self._batches.loader(self.run, str(self.data[dataset]), split, self.batch_size) if self._batches is not None
+                      else self.loader(dataset, split))
+            self._done[dataset, split] = feats.extract(self.model, self.params, loader)
         return self._done[dataset, split]
 
     def inputs(self, needs: Needs, *, seed: int = 0) -> Inputs:
@@ -123,9 +128,10 @@ class SeedFeatures:
     with all seeds' towers (``features.extract(..., seeds=True)``); ``caches()`` gives one
     ``FeatureCache`` a seed that reads them."""
 
-    def __init__(self, run: PretrainConfig, data: dict[str, Path], batch_size: int):
+    def __init__(self, run: PretrainConfig, data: dict[str, Path], batch_size: int, *, batches: feats.EvalBatches | None = None):
         self.runs = seed_configs(run)
         self.data, self.batch_size = data, batch_size
+        self._batches = batches
         self._trained = None
         self._done: dict[tuple[str, str], dict] = {}
 
@@ -142,6 +148,7 @@ class SeedFeatures:
     def __call__(self, dataset: str, split: str) -> dict:
         if (dataset, split) not in self._done:
             model, params = self.trained
-            loader = feats.eval_loader(self.runs[0], str(self.data[dataset]), split, batch_size=self.batch_size)
+            source = self._batches.loader if self._batches is not None else feats.eval_loader
+            loader = source(self.runs[0], str(self.data[dataset]), split, batch_size=self.batch_size)
             self._done[dataset, split] = feats.extract(model, params, loader, seeds=True)
         return self._done[dataset, split]

@@ -19,6 +19,7 @@ from pathlib import Path
 from fgcltp_jax import eval as registry
 from fgcltp_jax.data.generate import GeneratorConfig, generate
 from fgcltp_jax.eval import paper_report
+from fgcltp_jax.eval.features import EvalBatches
 from fgcltp_jax.io_utils import atomic_path
 from fgcltp_jax.eval.stages import FeatureCache, SeedFeatures, missing_from, read_stage, stage, stage_of
 from fgcltp_jax.models.fgcltp import PAPER_VARIANTS, VARIANTS, ModelConfig
@@ -70,17 +71,26 @@ class PaperConfig:
     For results brought back from another machine; variants not yet evaluated are left out, and named."""
 
 
+_GPU_FULL = PaperConfig(
+    out=Path("outputs/paper/gpu-full"),
+    source_samples=100_000,
+    target_samples=20_000,
+    touches_per_shard=512,
+    variants=VARIANTS,
+    evals=(*EVALS, "label_efficiency", "fine_probes", "describe"),
+    pretrain=PRETRAIN_PRESETS["gpu-full"],
+    eval_batch=512,
+)
+
 PAPER_PRESETS = {
     "cpu-small": PaperConfig(),
-    "gpu-full": PaperConfig(
-        out=Path("outputs/paper/gpu-full"),
-        source_samples=100_000,
-        target_samples=20_000,
-        touches_per_shard=512,
-        variants=VARIANTS,
-        evals=(*EVALS, "label_efficiency", "fine_probes", "describe"),
-        pretrain=PRETRAIN_PRESETS["gpu-full"],
-        eval_batch=512,
+    "gpu-full": _GPU_FULL,
+    # The 3-seed pilot of the paper's three point variants at gpu-full's data and towers, in 3 epochs
+    # rather than 10: the seed spread to plan the 5-seed study by, within one GPU half hour. Its
+    # ordering stands only where gpu-full's one run per variant shows the same.
+    "gpu-seeds": dataclasses.replace(
+        _GPU_FULL, out=Path("outputs/paper/gpu-seeds"), variants=("fgcltp", "fgcltp_notoken", "cltp"), evals=EVALS, seeds=3,
+        pretrain=dataclasses.replace(PRETRAIN_PRESETS["gpu-full"], epochs=3),
     ),
 }
 
@@ -169,9 +179,10 @@ def check_reused(run: PretrainConfig) -> None:
                              f"move it away or pass another --out")
 
 
-def features_of(config: PaperConfig, variant: str, data: dict[str, Path]) -> FeatureCache:
-    """The feature cache of ``variant``'s trained encoder (its first seed's) over the ``data`` folders."""
-    return FeatureCache(seed_configs(run_config(config, variant, data["gelstereo2"]))[0], data, config.eval_batch)
+def features_of(config: PaperConfig, variant: str, data: dict[str, Path], batches: EvalBatches | None = None) -> FeatureCache:
+    """The feature cache of ``variant``'s trained encoder (its first seed's) over the ``data`` folders;
+    ``batches``: the eval batches the study's variants share (``features.EvalBatches``)."""
+    return FeatureCache(seed_configs(run_config(config, variant, data["gelstereo2"]))[0], data, config.eval_batch, batches=batches)
 
 
 def rows(config: PaperConfig, variant: str) -> list[str]:
@@ -182,11 +193,12 @@ def rows(config: PaperConfig, variant: str) -> list[str]:
     return [f"{name} s{s}" for s in seed_values(config.seed, config.seeds)]
 
 
-def row_features(config: PaperConfig, variant: str, data: dict[str, Path]) -> dict[str, FeatureCache]:
-    """``{row: feature cache}`` of ``variant``; several seeds share one pass over each split."""
+def row_features(config: PaperConfig, variant: str, data: dict[str, Path], batches: EvalBatches | None = None) -> dict[str, FeatureCache]:
+    """``{row: feature cache}`` of ``variant``; several seeds share one pass over each split, and every
+    variant the ``batches`` it is given."""
     if config.seeds == 1:
-        return {variant: features_of(config, variant, data)}
-    caches = SeedFeatures(run_config(config, variant, data["gelstereo2"]), data, config.eval_batch).caches()
+        return {variant: features_of(config, variant, data, batches)}
+    caches = SeedFeatures(run_config(config, variant, data["gelstereo2"]), data, config.eval_batch, batches=batches).caches()
     return dict(zip(rows(config, variant), caches))
 
 
@@ -297,6 +309,7 @@ def run(config: PaperConfig) -> dict:
         compilation_cache.enable(config.out / "jax_cache")
     data = datasets(config)
     results: dict = {"variants": {}}
+    batches = EvalBatches()  # each split's clouds built once, for every variant
     for variant in config.variants:
         print(f"[pretrain] {variant}")
         run_cfg = run_config(config, variant, data["gelstereo2"])
@@ -307,7 +320,7 @@ def run(config: PaperConfig) -> dict:
             print(f"  reusing {run_cfg.workdir}")
         else:
             train(run_cfg)
-        features = row_features(config, variant, data)
+        features = row_features(config, variant, data, batches)
         evaluate(config, variant, features, results)
         del features  # a variant's features are not kept past its stages
     text, results = write_report(config, results)

@@ -20,7 +20,9 @@ cannot say more than its bins).
   that knows nothing reaches.
 
 Only touches in contact (``position_valid``) count, and for axis and slide only those with a valid
-label. ``score_slot`` is the pure scoring of one slot on given embeddings (tested on a planted
+label. Given the frames' touch ids, a slot keeps per test touch the sums of its argmax and expectation
+errors (``by_touch``; ``error_statistic`` rebuilds a mean error from them) for the touch bootstrap of a
+paired difference (``eval.bootstrap``). ``score_slot`` is the pure scoring of one slot on given embeddings (tested on a planted
 embedding); ``zero_shot_regression`` runs it on a split's frozen features; the candidates are ``zero_shot.candidates``.
 """
 
@@ -32,7 +34,7 @@ import numpy as np
 from scipy import stats
 
 from fgcltp_jax.data import targets
-from fgcltp_jax.eval import zero_shot
+from fgcltp_jax.eval import bootstrap, zero_shot
 from fgcltp_jax.models.fgcltp import FGCLTP
 
 PERIODS = {"axis": 180.0, "slide": 360.0}
@@ -62,10 +64,22 @@ def _expectation(slot: str, probs: np.ndarray, values: np.ndarray) -> np.ndarray
     return probs @ values
 
 
+ESTIMATES = ("argmax", "expected")
+"""The two point estimates of zero-shot regression, each with its error ``<estimate>_error``."""
+
+
+def error_statistic(estimate: str) -> bootstrap.Statistic:
+    """``statistic(slot, sums)``: the mean error of ``estimate`` (``ESTIMATES``) from a slot's per-touch sums."""
+    if estimate not in ESTIMATES:
+        raise ValueError(f"error_statistic: unknown estimate {estimate!r}; one of {ESTIMATES}")
+    return lambda slot, sums: sums[estimate] / sums["count"]
+
+
 def score_slot(slot: str, touch: np.ndarray, text: np.ndarray, values: np.ndarray, truth: np.ndarray, *,
-               temperature: float, k: int = TOP_K) -> dict:
+               temperature: float, k: int = TOP_K, touch_ids: np.ndarray | None = None) -> dict:
     """Zero-shot regression and retrieval of one slot from L2-normalised ``touch`` (N, D) and ``text``
-    (K, D) embeddings, the candidates' ``values`` (K,) or (K, 2) and the touches' ``truth``."""
+    (K, D) embeddings, the candidates' ``values`` (K,) or (K, 2) and the touches' ``truth``;
+    ``touch_ids`` (N,): the frames' touch ids, to keep the per-touch error sums (``by_touch``)."""
     touch, text = np.asarray(touch, np.float64), np.asarray(text, np.float64)
     values, truth = np.asarray(values, np.float64), np.asarray(truth, np.float64)
     if touch.ndim != 2 or text.ndim != 2 or touch.shape[1] != text.shape[1] or len(values) != len(text) or len(truth) != len(touch):
@@ -80,9 +94,12 @@ def score_slot(slot: str, touch: np.ndarray, text: np.ndarray, values: np.ndarra
     probs /= probs.sum(axis=1, keepdims=True)
     argmax = values[np.argmax(sim, axis=1)]
     expected = _expectation(slot, probs, values)
-    out = {"count": n, "unit": UNITS[slot], "candidates": len(values),
-           "argmax_error": float(distance(slot, argmax, truth).mean()),
-           "expected_error": float(distance(slot, expected, truth).mean())}
+    errors = {"argmax": distance(slot, argmax, truth), "expected": distance(slot, expected, truth)}
+    out = {"count": n, "unit": UNITS[slot], "candidates": len(values), **{f"{e}_error": float(errors[e].mean()) for e in ESTIMATES}}
+    if touch_ids is not None:
+        if np.shape(touch_ids) != (n,):
+            raise ValueError(f"score_slot({slot}): touch_ids must be ({n},), got {np.shape(touch_ids)}")
+        out["by_touch"] = bootstrap.touch_sums(touch_ids, **errors)
     if slot in PERIODS:
         out["spearman"] = None
     elif slot == "position":
@@ -129,5 +146,6 @@ def zero_shot_regression(model: FGCLTP, params, split: Mapping, tokenizer, image
     for slot, (truth, valid) in truths(split, image_size).items():
         prompts, values = zero_shot.candidates(slot, style)
         text = zero_shot.embed_texts(model, params, tokenizer, prompts)
-        out[slot] = score_slot(slot, touch[valid], text, values, truth[valid], temperature=temperature, k=k)
+        ids = np.asarray(split["touch"])[valid] if "touch" in split else None
+        out[slot] = score_slot(slot, touch[valid], text, values, truth[valid], temperature=temperature, k=k, touch_ids=ids)
     return out

@@ -170,13 +170,21 @@ class FGCLTP(nn.Module):
             self.regression_head = RegressionHead(c.num_targets)
         self.logit_scale = self.param("logit_scale", lambda _: jnp.asarray(c.logit_scale_init, jnp.float32))
 
-    def __call__(self, batch: dict) -> dict:
+    def __call__(self, batch: dict, *, text: bool = True) -> dict:
+        """The towers' embeddings, the pooled tactile features and the regression head's output.
+        ``text=False`` leaves the text tower out (its projection is initialised on zeros): an init
+        whose text tower is loaded pretrained, every other parameter as a full init gives it (a
+        parameter's value depends on its path alone), without compiling the tower's init."""
         c = self.config
         out = {"logit_scale": self.logit_scale}
         image_feature = self.image(batch["image"]).astype(jnp.float32)
         out["image"] = self.proj_image(image_feature)
-        if "text" in c.modalities:
+        if "text" in c.modalities and text:
             out["text"] = self.embed_text(batch["input_ids"], batch["attention_mask"])
+        elif "text" in c.modalities:
+            if c.text_tower != "minilm":
+                raise ValueError(f"text=False initialises the projection of the MiniLM tower only, not {c.text_tower!r}")
+            self.proj_text(jnp.zeros((1, c.text.hidden_size), jnp.float32))
         tactile_feature = image_feature
         if "tactile" in c.modalities:
             tactile_feature = self.point(batch["points"]).astype(jnp.float32)

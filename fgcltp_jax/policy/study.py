@@ -132,7 +132,7 @@ POLICY_PRESETS = {
     # (no probe, no expert row: the whole command stays short on a 2-core CPU).
     "main": PolicyStudyConfig(
         out=Path("outputs/main/policy"), tasks=("insert_tube",), methods=("tla",), ablations=(), references=("blind",),
-        episodes=16, demos=12, demo_batch=12, tla_networks="tiny", tla_steps=(600, 0), tla_lr=1e-3, probe=False,
+        episodes=16, demos=8, demo_batch=8, tla_networks="tiny", tla_steps=(600, 0), tla_lr=1e-3, probe=False,
         paper_out=Path("outputs/main/paper"), trajectories=4,
     ),
 }

@@ -16,6 +16,7 @@ with ``NonFiniteLossError`` naming that step, and no state after it is saved.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import json
 import time
@@ -39,7 +40,7 @@ from fgcltp_jax.train.interrupt import DeferredInterrupt
 from fgcltp_jax.train.metrics import MetricsWriter
 from fgcltp_jax.train.seeds import SeedCheckpoints, claim, per_seed, seed_values, seed_workdirs, stack
 from fgcltp_jax.models.fgcltp import FGCLTP, ModelConfig
-from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, make_optimizer, trainable_mask
+from fgcltp_jax.train.optim import OptimizerConfig, make_optimizer, numeric_rows_frozen, trainable_mask
 
 MODEL_INPUTS = ("points", "image", "input_ids", "attention_mask", "caption_id", "targets", "target_valid")
 
@@ -123,6 +124,16 @@ def loss_fn(params, batch, model: FGCLTP, config: PretrainConfig):
     return total, metrics
 
 
+def optimizer_of(optimizer: OptimizerConfig, config: PretrainConfig) -> OptimizerConfig:
+    """The optimizer config a run trains with: ``optimizer``, with the numeric-token rows frozen where
+    nothing reads them (captions without numeric tokens and no magnitude-order loss:
+    ``optim.numeric_rows_frozen``)."""
+    reads_rows = config.model.caption_style == "tokens" or config.magnitude_order_weight > 0
+    if "text" not in config.model.modalities or reads_rows:
+        return optimizer
+    return numeric_rows_frozen(optimizer)
+
+
 def trainable_grads(params, batch, model: FGCLTP, config: PretrainConfig):
     """(gradients, metrics) of ``loss_fn``, with frozen parameters behind stop_gradient: their
     gradients are known zeros, so XLA drops the weight-gradient products of the frozen text tower (the
@@ -171,13 +182,18 @@ def build(config: PretrainConfig, sample_batch: dict):
     # Parameters depend on the shapes, not the batch size: initialise on one sample, jitted, which is
     # faster than an eager init on a full batch and gives the same values.
     one = jax.tree.map(lambda x: jnp.asarray(x)[:1], _model_batch(sample_batch))
-    init = jax.jit(model.init)
+    pretrained = config.pretrained_text and "text" in config.model.modalities
+    # A pretrained text tower is loaded, not initialised: the init leaves it out (FGCLTP's text=False).
+    init = jax.jit(functools.partial(model.init, text=not pretrained))
     every = [jax.tree.map(lambda x: x, init(jax.random.key(s), one)["params"]) for s in seed_values(config.seed, config.seeds)]
-    if config.pretrained_text and "text" in config.model.modalities:
+    if pretrained:
         from fgcltp_jax.models.text_minilm import load_minilm
 
         _, text_params, _ = load_minilm()
-        if jax.tree.structure(text_params) != jax.tree.structure(every[0]["text"]):
+        shapes = jax.eval_shape(model.init, jax.random.key(0), one)["params"]["text"]
+        fits = jax.tree.structure(text_params) == jax.tree.structure(shapes) and all(
+            a.shape == b.shape for a, b in zip(jax.tree.leaves(text_params), jax.tree.leaves(shapes)))
+        if not fits:
             raise ValueError("the pretrained MiniLM parameters do not fit the model's text tower config")
         every = [{**params, "text": text_params} for params in every]
     optimizer = make_optimizer(config.optimizer, every[0])
@@ -317,7 +333,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     total_steps = _total_steps(config, steps_per_epoch)
     warmup = min(config.optimizer.schedule.warmup_steps, max(total_steps - 1, 0))
     schedule = dataclasses.replace(config.optimizer.schedule, warmup_steps=warmup, total_steps=max(total_steps, warmup + 1))
-    config = dataclasses.replace(config, optimizer=dataclasses.replace(config.optimizer, schedule=schedule))
+    config = dataclasses.replace(config, optimizer=optimizer_of(dataclasses.replace(config.optimizer, schedule=schedule), config))
     runs = seed_configs(config)
     mark("loader_s")
 

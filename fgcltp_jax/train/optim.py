@@ -154,6 +154,17 @@ def count_params(params, mask=None) -> int:
     return int(sum(s for s, m in zip(jax.tree_util.tree_leaves(sizes), jax.tree_util.tree_leaves(mask)) if m))
 
 
+NUMERIC_ROWS_REGEX = r"text/(?:.*/)?numeric"
+
+
+def numeric_rows_frozen(config: OptimizerConfig) -> OptimizerConfig:
+    """``config`` with the numeric-token rows frozen as well: for a model whose captions hold no numeric
+    token (words, printed numbers), whose rows get a gradient of exactly zero. Frozen, the step skips
+    the text tower's backward pass; every other parameter's update is the same (the zero gradients do
+    not enter the clipping norm), and the unused rows keep their initial values instead of decaying."""
+    return dataclasses.replace(config, frozen_rules=(NUMERIC_ROWS_REGEX, *config.frozen_rules))
+
+
 def make_optimizer(config: OptimizerConfig, params) -> optax.GradientTransformation:
     """The optimiser for ``params`` (only its tree structure and paths are used)."""
     labels = optimizer_labels(params, config)
@@ -185,6 +196,8 @@ __all__ = [
     "DECAY",
     "NO_DECAY",
     "TEXT_FROZEN_REGEX",
+    "NUMERIC_ROWS_REGEX",
+    "numeric_rows_frozen",
     "DEFAULT_FROZEN_RULES",
     "DEFAULT_DECAY_RULES",
     "ScheduleConfig",
