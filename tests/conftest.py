@@ -63,17 +63,20 @@ def _compilation_cache(_session_compilation_cache):
     study run in a test switches JAX's cache to its own folder for the whole process
     (``train.compilation_cache``); it is switched back after the test, so that later tests neither
     write into a temporary folder of an earlier one nor depend on the order tests run in."""
+    use_session_cache(_session_compilation_cache)
+    yield
+    use_session_cache(_session_compilation_cache)
+
+
+def use_session_cache(path) -> None:
+    """Switch JAX's persistent cache to the session's folder ``path`` (a module-scoped fixture, set up
+    before the autouse one, calls it itself)."""
     import jax
     from jax.experimental.compilation_cache import compilation_cache as jax_cache
 
     from fgcltp_jax.train import compilation_cache
 
-    def use_session_cache():
-        if jax.config.jax_compilation_cache_dir != str(_session_compilation_cache):
-            compilation_cache.enable(_session_compilation_cache)
-            jax.config.update("jax_compilation_cache_max_size", 1 << 34)  # a size bound turns on the file lock: two workers share it
-            jax_cache.reset_cache()
-
-    use_session_cache()
-    yield
-    use_session_cache()
+    if jax.config.jax_compilation_cache_dir != str(path):
+        compilation_cache.enable(path)
+        jax.config.update("jax_compilation_cache_max_size", 1 << 34)  # a size bound turns on the file lock: two workers share it
+        jax_cache.reset_cache()

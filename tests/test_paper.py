@@ -21,7 +21,7 @@ from fgcltp_jax.eval.evaluators import PROBE_TASKS
 from fgcltp_jax.eval.proxy_ablation import EFFECTS
 from fgcltp_jax.eval.regression import QUANTITIES
 from fgcltp_jax.models.fgcltp import ModelConfig
-from tests.conftest import TINY_TEXT
+from tests.conftest import TINY_TEXT, use_session_cache
 
 REPORT_FILES = ("fig5_classification.md", "fig5_classification.csv", "table2_regression.md", "table3_transfer.md",
                 "zero_shot.md", "fig5_classification.png", "table3_transfer.png", "results.json")
@@ -40,12 +40,13 @@ def tiny_paper(out) -> study.PaperConfig:
     )
     # compilation_cache off: the study compiles through the tests' session cache (conftest), not its own folder
     return dataclasses.replace(base, out=out, source_samples=96, target_samples=192, touches_per_shard=8,
-                               variants=("fgcltp", "image2d"), pretrain=pretrain, eval_batch=32, compilation_cache=False)
+                               variants=("fgcltp", "image2d"), pretrain=pretrain, eval_batch=32, compilation_cache=False, compile_ahead=True)
 
 
 @pytest.fixture(scope="module")
-def paper(tmp_path_factory):
+def paper(tmp_path_factory, _session_compilation_cache):
     """The whole study, then the real-proxy ablation on the same run; what they printed and saved."""
+    use_session_cache(_session_compilation_cache)  # before the autouse fixture: the study compiles ahead into it
     config = tiny_paper(tmp_path_factory.mktemp("paper") / "paper")
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
@@ -80,6 +81,7 @@ def test_every_stage_writes_its_tables_plots_and_results(paper):
     assert set(paper.results["variants"]["fgcltp"]) == {"probes", "regression", "zero_shot", "zero_shot_regression", "transfer", "seconds"}
     assert json.dumps(paper.returned, sort_keys=True) == json.dumps(paper.results, sort_keys=True)
     assert "Table III" in paper.printed and "decoded:" in paper.printed
+    assert "compiled ahead in" in paper.printed  # image2d's programs, while fgcltp trained
 
 
 def test_the_probes_difference_has_a_bootstrap_interval_over_test_touches(paper):

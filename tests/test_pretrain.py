@@ -313,3 +313,24 @@ def test_numeric_rows_freeze_where_no_caption_holds_a_token(dataset, tmp_path):
         if "numeric" in k:  # no gradient, only the weight decay moved them
             continue
         np.testing.assert_allclose(after["frozen"][k], value, rtol=1e-5, atol=1e-6, err_msg=k)
+
+
+def test_compile_ahead_leaves_the_run_a_cache_read(dataset, tmp_path):
+    """``compile_ahead`` writes the init and the train step to the persistent cache exactly as ``train``
+    compiles them: the run that follows writes no new step or init program."""
+    from jax.experimental.compilation_cache import compilation_cache as jax_cache
+
+    from fgcltp_jax.train import compilation_cache
+    from fgcltp_jax.train.loop import compile_ahead
+
+    cache = tmp_path / "cache"
+    compilation_cache.enable(cache)
+    jax_cache.reset_cache()
+    programs = lambda: sorted(p.name for p in cache.glob("jit_*-cache") if p.name.startswith(("jit_step-", "jit_init-")))  # noqa: E731
+    config = tiny_config(dataset, tmp_path / "run", max_steps=2, model=dataclasses.replace(tiny_config(dataset, tmp_path).model, variant="cltp"))
+    assert compile_ahead(config) > 0
+    ahead = programs()
+    assert [name.split("-")[0] for name in ahead] == ["jit_init", "jit_step"]
+    assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
+    train(config)
+    assert programs() == ahead

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 from fgcltp_jax import eval as registry
@@ -25,7 +26,7 @@ from fgcltp_jax.eval.stages import FeatureCache, SeedFeatures, missing_from, rea
 from fgcltp_jax.models.fgcltp import PAPER_VARIANTS, VARIANTS, ModelConfig
 from fgcltp_jax.train import compilation_cache, restore
 from fgcltp_jax.train.runs import config_of
-from fgcltp_jax.train.loop import PretrainConfig, finished, seed_configs, train
+from fgcltp_jax.train.loop import PretrainConfig, compile_ahead, finished, seed_configs, train
 from fgcltp_jax.train.seeds import seed_values
 from fgcltp_jax.train.presets import PRETRAIN_PRESETS
 
@@ -64,8 +65,13 @@ class PaperConfig:
     each seed is evaluated (its features from one pass for all seeds) and reported as its own row,
     ``<variant> s<seed>``. An evaluator of one variant's encoder alone runs on the first seed."""
     compilation_cache: bool = True
-    """Keep compiled programs in ``OUT/jax_cache`` (``train.compilation_cache``): the two regression
-    variants share a train step, and a resumed stage compiles nothing it compiled before."""
+    """Keep compiled programs in ``OUT/jax_cache`` (``train.compilation_cache``): variants of one kind of
+    caption text (numeric tokens, or none) and one regression setting share a train step, and a resumed
+    stage compiles nothing it compiled before."""
+    compile_ahead: bool = False
+    """While a variant trains, compile the next one's init and train step in a background thread into
+    that cache (``train.loop.compile_ahead``), so its start-up reads them rather than compiling. For a
+    GPU, whose host is idle while it trains; on a 2-core CPU the compile takes the training's cores."""
     report_only: bool = False
     """Write the report from the ``OUT/eval`` JSON files alone: no data, no training, no evaluation.
     For results brought back from another machine; variants not yet evaluated are left out, and named."""
@@ -293,6 +299,16 @@ def describe_one(config: PaperConfig, data: dict[str, Path]) -> str:
     return f"touch {int(batch['index'][0])}:\n  decoded: {sentence}\n  truth:   {truth}"
 
 
+def _await_ahead(future: Future | None, variant: str) -> None:
+    """Wait for ``variant``'s programs compiled ahead; a failure there only means its run compiles them."""
+    if future is None:
+        return
+    try:
+        print(f"  compiled ahead in {future.result():.1f} s")
+    except Exception as e:  # noqa: BLE001 (any failure: the run compiles as it would have)
+        print(f"  compiling {variant} ahead failed ({type(e).__name__}: {e}); its run compiles it")
+
+
 def run(config: PaperConfig) -> dict:
     for name in config.evals:
         registry.get(name)  # an unknown name fails before any stage runs
@@ -310,19 +326,26 @@ def run(config: PaperConfig) -> dict:
     data = datasets(config)
     results: dict = {"variants": {}}
     batches = EvalBatches()  # each split's clouds built once, for every variant
-    for variant in config.variants:
-        print(f"[pretrain] {variant}")
-        run_cfg = run_config(config, variant, data["gelstereo2"])
-        if not _pending(config, variant):
-            print(f"  not needed: {variant}'s evaluation stages are done")
-        elif finished(run_cfg):
-            check_reused(run_cfg)
-            print(f"  reusing {run_cfg.workdir}")
-        else:
-            train(run_cfg)
-        features = row_features(config, variant, data, batches)
-        evaluate(config, variant, features, results)
-        del features  # a variant's features are not kept past its stages
+    to_train = [v for v in config.variants if _pending(config, v) and not finished(run_config(config, v, data["gelstereo2"]))]
+    ahead: dict[str, Future] = {}
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="compile-ahead") as compiler:
+        for variant in config.variants:
+            print(f"[pretrain] {variant}")
+            run_cfg = run_config(config, variant, data["gelstereo2"])
+            if not _pending(config, variant):
+                print(f"  not needed: {variant}'s evaluation stages are done")
+            elif finished(run_cfg):
+                check_reused(run_cfg)
+                print(f"  reusing {run_cfg.workdir}")
+            else:
+                _await_ahead(ahead.pop(variant, None), variant)
+                later = to_train[to_train.index(variant) + 1:]
+                if config.compile_ahead and compilation_cache.active() and later:
+                    ahead[later[0]] = compiler.submit(compile_ahead, run_config(config, later[0], data["gelstereo2"]))
+                train(run_cfg)
+            features = row_features(config, variant, data, batches)
+            evaluate(config, variant, features, results)
+            del features  # a variant's features are not kept past its stages
     text, results = write_report(config, results)
     print(text)
     if "fgcltp" in config.variants:

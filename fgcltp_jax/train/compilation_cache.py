@@ -1,8 +1,9 @@
 """JAX's persistent compilation cache, switched on where a job starts (the experiment scripts, the study's run).
 
 A train step of the base towers is slow to compile on a GPU (docs/results.md). The paper's study
-(``eval.study``) compiles the same step for ``fgcltp`` and ``fgcltp_notoken`` (the same shapes), and every resumed
-run of a time-sliced job compiles it again; with the cache on, those compiles are read from disk.
+(``eval.study``) compiles the same step for variants of one caption kind and regression setting (``fgcltp_notoken``
+and ``cltp_reg``, say), and every resumed run of a time-sliced job compiles it again; with the cache on, those
+compiles are read from disk, and a study can compile its next run ahead (``loop.compile_ahead``).
 The cache is process-wide JAX configuration, so it is set where a process starts (the scripts'
 ``main``, ``eval.study.run``), never inside ``train``.
 """
@@ -25,3 +26,9 @@ def enable(directory: str | Path | None) -> Path | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
+
+
+def active() -> Path | None:
+    """The folder JAX's persistent cache writes to in this process, or None where it is off."""
+    folder = jax.config.jax_compilation_cache_dir
+    return Path(folder) if folder else None

@@ -170,6 +170,16 @@ def _model_batch(batch: dict) -> dict:
     return {k: batch[k] for k in MODEL_INPUTS if k in batch}
 
 
+def _init_program(config: PretrainConfig, model: FGCLTP, sample_batch: dict):
+    """(the jitted init ``build`` runs, its one-sample batch, whether the text tower is loaded pretrained)."""
+    # Parameters depend on the shapes, not the batch size: initialise on one sample, jitted, which is
+    # faster than an eager init on a full batch and gives the same values.
+    one = jax.tree.map(lambda x: jnp.asarray(x)[:1], _model_batch(sample_batch))
+    pretrained = config.pretrained_text and "text" in config.model.modalities
+    # A pretrained text tower is loaded, not initialised: the init leaves it out (FGCLTP's text=False).
+    return jax.jit(functools.partial(model.init, text=not pretrained)), one, pretrained
+
+
 def build(config: PretrainConfig, sample_batch: dict):
     """(model, optimizer, initial state) for ``config``; the text tower from MiniLM if asked. With
     several seeds the state is stacked on a leading seed axis, seed k initialised exactly as a one-seed
@@ -179,12 +189,7 @@ def build(config: PretrainConfig, sample_batch: dict):
     if config.pretrained_text and config.model.text_tower != "minilm":
         raise ValueError(f"no pretrained weights ship for the {config.model.text_tower!r} text tower: set pretrained_text=False (random init)")
     model = FGCLTP(config.model)
-    # Parameters depend on the shapes, not the batch size: initialise on one sample, jitted, which is
-    # faster than an eager init on a full batch and gives the same values.
-    one = jax.tree.map(lambda x: jnp.asarray(x)[:1], _model_batch(sample_batch))
-    pretrained = config.pretrained_text and "text" in config.model.modalities
-    # A pretrained text tower is loaded, not initialised: the init leaves it out (FGCLTP's text=False).
-    init = jax.jit(functools.partial(model.init, text=not pretrained))
+    init, one, pretrained = _init_program(config, model, sample_batch)
     every = [jax.tree.map(lambda x: x, init(jax.random.key(s), one)["params"]) for s in seed_values(config.seed, config.seeds)]
     if pretrained:
         from fgcltp_jax.models.text_minilm import load_minilm
@@ -304,6 +309,57 @@ def finished(config: PretrainConfig) -> bool:
     return True
 
 
+def fitted(config: PretrainConfig, steps_per_epoch: int) -> PretrainConfig:
+    """``config`` as ``train`` runs it: its schedule's warm-up and length fitted to the run's steps, and
+    the optimizer of ``optimizer_of``."""
+    total_steps = _total_steps(config, steps_per_epoch)
+    warmup = min(config.optimizer.schedule.warmup_steps, max(total_steps - 1, 0))
+    schedule = dataclasses.replace(config.optimizer.schedule, warmup_steps=warmup, total_steps=max(total_steps, warmup + 1))
+    return dataclasses.replace(config, optimizer=optimizer_of(dataclasses.replace(config.optimizer, schedule=schedule), config))
+
+
+def compile_ahead(config: PretrainConfig) -> float:
+    """Compile ``config``'s init and train step as ``train(config)`` will, without training or writing to
+    its workdir, and return the seconds it took. With JAX's persistent compilation cache on
+    (``train.compilation_cache``) the programs are written there and ``train(config)`` reads them back
+    instead of compiling: a study compiles its next run while the current one trains (``eval.study``).
+    The state is abstract (``jax.eval_shape``): no parameters are made on the device."""
+    clock = time.perf_counter()
+    mesh = sharding.make_mesh(seeds=config.seeds)
+    loader = loader_for(dataclasses.replace(config, loader_workers=0))
+    try:
+        config = fitted(config, len(loader))
+        seeds = seed_values(config.seed, config.seeds)
+
+        def first_batch(**kwargs):
+            batches = loader.epoch(0, **kwargs)
+            try:
+                return next(iter(batches))
+            finally:
+                if hasattr(batches, "close"):
+                    batches.close()
+
+        first = first_batch()
+        built = {}
+
+        def initial_state():
+            model, optimizer, state = build(config, first)
+            built.update(model=model, optimizer=optimizer)
+            return state
+
+        shapes = jax.eval_shape(initial_state)
+        init, one, _ = _init_program(config, built["model"], first)
+        init.lower(jax.random.key(config.seed), one).compile()
+        where = sharding.state_sharding(mesh)
+        state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=where, weak_type=x.weak_type), shapes)
+        stacked = first_batch(seeds=seeds) if config.seeds > 1 else first
+        batch = sharding.shard_batch(_model_batch(stacked), mesh)
+        make_train_step(built["model"], built["optimizer"], config, mesh).lower(state, batch).compile()
+    finally:
+        loader.close()
+    return time.perf_counter() - clock
+
+
 def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     """Train (or resume) and return the last logged metrics; checkpoints and metrics in the workdir.
 
@@ -331,9 +387,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     loader = loader_for(config)
     steps_per_epoch = len(loader)
     total_steps = _total_steps(config, steps_per_epoch)
-    warmup = min(config.optimizer.schedule.warmup_steps, max(total_steps - 1, 0))
-    schedule = dataclasses.replace(config.optimizer.schedule, warmup_steps=warmup, total_steps=max(total_steps, warmup + 1))
-    config = dataclasses.replace(config, optimizer=optimizer_of(dataclasses.replace(config.optimizer, schedule=schedule), config))
+    config = fitted(config, steps_per_epoch)
     runs = seed_configs(config)
     mark("loader_s")
 
