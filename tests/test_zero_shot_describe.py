@@ -197,6 +197,8 @@ def test_eval_batches_replay_a_split_for_the_next_encoder(run, split):
     next(iter(other.epoch(0)))
     other.close()
     assert type(batches.loader(config, config.data, "all", batch_size=20)).__name__ == "_Recording"
+    image_only = dataclasses.replace(config, model=dataclasses.replace(config.model, variant="image2d"))
+    assert type(batches.loader(image_only, config.data, "all", batch_size=16)).__name__ == "TactileLoader"  # images are not kept
 
 
 def test_touch_embeddings_from_features_equal_the_towers_own(run, split):

@@ -7,10 +7,11 @@ tower over a loader and returns the features with every label key of its batches
 (bilinear) to the size the run's image tower was trained on: the image-only variant can then be read
 across sensors as the point towers are.
 
-An eval loader is unshuffled and unaugmented, so its batches are the same for every variant that
-reads the same input (points of the same channels, or images): ``EvalBatches`` keeps each split's
-batches (the input the encoder reads and the labels) from the first pass in memory and replays them
-for the next encoder, so a study builds each split's clouds once rather than once a variant.
+An eval loader is unshuffled and unaugmented, so its clouds are the same for every variant that reads
+points of the same channels: ``EvalBatches`` keeps each split's batches (the clouds and the labels)
+from the first pass in memory and replays them for the next encoder, so a study builds each split's
+clouds once rather than once a variant. Images are not kept: one variant reads them (image2d), and at
+``gpu-full`` they would take 40 GB.
 """
 
 from __future__ import annotations
@@ -81,10 +82,10 @@ class _Recording:
 
 
 class EvalBatches:
-    """The batches of the eval loaders of one process, by (dataset, split, batch size, point channels,
-    input): the first pass over a split is kept and every later encoder of the same input replays it
-    (module notes). Memory: one copy of each split's input and labels (for 100k frames of 529 x 3
-    points, 0.6 GB)."""
+    """The batches of the eval loaders of one process, by (dataset, split, batch size, point channels):
+    the first pass over a split is kept and every later point encoder replays it (module notes); an
+    image encoder reads the loader itself. Memory: one copy of each split's clouds and labels (for 100k
+    frames of 529 x 3 points, 0.6 GB)."""
 
     def __init__(self):
         self._kept: dict[tuple, list[dict]] = {}
@@ -93,6 +94,8 @@ class EvalBatches:
         """``eval_loader(config, data, split, batch_size)``'s batches (the encoder's input and the labels): a
         replay where this split was read before, else the loader itself, its pass kept."""
         name = input_name(config.model)
+        if name != "points":
+            return eval_loader(config, data, split, batch_size)
         key = (str(data), split, int(batch_size), bool(config.model.displacement_channels), name)
         if key in self._kept:
             return _Replay(self._kept[key])
