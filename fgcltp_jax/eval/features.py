@@ -132,12 +132,13 @@ def extract(model: FGCLTP, params, loader: TactileLoader, *, seeds: bool = False
     ``seeds``: ``params`` are several seeds' stacked on a leading axis (``train.seeds``); one pass over
     the data encodes every batch with all of them, and the features are (seeds, N, D)."""
     encode = _encode_seeds_fn(model) if seeds else _encode_fn(model)
+    field = input_name(model.config)
     chunks: dict[str, list] = {"features": []}
     try:
         for batch in loader.epoch(0):
             b = len(batch["index"])
             size = padded_size(b)  # the short last batch runs the full batches' program
-            inputs = {k: jnp.asarray(pad_rows(batch[k], size)) for k in (input_name(model.config),)}
+            inputs = {field: jnp.asarray(pad_rows(batch[field], size))}
             chunks["features"].append(encode(params, inputs)[..., :b, :])  # fetched at the end: the device runs ahead
             for name in BATCH_LABELS:
                 if name in batch:

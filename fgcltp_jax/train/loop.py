@@ -350,6 +350,8 @@ def compile_ahead(config: PretrainConfig) -> float:
         shapes = jax.eval_shape(initial_state)
         init, one, _ = _init_program(config, built["model"], first)
         init.lower(jax.random.key(config.seed), one).compile()
+        if _total_steps(config, len(loader)) == 0:  # the untrained control takes no step
+            return time.perf_counter() - clock
         where = sharding.state_sharding(mesh)
         state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=where, weak_type=x.weak_type), shapes)
         stacked = first_batch(seeds=seeds) if config.seeds > 1 else first
