@@ -2,6 +2,7 @@
 
     python -m experiments.policy [cpu-small | gpu-full | main] [--tasks ...] [--methods tla dp act dp_t act_t]
         [--ablations no_touch cltp notoken random] [--seeds 0 1 2] [--episodes N] [--shard K/N] [--report-only]
+        [--shift] [--obs.clock]
 
 Stages, each written to OUT and reused when run again (``fgcltp_jax.policy.study``): demonstrations
 -> pre-flight probe -> frozen encoders (the paper study's runs, trained there when missing) -> touch
@@ -10,6 +11,9 @@ same held-out seeds for every arm (and the expert, and the grasp-blind expert) -
 (``OUT/report/table_iv.md``, ``results.json``: pooled success with Wilson intervals, the spread over
 training seeds, McNemar against 3D-TLA, a 20-trial column). ``--shard K/N`` runs every N-th job from
 the K-th, for several GPUs or calls; ``--report-only`` writes the report from ``OUT/eval`` alone.
+``--shift`` evaluates every row again in scenes randomised beyond the demonstrations' ranges (a wider
+hole range, board height and tilt); ``--obs.clock`` gives every method the episode clock ``t / horizon``
+(off by default; such a study needs its own ``--out``).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from fgcltp_jax.envs import evaluate, mjx_compat, rotations, tactile_pads
+from fgcltp_jax.envs import TASKS, evaluate, mjx_compat, rotations, tactile_pads
 from fgcltp_jax.envs.handwriting import PEN, longest_gap
 from fgcltp_jax.envs.insert_tube import TUBE
 from fgcltp_jax.envs.wipe_board import ERASER
@@ -129,3 +129,14 @@ def test_pad_readings_show_the_grasp_in_the_label_conventions():
         assert min(float(pad.slide_deg), 360.0 - float(pad.slide_deg)) < 10.0
     turned = run([0.0, 0.0, 0.03])
     assert int(turned[0].twist_sign) == -int(turned[1].twist_sign) != 0
+
+
+def test_the_shifted_scenes_draw_beyond_the_demonstrations_ranges():
+    keys = jax.random.split(jax.random.key(0), 512)
+    for name, task_type in TASKS.items():
+        task = task_type()
+        base, wide = (jax.vmap(t.sample_params)(keys) for t in (task, task.shifted()))
+        for k in base:
+            lo, hi = np.min(base[k]), np.max(base[k])
+            outside = (np.asarray(wide[k]) < lo) | (np.asarray(wide[k]) > hi)
+            assert 0.2 < outside.mean() < 0.6, (name, k)  # a quarter to a half beyond, the rest within

@@ -162,6 +162,24 @@ def test_normalisers_round_trip_with_a_constant_grip(demos, kind):
     assert pdata.fit_normalizers(shifted, train, kind)["action"].to_dict() == normalizers["action"].to_dict()
 
 
+def test_the_clock_column_is_t_over_the_horizon_normalised_with_proprio(demos):
+    train, _ = pdata.split_episodes(demos.seeds)
+    clocked = pdata.demo_proprio(demos, train, HORIZON)
+    np.testing.assert_array_equal(clocked[..., :10], np.asarray(demos.proprio[train], np.float32))  # NaN where NaN
+    np.testing.assert_allclose(clocked[..., 10], np.broadcast_to(np.arange(HORIZON) / HORIZON, clocked.shape[:2]))
+    normalizers = pdata.fit_normalizers(demos, train, "minmax", HORIZON)
+    assert normalizers["proprio"].offset.shape == (11,) and normalizers["action"].offset.shape == (10,)
+    data = pdata.policy_data(demos, train, normalizers, clock=HORIZON)
+    rows = np.asarray(data.proprio)[np.asarray(data.frames[:, 0]), np.asarray(data.frames[:, 1])]
+    assert rows.shape[-1] == 11 and np.isfinite(rows).all() and np.abs(rows).max() <= 1 + 1e-6
+    # The same rule at run time, for a batch of worlds at one scan step.
+    np.testing.assert_allclose(pdata.append_clock(jnp.ones((3, 10)), jnp.int32(6), HORIZON)[:, 10], 0.5)
+    x = np.ones((2, 10))
+    assert pdata.append_clock(x, 6, 0) is x
+    with pytest.raises(ValueError, match=f"horizon {HORIZON}"):
+        pdata.demo_proprio(demos, train, 150)
+
+
 def test_stored_depth_goes_through_the_vision_preprocessing_unchanged():
     levels = jnp.arange(256, dtype=jnp.uint8)
     np.testing.assert_allclose(preprocess_depth(pdata.stored_depth(levels))[..., 0], 2 * np.arange(256) / 255 - 1, atol=1e-6)

@@ -8,6 +8,7 @@ methods still run their frozen encoder on those markers.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -22,7 +23,7 @@ from fgcltp_jax.policy import train as ptrain
 from fgcltp_jax.policy.act import ACT
 from fgcltp_jax.policy.dp import DiffusionPolicy
 from fgcltp_jax.policy.data import NORMALIZER_KIND
-from fgcltp_jax.policy.normalize import fit
+from fgcltp_jax.policy.normalize import Normalizer, fit
 from fgcltp_jax.policy.tactile import TouchEncoder
 from fgcltp_jax.policy.tla import TLA, TLAConfig
 
@@ -95,6 +96,38 @@ def test_every_method_acts_finitely_in_the_jitted_rollout(method, env, encoder, 
     assert result.invalid_actions.tolist() == [0, 0] and (result.steps > 0).all()
     if method == "tla":
         assert len(calls) == math.ceil(HORIZON / runtime.EXECUTE)
+
+
+@pytest.mark.parametrize("method", ["tla", "dp", "act"])
+def test_a_clocked_policy_sees_the_scan_step_over_the_horizon(method, monkeypatch):
+    """Each method's model gets proprio with ``t / clock`` appended, DP's past frame its own step's."""
+    horizon = 150
+    tiny = dataclasses.replace(ptrain.preset("tla", size="cpu-small").tla, horizon=16, use_touch=False)
+    config = ptrain.preset(method, size="cpu-small", clock=horizon, tla=tiny)
+    identity = {"action": Normalizer("minmax", np.zeros(10), np.ones(10)), "proprio": Normalizer("minmax", np.zeros(11), np.ones(11))}
+    instruction = (np.zeros(tiny.instruction_length, np.int32), np.ones(tiny.instruction_length, np.int32))
+    policy = runtime.make_policy(config, {}, identity, None, instruction if method == "tla" else None)
+    seen = []
+    chunk_len = {"tla": config.tla.horizon, "dp": config.dp.horizon, "act": config.act.chunk}[method]
+
+    def chunk(self, *args):  # (obs, keys) for 3D-TLA, (previous, obs, keys) for DP, (obs,) for ACT
+        frames = args[:2] if method == "dp" else args[:1]
+        seen.append([np.asarray(f["proprio"]) for f in frames])
+        return jnp.zeros((2, chunk_len, 10))
+
+    monkeypatch.setattr(type(policy), "chunk", chunk)
+    obs = {"image": jnp.zeros((2, 16, 16)), "proprio": jnp.full((2, 10), 0.5)}
+    steps = (0, 8, 80)  # replanning steps of 3D-TLA and DP (every 8)
+    with jax.disable_jit():
+        carry = policy.init_batch(obs)
+        for t in steps:
+            carry, _ = policy.act_batch(carry, obs, jnp.int32(t), jax.random.split(jax.random.key(0), 2))
+    for t, frames in zip(steps, seen, strict=True):
+        for f in frames:
+            assert f.shape == (2, 11) and (f[:, :10] == 0.5).all()
+        assert np.allclose(frames[-1][:, 10], t / horizon)
+        if method == "dp":  # the past frame: the step before (t = 0 repeats itself)
+            assert np.allclose(frames[0][:, 10], steps[max(steps.index(t) - 1, 0)] / horizon)
 
 
 @pytest.mark.slow  # three more rollout compiles; the batched protocol has no state argument to leak through

@@ -4,6 +4,7 @@ evaluation files alone, and the probe's ridge regression. Nothing here simulates
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -86,10 +87,34 @@ def test_the_report_is_written_from_evaluation_files_alone(tmp_path):
     directory.mkdir(parents=True)
     for arm, rates in {"tla": [0.8], "dp": [0.6], "expert": [1.0], "blind": [0.2], "tla_no_touch": [0.3]}.items():
         (directory / f"{arm}.json").write_text(json.dumps(_arm(rates, episodes=16)))
+    shifted = study.eval_dir(config, shifted=True) / "insert_tube"
+    shifted.mkdir(parents=True)
+    for arm, rates in {"tla": [0.5], "expert": [0.9]}.items():
+        (shifted / f"{arm}.json").write_text(json.dumps(_arm(rates, episodes=16)))
     markdown = study.run(config)
     assert "3D-TLA w/o touch" in markdown and (tmp_path / "report" / "table_iv.md").exists()
+    assert "## Under shift" in markdown
     results = json.loads((tmp_path / "report" / "results.json").read_text())
     assert set(results["summary"]["insert_tube"]) == {"tla", "dp", "expert", "blind", "tla_no_touch"}
+    assert set(results["shift"]["summary"]["insert_tube"]) == {"tla", "expert"}
+
+
+def test_the_clock_reaches_every_arm_and_a_study_of_other_observations_is_refused(tmp_path):
+    from fgcltp_jax.cli import parse_with_presets
+
+    config = parse_with_presets(study.PolicyStudyConfig, study.POLICY_PRESETS, "cpu-small",
+                                ["--obs.clock", "--shift", "--out", str(tmp_path)], "")
+    assert config.obs.clock and config.shift
+    assert [study.arm_config(config, t, "dp").clock for t in ("insert_tube", "wipe_board")] == [150, 300]
+    assert study.arm_config(study.PolicyStudyConfig(), "insert_tube", "tla").clock == 0
+    study.check_identity(config, write=True)
+    study.check_identity(config, write=True)  # the same observations: resumed
+    with pytest.raises(ValueError, match="another --out"):
+        study.check_identity(dataclasses.replace(config, obs=study.Observations()), write=True)
+    old = tmp_path / "old"  # a study from before study.json: its runs saw the default observations
+    (old / "runs").mkdir(parents=True)
+    with pytest.raises(ValueError, match="another --out"):
+        study.check_identity(dataclasses.replace(config, out=old), write=False)
 
 
 def test_the_probe_recovers_a_linear_target_and_not_noise():

@@ -171,12 +171,18 @@ def test_resume_gives_the_same_params(dp_alone, demos, features, tmp_path):
 
 
 def test_validation_episodes_are_held_out_and_their_loss_logged(features, tmp_path):
+    # Trained with the episode clock (--obs.clock): proprio gains a column, recorded with the run.
     demos = pdata.load_task_demos(fake_demos(tmp_path / "insert_tube", seeds=(0, 1, 2, 150)))
-    result = train("act_t", demos, features, tmp_path / "out", steps=20)
-    rows = read_metrics(ptrain.run_dir(tmp_path / "out", config("act_t"), 0))
+    result = train("act_t", demos, features, tmp_path / "out", steps=20, clock=12)
+    folder = ptrain.run_dir(tmp_path / "out", config("act_t"), 0)
+    rows = read_metrics(folder)
     val = [r for r in rows if r["split"] == "val"]
     assert [r["step"] for r in val] == [10, 20] and all(np.isfinite(r["loss"]) for r in val)
     assert result.metrics[0].keys() == {"loss", "l1", "kl", "grad_norm"}  # the last train line, not the val one
+    _, _, normalizers, loaded = ptrain.load_policy(folder, "act_t")
+    assert loaded.clock == 12 and normalizers["proprio"].offset.shape == (11,)
+    with pytest.raises(ValueError, match="trained with clock 12"):
+        train("act_t", demos, features, tmp_path / "out", steps=20)
 
 
 def test_run_folders_and_another_methods_checkpoint(act_t, demos, out):

@@ -11,11 +11,13 @@ from fgcltp_jax.envs.wipe_board import WipeBoard
 TASKS = {"insert_tube": InsertTube, "wipe_board": WipeBoard, "handwriting": Handwriting}
 
 
-def make(name: str, config: SceneConfig = SceneConfig(), **task_fields) -> TactileEnv:
-    """The scene of task ``name`` (``TASKS``), with any task field overridden."""
+def make(name: str, config: SceneConfig = SceneConfig(), *, shift: bool = False, **task_fields) -> TactileEnv:
+    """The scene of task ``name`` (``TASKS``), with any task field overridden; ``shift``: randomised
+    beyond the demonstrations' ranges (``Task.shifted``)."""
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; choose from {sorted(TASKS)}")
-    return TactileEnv(TASKS[name](**task_fields), config)
+    task = TASKS[name](**task_fields)
+    return TactileEnv(task.shifted() if shift else task, config)
 
 
 __all__ = ["ACTION_DIM", "SceneConfig", "State", "TactileEnv", "TASKS", "make", "InsertTube", "WipeBoard", "Handwriting"]

@@ -187,6 +187,11 @@ class Task(abc.ABC):
     def update(self, env: "TactileEnv", progress: dict, data, force: jax.Array, params: dict) -> tuple[dict, dict, jax.Array, jax.Array]:
         """-> (progress, metrics, success now, finished early)."""
 
+    def shifted(self) -> "Task":
+        """This task with its scene randomised beyond the demonstrations' ranges (an evaluation under
+        distribution shift, ``experiments.policy --shift``)."""
+        raise ValueError(f"task {self.name!r} defines no shifted scene")
+
 
 def _in_hand_offset(rng: jax.Array, along: float, across: float, tilt_deg: float) -> jax.Array:
     ks = jax.random.split(rng, 3)

@@ -74,6 +74,13 @@ class BoardTask(Task):
     def sample_params(self, rng: jax.Array) -> dict:
         return self.board.sample(rng)
 
+    def shifted(self) -> "BoardTask":
+        # The height range widened by a quarter of its span at each end, the tilt by 60 %.
+        lo, hi = self.board.height
+        pad = (hi - lo) / 4
+        board = dataclasses.replace(self.board, height=(lo - pad, hi + pad), tilt_deg=1.6 * self.board.tilt_deg)
+        return dataclasses.replace(self, board=board)
+
     def model_fields(self, env, params: dict) -> dict:
         return self.board.model_fields(env, params)
 

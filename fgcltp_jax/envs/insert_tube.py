@@ -15,7 +15,6 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from fgcltp_jax.envs.base import SURFACE_FRICTION, Task
 from fgcltp_jax.envs.camera import Camera
@@ -63,6 +62,10 @@ class InsertTube(Task):
 
     def surface_geoms(self) -> tuple[str, ...]:
         return ("rack_0", "rack_1", "rack_2", "rack_3", "floor")
+
+    def shifted(self) -> "InsertTube":
+        # The hole anywhere in +-4.5 cm rather than +-3 cm: 55 % of the shifted square lies outside the demos' range.
+        return dataclasses.replace(self, hole_range=1.5 * self.hole_range)
 
     def sample_params(self, rng: jax.Array) -> dict:
         hole = jax.random.uniform(rng, (2,), minval=-self.hole_range, maxval=self.hole_range)

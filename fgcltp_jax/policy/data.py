@@ -13,6 +13,8 @@ per-method windows and chunks as index arithmetic that runs inside the jitted st
   ``vision.preprocess_depth`` (quantise, then [-1, 1]) themselves.
 * Touch: the frozen features (E, T, 2, F) of ``policy.tactile``, computed once per (encoder run, demo
   folder) and cached.
+* Clock (optional, ``PolicyTrainConfig.clock``): the episode's ``t / horizon`` as one more proprio
+  column, for states the expert's dwells leave ambiguous; normalised with the rest of proprio.
 """
 
 from __future__ import annotations
@@ -93,10 +95,32 @@ def active_rows(x: np.ndarray, length: np.ndarray) -> np.ndarray:
     return np.concatenate([np.asarray(x[e, :n], np.float32) for e, n in enumerate(length)])
 
 
-def fit_normalizers(demos: TaskDemos, episodes: np.ndarray, kind: str) -> dict[str, Normalizer]:
-    """``{"action", "proprio"}`` normalisers of ``kind`` over the active steps of ``episodes``."""
+def append_clock(proprio, t, clock: int):
+    """``proprio`` (..., P) with the episode clock ``t / clock`` as one more column (..., P + 1), ``t``
+    broadcast over proprio's leading axes (numpy in, numpy out; jax likewise); unchanged at ``clock`` 0."""
+    if not clock:
+        return proprio
+    xp = jnp if isinstance(proprio, jax.Array) or isinstance(t, jax.Array) else np
+    proprio = xp.asarray(proprio, xp.float32)
+    column = xp.broadcast_to(xp.asarray(t, xp.float32) / clock, proprio.shape[:-1])[..., None]
+    return xp.concatenate([proprio, column], axis=-1)
+
+
+def demo_proprio(demos: TaskDemos, episodes: np.ndarray, clock: int = 0) -> np.ndarray:
+    """The proprio (E, T, P) of ``episodes``, with the clock column where ``clock`` is set: it must then be
+    the demonstrations' horizon, the clock the scenes give at evaluation."""
+    if clock and clock != demos.proprio.shape[1]:
+        raise ValueError(f"the clock divides by {clock}, but these demonstrations have horizon {demos.proprio.shape[1]}")
+    proprio = np.asarray(demos.proprio[episodes], np.float32)
+    return append_clock(proprio, np.arange(proprio.shape[1]), clock)
+
+
+def fit_normalizers(demos: TaskDemos, episodes: np.ndarray, kind: str, clock: int = 0) -> dict[str, Normalizer]:
+    """``{"action", "proprio"}`` normalisers of ``kind`` over the active steps of ``episodes`` (proprio
+    with its clock column where ``clock`` is set)."""
     length = demos.length[episodes]
-    return {name: fit(active_rows(getattr(demos, name)[episodes], length), kind) for name in ("action", "proprio")}
+    arrays = {"action": demos.action[episodes], "proprio": demo_proprio(demos, episodes, clock)}
+    return {name: fit(active_rows(x, length), kind) for name, x in arrays.items()}
 
 
 def normalizers_to_json(normalizers: dict[str, Normalizer]) -> str:
@@ -153,14 +177,15 @@ class PolicyData:
 
 
 def policy_data(demos: TaskDemos, episodes: np.ndarray, normalizers: dict[str, Normalizer], touch: np.ndarray | None = None,
-                instruction: tuple[np.ndarray, np.ndarray] | None = None) -> PolicyData:
-    """``episodes`` of ``demos`` as :class:`PolicyData`; ``touch`` (E_all, T, 2, F) is sliced alike."""
+                instruction: tuple[np.ndarray, np.ndarray] | None = None, clock: int = 0) -> PolicyData:
+    """``episodes`` of ``demos`` as :class:`PolicyData`; ``touch`` (E_all, T, 2, F) is sliced alike;
+    ``clock``: proprio gains the clock column (:func:`append_clock`)."""
     length = demos.length[episodes]
     return PolicyData(
         frames=jnp.asarray(frame_table(length)),
         length=jnp.asarray(length),
         image=jnp.asarray(np.asarray(demos.image[episodes])),
-        proprio=jnp.asarray(normalizers["proprio"].encode(np.asarray(demos.proprio[episodes], np.float32))),
+        proprio=jnp.asarray(normalizers["proprio"].encode(demo_proprio(demos, episodes, clock))),
         action=jnp.asarray(normalizers["action"].encode(np.asarray(demos.action[episodes], np.float32))),
         touch=None if touch is None else jnp.asarray(np.asarray(touch, np.float32)[episodes]),
         instruction_ids=None if instruction is None else jnp.asarray(instruction[0], jnp.int32),
@@ -211,6 +236,6 @@ def act_batch(data: PolicyData, e: jax.Array, t: jax.Array, chunk: int) -> tuple
 
 __all__ = [
     "TRAIN_SEEDS", "VAL_SEEDS", "METHODS", "NORMALIZER_KIND", "TaskDemos", "load_task_demos", "split_episodes",
-    "active_rows", "fit_normalizers", "normalizers_to_json", "normalizers_from_json", "frame_table", "chunk_index",
+    "active_rows", "append_clock", "demo_proprio", "fit_normalizers", "normalizers_to_json", "normalizers_from_json", "frame_table", "chunk_index",
     "window_index", "stored_depth", "PolicyData", "policy_data", "sample_frames", "tla_batch", "dp_batch", "act_batch",
 ]

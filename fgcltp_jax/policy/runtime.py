@@ -13,6 +13,9 @@ and proprio. Chunking, as trained:
   executes indices 1 .. E (Diffusion Policy's ``pred[1:9]``), replanning every E steps.
 * ACT, ACT+T: a chunk of 100 every step, z = 0, combined by temporal ensembling (w_i = exp(-0.01 i)).
 
+A policy trained with the episode clock (``PolicyTrainConfig.clock``) appends ``t / clock`` to proprio
+from the scan's step, as its training data did.
+
 An observation with a NaN or inf makes that world's action NaN: the scene holds the last target and
 ``evaluate`` flags the episode, which then never counts as a success.
 """
@@ -30,6 +33,7 @@ from flax.traverse_util import flatten_dict
 
 from fgcltp_jax.policy import diffusion
 from fgcltp_jax.policy.act import ACT, ACTConfig
+from fgcltp_jax.policy.data import append_clock
 from fgcltp_jax.policy.dp import DiffusionPolicy, DPConfig
 from fgcltp_jax.policy.normalize import Normalizer
 from fgcltp_jax.policy.tactile import TouchEncoder
@@ -74,6 +78,11 @@ def _noise(keys: jax.Array, shape: tuple[int, ...]) -> jax.Array:
     return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 1), shape))(keys)
 
 
+def _clocked(obs: dict, t, clock: int) -> dict:
+    """``obs`` with the clock column on proprio at step ``t`` (unchanged when ``clock`` is 0)."""
+    return {**obs, "proprio": append_clock(obs["proprio"], t, clock)} if clock else obs
+
+
 def _touch(encoder: TouchEncoder | None, markers: jax.Array) -> jax.Array | None:
     return None if encoder is None else encoder(markers)
 
@@ -88,6 +97,7 @@ class TLAPolicy:
     encoder: TouchEncoder | None
     config: TLAConfig = struct.field(pytree_node=False)
     execute: int = struct.field(pytree_node=False, default=EXECUTE)
+    clock: int = struct.field(pytree_node=False, default=0)
 
     def init_batch(self, obs: dict) -> dict:
         c = self.config
@@ -108,6 +118,7 @@ class TLAPolicy:
         return self.action.decode(z)
 
     def act_batch(self, carry: dict, obs: dict, t: jax.Array, keys: jax.Array) -> tuple[dict, jax.Array]:
+        obs = _clocked(obs, t, self.clock)
         carry = jax.lax.cond(t % self.execute == 0, lambda c: {"chunk": self.chunk(obs, keys)}, lambda c: c, carry)
         return carry, _flag(carry["chunk"][:, t % self.execute], obs)
 
@@ -120,6 +131,7 @@ class DPPolicy:
     encoder: TouchEncoder | None
     config: DPConfig = struct.field(pytree_node=False)
     execute: int = struct.field(pytree_node=False, default=EXECUTE)
+    clock: int = struct.field(pytree_node=False, default=0)
 
     def _frame(self, obs: dict) -> dict:
         frame = {"image": obs["image"], "proprio": obs["proprio"]}
@@ -130,7 +142,7 @@ class DPPolicy:
     def init_batch(self, obs: dict) -> dict:
         c = self.config
         # The frame before the first is the first (Diffusion Policy's padding at t = 0).
-        return {"previous": self._frame(obs), "chunk": jnp.zeros((obs["proprio"].shape[0], c.horizon, c.action_dim))}
+        return {"previous": self._frame(_clocked(obs, 0, self.clock)), "chunk": jnp.zeros((obs["proprio"].shape[0], c.horizon, c.action_dim))}
 
     def chunk(self, previous: dict, obs: dict, keys: jax.Array) -> jax.Array:
         """Decoded actions (B, H, A) from t-1, given the frames t-1 and t (B, ...)."""
@@ -146,6 +158,7 @@ class DPPolicy:
         return self.action.decode(diffusion.ddim_sample(eps, _noise(keys, (c.horizon, c.action_dim))))
 
     def act_batch(self, carry: dict, obs: dict, t: jax.Array, keys: jax.Array) -> tuple[dict, jax.Array]:
+        obs = _clocked(obs, t, self.clock)
         replan = lambda c: {**c, "chunk": self.chunk(c["previous"], obs, keys)}  # noqa: E731
         carry = jax.lax.cond(t % self.execute == 0, replan, lambda c: c, carry)
         actions = carry["chunk"][:, 1 + t % self.execute]
@@ -159,6 +172,7 @@ class ACTPolicy:
     proprio: Affine
     encoder: TouchEncoder | None
     config: ACTConfig = struct.field(pytree_node=False)
+    clock: int = struct.field(pytree_node=False, default=0)
 
     def init_batch(self, obs: dict) -> EnsembleState:
         c = self.config
@@ -172,6 +186,7 @@ class ACTPolicy:
         return self.action.decode(pred)
 
     def act_batch(self, carry: EnsembleState, obs: dict, t: jax.Array, keys: jax.Array) -> tuple[EnsembleState, jax.Array]:
+        obs = _clocked(obs, t, self.clock)
         carry, action = ensemble_step(carry, self.chunk(obs))
         return carry, _flag(action, obs)
 
@@ -207,14 +222,14 @@ def make_policy(config, params: dict, normalizers: dict[str, Normalizer], encode
         ids, mask = (jnp.asarray(x, jnp.int32) for x in instruction)
         if ids.shape != (network.instruction_length,):
             raise ValueError(f"instruction ids must be ({network.instruction_length},), got {ids.shape}")
-        return TLAPolicy(params, action, proprio, ids, mask, encoder, network, execute)
+        return TLAPolicy(params, action, proprio, ids, mask, encoder, network, execute, config.clock)
     if config.family == "dp":
         if network.obs_horizon != 2:
             raise ValueError(f"the rollout keeps one past frame: DP's obs_horizon must be 2, got {network.obs_horizon}")
         if not 1 <= execute <= network.horizon - 1:
             raise ValueError(f"DP executes indices 1..{execute} of a {network.horizon}-step chunk: too many")
-        return DPPolicy(params, action, proprio, encoder, network, execute)
-    return ACTPolicy(params, action, proprio, encoder, network)
+        return DPPolicy(params, action, proprio, encoder, network, execute, config.clock)
+    return ACTPolicy(params, action, proprio, encoder, network, config.clock)
 
 
 def load(directory: str | Path, *, encoder: TouchEncoder | None = None, instruction_text: str | None = None,

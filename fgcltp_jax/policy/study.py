@@ -60,6 +60,16 @@ def parse_shard(text: str) -> tuple[int, int]:
 
 
 @dataclasses.dataclass(frozen=True)
+class Observations:
+    """What every policy observes beyond the paper's inputs (the same for every method)."""
+
+    clock: bool = False
+    """Give every method the episode clock ``t / horizon`` as one more proprio input (the issue's remedy
+    should rollouts stall in the expert's state-ambiguous dwells). Off by default, as the paper; a study
+    with it goes into its own ``--out`` (``OUT/study.json`` refuses a mix)."""
+
+
+@dataclasses.dataclass(frozen=True)
 class PolicyStudyConfig:
     out: Path = Path("outputs/policy/cpu-small")
     tasks: tuple[str, ...] = tuple(TASKS)
@@ -100,6 +110,11 @@ class PolicyStudyConfig:
     compilation_cache: bool = True
     trajectories: int = 0
     """Draw this many evaluation worlds of 3D-TLA (seed 0), the expert and the blind expert on the first task."""
+    obs: Observations = Observations()
+    shift: bool = False
+    """Also evaluate every arm and reference row, on the same seeds, in the shifted scenes
+    (``Task.shifted``: a wider hole range, board height and tilt than the demonstrations'), into
+    ``OUT/eval_shift/`` and the report's "Under shift" table."""
 
     def __post_init__(self):
         for m in self.methods:
@@ -178,7 +193,7 @@ def arm_config(config: PolicyStudyConfig, task: str, arm: str, stage: int = 1) -
     """The training config of one arm's ``stage`` (3D-TLA: 1 or 2)."""
     method = "tla" if arm.startswith("tla") else arm
     seeds = config.ablation_seeds if arm.startswith("tla_") else config.seeds
-    changes: dict = {"task": task, "seeds": tuple(seeds)}
+    changes: dict = {"task": task, "seeds": tuple(seeds), "clock": TASKS[task]().horizon if config.obs.clock else 0}
     if method == "tla":
         size = "cpu-small" if config.tla_networks == "tiny" else "full"
         changes.update(steps=config.tla_steps[stage - 1], batch_size=config.tla_batch)
@@ -323,13 +338,18 @@ def eval_seeds(config: PolicyStudyConfig) -> list[int]:
     return list(range(config.eval_seed, config.eval_seed + config.episodes))
 
 
-def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDemos | None) -> dict:
+def eval_dir(config: PolicyStudyConfig, shifted: bool = False) -> Path:
+    """Where the evaluations' JSON go: ``OUT/eval``, or ``OUT/eval_shift`` for the shifted scenes."""
+    return config.out / ("eval_shift" if shifted else "eval")
+
+
+def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDemos | None, shifted: bool = False) -> dict:
     seeds = eval_seeds(config)
 
     def run() -> dict:
-        env = make(task)
+        env = make(task, shift=shifted)
         paths = {}
-        want_paths = config.trajectories > 0 and task == config.tasks[0]
+        want_paths = config.trajectories > 0 and task == config.tasks[0] and not shifted
         if arm in ("expert", "blind"):
             expert = experts.expert_for(env.task)
             ev = evaluate.evaluate(env, expert if arm == "expert" else experts.Blind(expert), seeds, paths=want_paths)
@@ -342,6 +362,8 @@ def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDe
             profile = demos.manifest.get("profile", "dmtac")
             encoder = None if variant is None else TouchEncoder.load(encoder_run(config, variant), profile)
             last = arm_config(config, task, arm, stages_of(config, arm)[-1])
+            if last.clock not in (0, env.horizon):
+                raise ValueError(f"{arm} reads a clock of horizon {last.clock}; the {task} scene's horizon is {env.horizon}")
             per_seed, training_seeds = [], list(last.seeds)
             for s in training_seeds:
                 policy = runtime.load(ptrain.run_dir(arm_root(config, arm), last, s), encoder=encoder,
@@ -353,7 +375,8 @@ def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDe
             del encoder
         if paths:
             _save_paths(config, task, arm, paths[arm])
-        result = {"task": task, "arm": arm, "seeds": training_seeds, "eval_seeds": [seeds[0], seeds[-1]], "device": device()}
+        result = {"task": task, "arm": arm, "seeds": training_seeds, "eval_seeds": [seeds[0], seeds[-1]], "shifted": shifted,
+                  "device": device()}
         for key in ("success", "unstable", "flagged", "steps"):
             result[key] = [r[key] for r in per_seed]
         result["metrics"] = {k: float(np.mean([r["metrics"][k] for r in per_seed])) for k in per_seed[0]["metrics"]}
@@ -362,8 +385,8 @@ def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDe
         print(f"  {task} {arm}: {100 * s['pooled']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] over {s['episodes']} episodes")
         return result
 
-    print(f"[evaluate] {task} {arm}")
-    return stage(config.out / "eval" / task / f"{arm}.json", run)
+    print(f"[evaluate{' shifted' if shifted else ''}] {task} {arm}")
+    return stage(eval_dir(config, shifted) / task / f"{arm}.json", run)
 
 
 def _save_paths(config: PolicyStudyConfig, task: str, arm: str, paths) -> None:
@@ -391,11 +414,11 @@ def trajectory_plot(config: PolicyStudyConfig) -> Path | None:
 # ------------------------------------------------------------------------------ report
 
 
-def saved_results(config: PolicyStudyConfig) -> dict[str, dict[str, dict]]:
+def saved_results(config: PolicyStudyConfig, shifted: bool = False) -> dict[str, dict[str, dict]]:
     results: dict[str, dict[str, dict]] = {}
     for task in config.tasks:
         for arm in ("expert", "blind", *arms(config, task)):
-            path = config.out / "eval" / task / f"{arm}.json"
+            path = eval_dir(config, shifted) / task / f"{arm}.json"
             if path.exists():
                 results.setdefault(task, {})[arm] = read_stage(path)
     return results
@@ -411,6 +434,10 @@ def write_report(config: PolicyStudyConfig) -> str:
             "cells: pooled success % [Wilson 95 %], then mean +- std over training seeds.", "", report.table_iv(main)]
     if ablations:
         text += ["", "## Ablations (ours; the paper has none)", "", ablation_table(ablations)]
+    shifted = saved_results(config, shifted=True)
+    if shifted:
+        text += ["", "## Under shift (ours: hole range, board height and tilt beyond the demonstrations'; the same seeds)", "",
+                 report.table_iv(shifted)]
     probes = {t: read_stage(p) for t in config.tasks if (p := config.out / "probe" / f"{t}.json").exists()}
     if probes:
         text += ["", "## Pre-flight probe (out-of-fold ridge MAE; always-the-mean in brackets)", "", probe_table(probes)]
@@ -420,8 +447,10 @@ def write_report(config: PolicyStudyConfig) -> str:
     (out / "table_iv.md").write_text(markdown)
     summary = {t: {a: report.summarize(r) for a, r in arms_.items()} for t, arms_ in results.items()}
     tests = {t: report.compare(arms_) for t, arms_ in results.items()}
-    eval_report.write_json({"summary": summary, "vs_tla": tests, "verdict": report.verdict(results), "probe": probes},
-                           out / "results.json")
+    shift_summary = {t: {a: report.summarize(r) for a, r in arms_.items()} for t, arms_ in shifted.items()}
+    eval_report.write_json({"summary": summary, "vs_tla": tests, "verdict": report.verdict(results), "probe": probes,
+                            "shift": {"summary": shift_summary, "vs_tla": {t: report.compare(a) for t, a in shifted.items()}},
+                            "obs": dataclasses.asdict(config.obs)}, out / "results.json")
     return markdown
 
 
@@ -451,7 +480,22 @@ def probe_table(probes: dict[str, dict]) -> str:
 # ------------------------------------------------------------------------------ run
 
 
+def check_identity(config: PolicyStudyConfig, *, write: bool) -> None:
+    """Refuse an ``OUT`` whose runs saw other observations (``OUT/study.json``): its stages would be reused."""
+    path = config.out / "study.json"
+    mine = {"obs": dataclasses.asdict(config.obs)}
+    held = read_stage(path) if path.exists() else None
+    if held is None and any((config.out / d).is_dir() for d in ("runs", "eval", "eval_shift")):
+        held = {"obs": dataclasses.asdict(Observations())}  # a study from before this file: the default observations
+    if held is not None and held.get("obs") != mine["obs"]:
+        raise ValueError(f"{config.out} holds a study whose policies observe {held.get('obs')}, this one {mine['obs']}: "
+                         "run it into another --out")
+    if write and not path.exists():
+        eval_report.write_json(mine, path)
+
+
 def run(config: PolicyStudyConfig) -> str:
+    check_identity(config, write=not config.report_only)
     if config.report_only:
         markdown = write_report(config)
         print(markdown)
@@ -469,6 +513,8 @@ def run(config: PolicyStudyConfig) -> str:
         if arm not in ("expert", "blind"):
             train_stage(config, task, arm, demos[task])
         evaluate_stage(config, task, arm, demos.get(task))
+        if config.shift:
+            evaluate_stage(config, task, arm, demos.get(task), shifted=True)
     if config.trajectories:
         path = trajectory_plot(config)
         if path is not None:
@@ -479,5 +525,5 @@ def run(config: PolicyStudyConfig) -> str:
     return markdown
 
 
-__all__ = ["ABLATIONS", "PolicyStudyConfig", "POLICY_PRESETS", "parse_shard", "arms", "jobs", "arm_encoder", "arm_config",
-           "arm_root", "encoder_run", "saved_results", "write_report", "run"]
+__all__ = ["ABLATIONS", "Observations", "PolicyStudyConfig", "POLICY_PRESETS", "parse_shard", "arms", "jobs", "arm_encoder", "arm_config",
+           "arm_root", "encoder_run", "eval_dir", "check_identity", "saved_results", "write_report", "run"]

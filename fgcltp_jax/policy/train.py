@@ -74,6 +74,9 @@ class PolicyTrainConfig:
     grad_clip: float | None = 1.0
     ema: bool = False
     kl_weight: float = 10.0
+    clock: int = 0
+    """Append the episode clock ``t / clock`` to proprio (``data.append_clock``), ``clock`` the task's
+    horizon; 0: no clock (the default, as the paper's policies)."""
     lora_rank: int = 16
     lora_alpha: float = 16.0
     pretrained_text: bool = True
@@ -100,6 +103,8 @@ class PolicyTrainConfig:
             raise ValueError(f"seeds must be distinct and at least one, got {self.seeds}")
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError(f"steps and batch_size must be positive, got {self.steps}, {self.batch_size}")
+        if self.clock < 0:
+            raise ValueError(f"clock is a horizon in steps (0: none), got {self.clock}")
 
     @property
     def family(self) -> str:
@@ -381,6 +386,10 @@ def _check_record(record: dict, config: PolicyTrainConfig, where: Path) -> None:
     held = (record.get("method"), record.get("stage"))
     if held != (config.method, config.stage):
         raise ValueError(f"{where} holds a {held[0]} (stage {held[1]}) checkpoint, not {config.method} (stage {config.stage})")
+    clock = record.get("config", {}).get("clock", 0)
+    if clock != config.clock:
+        raise ValueError(f"{where} was trained with clock {clock}, this config has clock {config.clock} (0: none): "
+                         "train it into another folder")
 
 
 def _prepare(directory: Path, config: PolicyTrainConfig, normalizers: dict[str, Normalizer], start: int) -> MetricsWriter:
@@ -466,15 +475,15 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         if (d / "config.json").exists():
             _check_record(json.loads((d / "config.json").read_text()), config, d)
     train_idx, val_idx = split_episodes(demos.seeds)
-    normalizers = fit_normalizers(demos, train_idx, NORMALIZER_KIND[config.method])
+    normalizers = fit_normalizers(demos, train_idx, NORMALIZER_KIND[config.method], config.clock)
     touch = None
     if config.use_touch:
         if features is None or features.shape[:3] != (*demos.action.shape[:2], 2):
             raise ValueError(f"{config.method} needs touch features (E, T, 2, F) for actions {demos.action.shape}")
         touch = features
     instruction = instruction_tokens(demos.instruction, config.tla, tokenizer) if config.family == "tla" else None
-    data = policy_data(demos, train_idx, normalizers, touch, instruction)
-    val_data = policy_data(demos, val_idx, normalizers, touch, instruction) if len(val_idx) and config.val_batches else None
+    data = policy_data(demos, train_idx, normalizers, touch, instruction, config.clock)
+    val_data = policy_data(demos, val_idx, normalizers, touch, instruction, config.clock) if len(val_idx) and config.val_batches else None
 
     trees = _init_trees(config, data, Path(out))
     one_tree = seed_slice(trees, 0)
