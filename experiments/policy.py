@@ -1,7 +1,7 @@
 """3D-TLA against DP and ACT in the MJX tactile tasks: the paper's Table IV, with intervals and ablations.
 
     python -m experiments.policy [cpu-small | gpu-full | main] [--tasks ...] [--methods tla dp act dp_t act_t]
-        [--ablations no_touch cltp notoken random] [--seeds 0 1 2] [--episodes N] [--shard K/N] [--report-only]
+        [--ablations no_touch cltp notoken random stage1_only no_stage1] [--seeds 0 1 2] [--episodes N] [--shard K/N] [--report-only]
         [--shift] [--obs.clock]
 
 Stages, each written to OUT and reused when run again (``fgcltp_jax.policy.study``): demonstrations

@@ -180,6 +180,27 @@ def test_the_clock_column_is_t_over_the_horizon_normalised_with_proprio(demos):
         pdata.demo_proprio(demos, train, 150)
 
 
+def test_merged_tasks_keep_each_episode_its_steps_and_its_instruction(demos, tmp_path):
+    other = fake_demos(tmp_path / "wipe_board", seeds=(0, 1, 151), lengths=(15, 3, 6), horizon=16, task="wipe_board")
+    manifest = json.loads((other / "manifest.json").read_text())
+    (other / "manifest.json").write_text(json.dumps({**manifest, "instruction": "wipe the board"}))
+    merged = pdata.merge_demos([demos, pdata.load_task_demos(other)])
+    assert merged.task == pdata.MULTITASK and merged.action.shape[:2] == (8, 16) and merged.markers.shape[1] == 16
+    assert merged.instructions == ["insert the tube"] * 5 + ["wipe the board"] * 3
+    assert merged.seeds.tolist() == [*SEEDS, 0, 1, 151] and merged.length.tolist() == [*LENGTHS, 15, 3, 6]
+    np.testing.assert_array_equal(merged.action[:5, :HORIZON], demos.action)
+    train, val = pdata.split_episodes(merged.seeds)
+    assert train.tolist() == [0, 1, 2, 5, 6] and val.tolist() == [3, 7]
+    ids = np.arange(8 * 4, dtype=np.int32).reshape(8, 4)  # each episode's own instruction ids
+    data = pdata.policy_data(merged, train, IDENTITY, None, (ids, np.ones_like(ids)))
+    e, t = pdata.sample_frames(data, jax.random.key(0), 64)
+    obs, actions = pdata.tla_batch(data, e, t, 4)
+    np.testing.assert_array_equal(np.asarray(obs["instruction_ids"]), ids[train][np.asarray(e)])
+    assert np.isfinite(np.asarray(actions)).all()  # no chunk reaches the padding
+    with pytest.raises(ValueError, match="different tasks"):
+        pdata.merge_demos([demos, demos])
+
+
 def test_stored_depth_goes_through_the_vision_preprocessing_unchanged():
     levels = jnp.arange(256, dtype=jnp.uint8)
     np.testing.assert_allclose(preprocess_depth(pdata.stored_depth(levels))[..., 0], 2 * np.arange(256) / 255 - 1, atol=1e-6)

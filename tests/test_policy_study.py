@@ -46,6 +46,21 @@ def test_each_arm_gets_its_method_touch_encoder_and_seeds():
     blind = study.arm_config(config, "insert_tube", "tla_no_touch")
     assert not blind.tla.use_touch and blind.seeds == (0,)
     assert study.arm_root(config, "tla_cltp") == config.out / "ablations" / "cltp" and study.arm_root(config, "dp") == config.out
+    # One stage for both stages' steps: stage 1 alone, or stage 2 alone from a fresh init.
+    assert study.stages_of(config, "tla_stage1_only") == (1,) and study.stages_of(config, "tla_no_stage1") == (2,)
+    only1, only2 = study.arm_config(config, "insert_tube", "tla_stage1_only", 1), study.arm_config(config, "insert_tube", "tla_no_stage1", 2)
+    assert (only1.stage, only1.steps, only2.stage, only2.steps, only2.from_stage1) == (1, 200, 2, 200, False)
+    assert tla2.from_stage1 and study.stages_of(config, "tla") == (1, 2)
+    # The multi-task 3D-TLA: trained once on every task, its clock in the longest horizon's steps.
+    multi = study.PolicyStudyConfig(ablations=("multitask",), obs=study.Observations(clock=True))
+    assert study.trained_tasks(multi, "insert_tube", "tla_multitask") == tuple(multi.tasks)
+    assert study.trained_tasks(multi, "insert_tube", "tla") == ("insert_tube",)
+    cfg = study.arm_config(multi, "insert_tube", "tla_multitask")
+    assert (cfg.task, cfg.clock, study.arm_config(multi, "insert_tube", "tla").clock) == ("multitask", 300, 150)
+    with pytest.raises(ValueError, match="two or more"):
+        study.PolicyStudyConfig(tasks=("insert_tube",), ablations=("multitask",))
+    gpu = study.POLICY_PRESETS["gpu-full"]
+    assert study.arm_config(gpu, "insert_tube", "tla_no_stage1", 2).steps == 25_000
     dp = study.arm_config(study.POLICY_PRESETS["gpu-full"], "wipe_board", "dp_t")
     assert (dp.steps, dp.ema, dp.use_touch, dp.dp.down_dims) == (50_000, True, True, (256, 512, 1024))
 

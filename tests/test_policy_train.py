@@ -181,6 +181,8 @@ def test_validation_episodes_are_held_out_and_their_loss_logged(features, tmp_pa
     assert result.metrics[0].keys() == {"loss", "l1", "kl", "grad_norm"}  # the last train line, not the val one
     _, _, normalizers, loaded = ptrain.load_policy(folder, "act_t")
     assert loaded.clock == 12 and normalizers["proprio"].offset.shape == (11,)
+    # 3D-TLA's state token is sized by its config, not the data: the clock widens it too.
+    assert config("tla", clock=12).model_config(F).proprio_dim == config("tla").model_config(F).proprio_dim + 1
     with pytest.raises(ValueError, match="trained with clock 12"):
         train("act_t", demos, features, tmp_path / "out", steps=20)
 
@@ -257,6 +259,20 @@ def test_stage2_step_moves_lora_b_and_nothing_frozen(tla1, tla2):
     assert moved == {p for p in one.state["params"]["lora"] if "/key/" in p or "/value/" in p}, moved
     expert_before, expert_after = flat(before["transformer"]["expert"]), flat(after["transformer"]["expert"])
     assert any(not np.array_equal(expert_before[k], expert_after[k]) for k in expert_before)
+
+
+def test_stage2_without_stage1_starts_from_a_fresh_init(tla2, demos, features, tmp_path):
+    # The no-stage-1 ablation: no stage-1 run in its folder; its start is stage 1's init, LoRA's B zero.
+    changes = dict(stage=2, lora_rank=4, lora_alpha=8.0, warmup_steps=0, from_stage1=False)
+    start = train("tla", demos, features, tmp_path / "ablation", stop_after=0, **changes)
+    fresh = train("tla", demos, features, tmp_path / "fresh", stop_after=0)
+    a, b = flat(fresh.state["params"]["params"]), flat(start.state["params"]["params"])
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    assert all(not np.any(b) for _, b in start.state["params"]["lora"].values())
+    one = train("tla", demos, features, tmp_path / "ablation", stop_after=1, **changes)
+    moved = flat(one.state["params"]["params"]["transformer"]["expert"])
+    before = flat(start.state["params"]["params"]["transformer"]["expert"])
+    assert one.step == 1 and any(not np.array_equal(moved[k], before[k]) for k in before)
 
 
 def test_trainable_counts(tla1, tla2):

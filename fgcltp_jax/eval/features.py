@@ -85,16 +85,17 @@ class EvalBatches:
     """The batches of the eval loaders of one process, by (dataset, split, batch size, point channels):
     the first pass over a split is kept and every later point encoder replays it (module notes); an
     image encoder reads the loader itself. Memory: one copy of each split's clouds and labels (for 100k
-    frames of 529 x 3 points, 0.6 GB)."""
+    frames of 529 x 3 points, 0.6 GB). ``keep=False``: every pass reads the loader (nothing is kept)."""
 
-    def __init__(self):
+    def __init__(self, keep: bool = True):
         self._kept: dict[tuple, list[dict]] = {}
+        self._keep = keep
 
     def loader(self, config: PretrainConfig, data: str, split: str, batch_size: int = 64):
         """``eval_loader(config, data, split, batch_size)``'s batches (the encoder's input and the labels): a
         replay where this split was read before, else the loader itself, its pass kept."""
         name = input_name(config.model)
-        if name != "points":
+        if name != "points" or not self._keep:
             return eval_loader(config, data, split, batch_size)
         key = (str(data), split, int(batch_size), bool(config.model.displacement_channels), name)
         if key in self._kept:

@@ -82,7 +82,7 @@ class FeatureCache:
         self._trained = None
         self._done: dict[tuple[str, str], dict] = {}
         self._shared = shared  # (the features of all seeds of its run, this seed's index)
-        self._batches = batches
+        self._batches = batches or feats.EvalBatches(keep=False)
 
     @property
     def model(self):
@@ -107,8 +107,7 @@ class FeatureCache:
             every = group(dataset, split)
             return {**every, "features": every["features"][k]}
         if (dataset, split) not in self._done:
-            loader = (self._batches.loader(self.run, str(self.data[dataset]), split, self.batch_size) if self._batches is not None
-                      else self.loader(dataset, split))
+            loader = self._batches.loader(self.run, str(self.data[dataset]), split, self.batch_size)
             self._done[dataset, split] = feats.extract(self.model, self.params, loader)
         return self._done[dataset, split]
 
@@ -131,7 +130,7 @@ class SeedFeatures:
     def __init__(self, run: PretrainConfig, data: dict[str, Path], batch_size: int, *, batches: feats.EvalBatches | None = None):
         self.runs = seed_configs(run)
         self.data, self.batch_size = data, batch_size
-        self._batches = batches
+        self._batches = batches or feats.EvalBatches(keep=False)
         self._trained = None
         self._done: dict[tuple[str, str], dict] = {}
 
@@ -148,7 +147,6 @@ class SeedFeatures:
     def __call__(self, dataset: str, split: str) -> dict:
         if (dataset, split) not in self._done:
             model, params = self.trained
-            source = self._batches.loader if self._batches is not None else feats.eval_loader
-            loader = source(self.runs[0], str(self.data[dataset]), split, batch_size=self.batch_size)
+            loader = self._batches.loader(self.runs[0], str(self.data[dataset]), split, batch_size=self.batch_size)
             self._done[dataset, split] = feats.extract(model, params, loader, seeds=True)
         return self._done[dataset, split]

@@ -13,6 +13,8 @@ per-method windows and chunks as index arithmetic that runs inside the jitted st
   ``vision.preprocess_depth`` (quantise, then [-1, 1]) themselves.
 * Touch: the frozen features (E, T, 2, F) of ``policy.tactile``, computed once per (encoder run, demo
   folder) and cached.
+* Several tasks (the multi-task 3D-TLA): ``merge_demos`` concatenates their episodes, padded to the
+  longest horizon, each with its own task's instruction.
 * Clock (optional, ``PolicyTrainConfig.clock``): the episode's ``t / horizon`` as one more proprio
   column, for states the expert's dwells leave ambiguous; normalised with the rest of proprio.
 """
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import jax
@@ -58,6 +61,11 @@ class TaskDemos:
         return self.manifest["instruction"]
 
     @property
+    def instructions(self) -> list[str]:
+        """Each episode's instruction: one task's throughout, or each episode's task's (``merge_demos``)."""
+        return self.manifest.get("instructions") or [self.instruction] * len(self.length)
+
+    @property
     def seeds(self) -> np.ndarray:
         return np.asarray(self.manifest["seeds"], np.int64)
 
@@ -78,6 +86,33 @@ def load_task_demos(root: str | Path, task: str | None = None) -> TaskDemos:
     if (length == 0).any():
         raise ValueError(f"{root}: episodes {np.flatnonzero(length == 0).tolist()} have no active step")
     return TaskDemos(root, manifest, arrays["tactile_markers"], arrays["image"], arrays["proprio"], arrays["action"], length)
+
+
+MULTITASK = "multitask"
+"""The task name of merged demonstrations (``merge_demos``): one policy for several tasks."""
+
+
+def pad_steps(x: np.ndarray, horizon: int) -> np.ndarray:
+    """``x`` (E, T, ...) zero-padded along its step axis to ``horizon`` (never read: chunks and windows
+    stay within an episode's active steps)."""
+    x = np.asarray(x)
+    return np.pad(x, [(0, 0), (0, horizon - x.shape[1])] + [(0, 0)] * (x.ndim - 2))
+
+
+def merge_demos(parts: Sequence[TaskDemos]) -> TaskDemos:
+    """Several tasks' demonstrations as one set, task ``multitask``: episodes concatenated, each padded
+    to the longest horizon and keeping its own task's instruction (``instructions``) and seed."""
+    if len({p.task for p in parts}) != len(parts) or len(parts) < 2:
+        raise ValueError(f"merge the demonstrations of two or more different tasks, got {[p.task for p in parts]}")
+    horizon = max(p.action.shape[1] for p in parts)
+    cat = lambda name: np.concatenate([pad_steps(getattr(p, name), horizon) for p in parts])  # noqa: E731
+    manifest = {
+        "task": MULTITASK, "tasks": [p.task for p in parts], "horizon": horizon, "profile": parts[0].manifest.get("profile"),
+        "instruction": None, "instructions": [text for p in parts for text in p.instructions],
+        "seeds": [int(s) for p in parts for s in p.seeds],
+    }
+    return TaskDemos(parts[0].root.parent / MULTITASK, manifest, cat("markers"), cat("image"), cat("proprio"), cat("action"),
+                     np.concatenate([p.length for p in parts]))
 
 
 def split_episodes(seeds, train=TRAIN_SEEDS, val=VAL_SEEDS) -> tuple[np.ndarray, np.ndarray]:
@@ -172,14 +207,17 @@ class PolicyData:
     proprio: jax.Array  # (E, T, P) float32, normalised
     action: jax.Array  # (E, T, A) float32, normalised
     touch: jax.Array | None  # (E, T, 2, F) float32, or None without touch
-    instruction_ids: jax.Array | None  # (L,) int32 (3D-TLA)
-    instruction_mask: jax.Array | None  # (L,) int32
+    instruction_ids: jax.Array | None  # (L,) int32 (3D-TLA), or (E, L): each episode's (several tasks)
+    instruction_mask: jax.Array | None  # (L,) or (E, L) int32
 
 
 def policy_data(demos: TaskDemos, episodes: np.ndarray, normalizers: dict[str, Normalizer], touch: np.ndarray | None = None,
                 instruction: tuple[np.ndarray, np.ndarray] | None = None, clock: int = 0) -> PolicyData:
-    """``episodes`` of ``demos`` as :class:`PolicyData`; ``touch`` (E_all, T, 2, F) is sliced alike;
-    ``clock``: proprio gains the clock column (:func:`append_clock`)."""
+    """``episodes`` of ``demos`` as :class:`PolicyData`; ``touch`` (E_all, T, 2, F) is sliced alike, and
+    so is ``instruction`` where it is (E_all, L) (each episode's); ``clock``: proprio gains the clock
+    column (:func:`append_clock`)."""
+    if instruction is not None and np.ndim(instruction[0]) == 2:
+        instruction = tuple(np.asarray(x)[episodes] for x in instruction)
     length = demos.length[episodes]
     return PolicyData(
         frames=jnp.asarray(frame_table(length)),
@@ -214,8 +252,9 @@ def tla_batch(data: PolicyData, e: jax.Array, t: jax.Array, horizon: int) -> tup
     steps, _ = chunk_index(t, data.length[e], horizon)
     b = e.shape[0]
     obs = _obs(data, e, t)
-    obs["instruction_ids"] = jnp.broadcast_to(data.instruction_ids, (b, data.instruction_ids.shape[0]))
-    obs["instruction_mask"] = jnp.broadcast_to(data.instruction_mask, (b, data.instruction_mask.shape[0]))
+    for name in ("instruction_ids", "instruction_mask"):
+        x = getattr(data, name)
+        obs[name] = x[e] if x.ndim == 2 else jnp.broadcast_to(x, (b, x.shape[0]))
     return obs, data.action[e[:, None], steps]
 
 
@@ -235,7 +274,8 @@ def act_batch(data: PolicyData, e: jax.Array, t: jax.Array, chunk: int) -> tuple
 
 
 __all__ = [
-    "TRAIN_SEEDS", "VAL_SEEDS", "METHODS", "NORMALIZER_KIND", "TaskDemos", "load_task_demos", "split_episodes",
+    "TRAIN_SEEDS", "VAL_SEEDS", "METHODS", "NORMALIZER_KIND", "MULTITASK", "TaskDemos", "load_task_demos", "pad_steps",
+    "merge_demos", "split_episodes",
     "active_rows", "append_clock", "demo_proprio", "fit_normalizers", "normalizers_to_json", "normalizers_from_json", "frame_table", "chunk_index",
     "window_index", "stored_depth", "PolicyData", "policy_data", "sample_frames", "tla_batch", "dp_batch", "act_batch",
 ]

@@ -28,6 +28,7 @@ LABELS = {
     "act": "ACT", "dp": "DP", "tla": "3D-TLA", "dp_t": "DP+T", "act_t": "ACT+T", "expert": "expert",
     "blind": "blind expert", "tla_no_touch": "3D-TLA w/o touch", "tla_cltp": "3D-TLA, CLTP encoder",
     "tla_notoken": "3D-TLA, FG-CLTP w/o token encoder", "tla_random": "3D-TLA, random frozen encoder",
+    "tla_stage1_only": "3D-TLA, stage 1 only", "tla_no_stage1": "3D-TLA, no stage 1", "tla_multitask": "3D-TLA, multi-task",
 }
 TABLE_ORDER = ("act", "dp", "tla", "dp_t", "act_t", "expert", "blind")
 TRIALS = 20
@@ -119,8 +120,9 @@ def table_iv(results: dict[str, dict[str, dict]]) -> str:
 
 
 def verdict(results: dict[str, dict[str, dict]]) -> dict:
-    """Whether 3D-TLA beats both baselines (DP, ACT) on every task with intervals apart, and whether the
-    FG-CLTP touch tokens beat each touch ablation (intervals apart), where those arms ran."""
+    """Whether 3D-TLA beats both baselines (DP, ACT) on every task with intervals apart, and whether it
+    beats each of its ablations (touch removed or swapped, one training stage; intervals apart), where
+    those arms ran."""
     beats, ablations = {}, {}
     for task, arms in results.items():
         tests = compare(arms)

@@ -11,7 +11,8 @@ Stages, each reused from ``OUT`` when it is there (``eval.stages.stage``):
    there by ``eval.study``'s own config when missing; the random encoder is a seeded init;
 4. touch features, once per (encoder, task): ``OUT/touch/`` (``policy.tactile.TouchCache``);
 5. train: all training seeds of an arm as one vmapped program, ``OUT/runs/<task>/<method>/seed<k>/``
-   (ablations under ``OUT/ablations/<name>/``); ``OUT/train/<task>/<arm>.json`` when done;
+   (ablations under ``OUT/ablations/<name>/``; the multi-task arm once, on every task's demonstrations,
+   as task ``multitask``); ``OUT/train/<task>/<arm>.json`` when done;
 6. evaluate: each seed's checkpoint in ``episodes`` batched MJX worlds, ``OUT/eval/<task>/<arm>.json``
    (every episode's success, so that arms can be paired);
 7. report: ``OUT/report/table_iv.md``, ``results.json``.
@@ -35,7 +36,7 @@ from fgcltp_jax.eval import report as eval_report
 from fgcltp_jax.eval.stages import read_stage, stage
 from fgcltp_jax.policy import report, runtime
 from fgcltp_jax.policy import train as ptrain
-from fgcltp_jax.policy.data import METHODS, TRAIN_SEEDS, TaskDemos, load_task_demos
+from fgcltp_jax.policy.data import METHODS, MULTITASK, TRAIN_SEEDS, TaskDemos, load_task_demos, merge_demos, pad_steps
 from fgcltp_jax.policy.probe import probe
 from fgcltp_jax.policy.tactile import TouchCache, TouchEncoder
 from fgcltp_jax.policy.tla import TLAConfig
@@ -46,6 +47,11 @@ ABLATIONS = {
     "cltp": {"encoder": "cltp"},  # the CLTP encoder's features instead of FG-CLTP's
     "notoken": {"encoder": "fgcltp_notoken"},  # FG-CLTP w/o numeric tokens
     "random": {"encoder": "random"},  # a random, untrained point tower of FG-CLTP's shape
+    # Both stages' steps in one: stage 1 alone (the backbone never adapts), or stage 2 alone from a fresh init.
+    "stage1_only": {"stages": (1,)},
+    "no_stage1": {"stages": (2,)},
+    # One 3D-TLA trained on every task of the study: the one case where the instruction carries information.
+    "multitask": {"multitask": True},
 }
 """3D-TLA ablations (ours: the paper has none), by name; arm ``tla_<name>``."""
 RANDOM_ENCODER_SEED = 12345
@@ -76,7 +82,8 @@ class PolicyStudyConfig:
     methods: tuple[str, ...] = ("tla", "dp", "act")
     """Main-table methods, of tla, dp, act, dp_t, act_t."""
     ablations: tuple[str, ...] = ("no_touch",)
-    """3D-TLA ablations, of no_touch, cltp, notoken, random."""
+    """3D-TLA ablations, of no_touch, cltp, notoken, random, stage1_only, no_stage1, multitask (trained on
+    every task of ``tasks``, evaluated on each of ``ablation_tasks``)."""
     ablation_tasks: tuple[str, ...] = ("insert_tube",)
     seeds: tuple[int, ...] = (0,)
     """Training seeds of every main-table arm."""
@@ -129,6 +136,8 @@ class PolicyStudyConfig:
         for t in (*self.tasks, *self.ablation_tasks):
             if t not in TASKS:
                 raise ValueError(f"unknown task {t!r}; choose from {tuple(TASKS)}")
+        if "multitask" in self.ablations and len(self.tasks) < 2:
+            raise ValueError(f"the multitask ablation trains on every task of the study: give two or more, got {self.tasks}")
         if self.episodes < 1 or self.demos < 1:
             raise ValueError(f"episodes and demos must be positive, got {self.episodes}, {self.demos}")
         shard_index, shard_count = parse_shard(self.shard)
@@ -189,19 +198,34 @@ def arm_encoder(arm: str) -> str | None:
     return "fgcltp"
 
 
+def is_multitask(arm: str) -> bool:
+    return arm == "tla_multitask"
+
+
+def trained_tasks(config: PolicyStudyConfig, task: str, arm: str) -> tuple[str, ...]:
+    """The tasks whose demonstrations train ``arm`` for evaluation on ``task``: every task of the study for
+    the multi-task 3D-TLA, else ``task``."""
+    return tuple(config.tasks) if is_multitask(arm) else (task,)
+
+
 def arm_config(config: PolicyStudyConfig, task: str, arm: str, stage: int = 1) -> ptrain.PolicyTrainConfig:
     """The training config of one arm's ``stage`` (3D-TLA: 1 or 2)."""
     method = "tla" if arm.startswith("tla") else arm
     seeds = config.ablation_seeds if arm.startswith("tla_") else config.seeds
-    changes: dict = {"task": task, "seeds": tuple(seeds), "clock": TASKS[task]().horizon if config.obs.clock else 0}
+    # With several tasks the clock counts in the longest horizon's units, alike in training and at test.
+    clock = max(TASKS[t]().horizon for t in trained_tasks(config, task, arm)) if config.obs.clock else 0
+    changes: dict = {"task": MULTITASK if is_multitask(arm) else task, "seeds": tuple(seeds), "clock": clock}
     if method == "tla":
         size = "cpu-small" if config.tla_networks == "tiny" else "full"
-        changes.update(steps=config.tla_steps[stage - 1], batch_size=config.tla_batch)
+        single = _single_stage(arm)
+        changes.update(steps=sum(config.tla_steps) if single else config.tla_steps[stage - 1], batch_size=config.tla_batch)
+        if single and stage == 2:
+            changes["from_stage1"] = False
         if config.tla_networks == "full" and config.networks == "cpu-small":
             # Full networks on a short schedule: the issue's warm-ups (500, 1,000) would outlast it.
-            changes.update(log_every=10, checkpoint_every=max(config.tla_steps), warmup_steps=max(1, config.tla_steps[stage - 1] // 10))
+            changes.update(log_every=10, checkpoint_every=changes["steps"], warmup_steps=max(1, changes["steps"] // 10))
         if stage == 1 and size == "cpu-small":
-            changes["warmup_steps"] = min(20, config.tla_steps[0] // 5)
+            changes["warmup_steps"] = min(20, changes["steps"] // 5)
         if stage == 1 and config.tla_lr is not None:
             changes["peak_lr"] = config.tla_lr
         # The tiny network keeps the issue's chunking (H = 16, E = 8); only its width and depth shrink.
@@ -218,7 +242,15 @@ def arm_root(config: PolicyStudyConfig, arm: str) -> Path:
     return config.out / "ablations" / arm.removeprefix("tla_") if arm.startswith("tla_") else config.out
 
 
+def _single_stage(arm: str) -> bool:
+    """Whether ``arm`` is a 3D-TLA ablation that trains one stage for both stages' steps."""
+    return arm.startswith("tla_") and "stages" in ABLATIONS[arm.removeprefix("tla_")]
+
+
 def stages_of(config: PolicyStudyConfig, arm: str) -> tuple[int, ...]:
+    """The 3D-TLA stages an arm trains, in order (DP and ACT: one)."""
+    if _single_stage(arm):
+        return ABLATIONS[arm.removeprefix("tla_")]["stages"]
     return (1, 2) if arm.startswith("tla") and config.tla_steps[1] > 0 else (1,)
 
 
@@ -305,20 +337,23 @@ def probe_stage(config: PolicyStudyConfig, task: str, demos: TaskDemos) -> dict:
 
 
 def train_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDemos) -> dict:
-    features = None
-
     def run() -> dict:
-        nonlocal features
-        features = touch_of(config, arm_encoder(arm), demos)
+        parts = [demos if t == task else demos_for(config, t) for t in trained_tasks(config, task, arm)]
+        features = [touch_of(config, arm_encoder(arm), p) for p in parts]
+        data, touch = parts[0], features[0]
+        if len(parts) > 1:
+            data = merge_demos(parts)
+            touch = None if touch is None else np.concatenate([pad_steps(f, data.action.shape[1]) for f in features])
         out = {}
         for s in stages_of(config, arm):
             cfg = arm_config(config, task, arm, s)
-            print(f"[train] {task} {arm} stage {s}: {cfg.steps} steps, seeds {cfg.seeds}")
-            result = ptrain.train_seeds(cfg, demos, features, arm_root(config, arm))
+            print(f"[train] {cfg.task} {arm} stage {s}: {cfg.steps} steps, seeds {cfg.seeds}")
+            result = ptrain.train_seeds(cfg, data, touch, arm_root(config, arm))
             out[f"stage{s}"] = {"steps": result.step, "trainable": result.trainable, "final": result.metrics}
         return {**out, "device": device()}
 
-    return stage(config.out / "train" / task / f"{arm}.json", run)
+    # The multi-task arm trains once, whichever task's job comes first.
+    return stage(config.out / "train" / (MULTITASK if is_multitask(arm) else task) / f"{arm}.json", run)
 
 
 def device() -> str:
@@ -362,8 +397,8 @@ def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDe
             profile = demos.manifest.get("profile", "dmtac")
             encoder = None if variant is None else TouchEncoder.load(encoder_run(config, variant), profile)
             last = arm_config(config, task, arm, stages_of(config, arm)[-1])
-            if last.clock not in (0, env.horizon):
-                raise ValueError(f"{arm} reads a clock of horizon {last.clock}; the {task} scene's horizon is {env.horizon}")
+            if 0 < last.clock < env.horizon:
+                raise ValueError(f"{arm} reads a clock of {last.clock} steps; the {task} scene runs {env.horizon}")
             per_seed, training_seeds = [], list(last.seeds)
             for s in training_seeds:
                 policy = runtime.load(ptrain.run_dir(arm_root(config, arm), last, s), encoder=encoder,

@@ -61,6 +61,9 @@ class PolicyTrainConfig:
     seeds: tuple[int, ...] = (0, 1, 2)
     stage: int = 1
     """3D-TLA: 1 (backbone frozen) or 2 (LoRA on the backbone, from stage 1); 1 for the others."""
+    from_stage1: bool = True
+    """3D-TLA stage 2: start from the finished stage-1 run of the same seed, or (False, the no-stage-1
+    ablation) from a fresh init, the language and backbone from MiniLM as stage 1 starts."""
     steps: int = 5_000
     batch_size: int = 64
     peak_lr: float = 1e-4
@@ -117,7 +120,9 @@ class PolicyTrainConfig:
     def model_config(self, touch_dim: int | None = None):
         """The network's config, touch switched by the method and its width taken from the features."""
         if self.family == "tla":
-            return self.tla if touch_dim is None else dataclasses.replace(self.tla, touch_dim=touch_dim)
+            # The clock is one more proprio column; DP and ACT take their input widths from the data.
+            tla = dataclasses.replace(self.tla, proprio_dim=self.tla.proprio_dim + 1) if self.clock else self.tla
+            return tla if touch_dim is None else dataclasses.replace(tla, touch_dim=touch_dim)
         return dataclasses.replace(self.dp if self.family == "dp" else self.act, use_touch=self.use_touch)
 
 
@@ -184,6 +189,16 @@ def instruction_tokens(text: str, config: TLAConfig, tokenizer=None) -> tuple[np
     return ids, mask
 
 
+def episode_instructions(demos: TaskDemos, config: TLAConfig, tokenizer=None) -> tuple[np.ndarray, np.ndarray]:
+    """The instruction tokens of ``demos``: (L,) ids and mask where every episode has one instruction
+    (one task), else (E, L), each episode's own (several tasks, ``data.merge_demos``)."""
+    texts = demos.instructions
+    if len(set(texts)) == 1:
+        return instruction_tokens(texts[0], config, tokenizer)
+    tokens = {text: instruction_tokens(text, config, tokenizer) for text in dict.fromkeys(texts)}
+    return tuple(np.stack([tokens[text][i] for text in texts]) for i in (0, 1))
+
+
 # ------------------------------------------------------------------------------ parameters
 
 
@@ -242,7 +257,8 @@ def _touch_dim(data: PolicyData) -> int | None:
 def _static(config: PolicyTrainConfig) -> PolicyTrainConfig:
     """``config`` with the fields that do not change the compiled programs normalised, so that runs
     differing only in them (other seeds, logging, checkpoints) share one compile."""
-    return dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), log_every=1, checkpoint_every=1, keep_checkpoints=1)
+    return dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), log_every=1, checkpoint_every=1, keep_checkpoints=1,
+                               from_stage1=True)
 
 
 def _jit(fun, **kwargs) -> dict:
@@ -269,10 +285,14 @@ _init_params = _jit(_init_params_one, static_argnums=(0, 1))
 def _init_trees(config: PolicyTrainConfig, data: PolicyData, out: Path) -> dict:
     """``{"params": (S, ...), ["lora": (S, ...)]}``, one init per seed."""
     if config.family == "tla" and config.stage == 2:
-        stage1 = [_stage1_params(config, out, s) for s in config.seeds]
+        if config.from_stage1:
+            start = [_stage1_params(config, out, s) for s in config.seeds]
+        else:
+            fresh = _init_trees(dataclasses.replace(config, stage=1), data, out)["params"]
+            start = [seed_slice(fresh, i) for i in range(len(config.seeds))]
         adapters = [lora.init(jax.random.fold_in(jax.random.PRNGKey(s), 2), p["transformer"]["backbone"], config.lora_rank)
-                    for s, p in zip(config.seeds, stage1)]
-        return {"params": stack(stage1), "lora": stack(adapters)}
+                    for s, p in zip(config.seeds, start)]
+        return {"params": stack(start), "lora": stack(adapters)}
     network = config.model_config(_touch_dim(data))
     # Init runs per seed, unbatched, so its keys need not be vmap-invariant: rbg compiles far faster.
     init_keys = [jax.random.key(s, impl="rbg") for s in config.seeds]
@@ -481,7 +501,7 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         if features is None or features.shape[:3] != (*demos.action.shape[:2], 2):
             raise ValueError(f"{config.method} needs touch features (E, T, 2, F) for actions {demos.action.shape}")
         touch = features
-    instruction = instruction_tokens(demos.instruction, config.tla, tokenizer) if config.family == "tla" else None
+    instruction = episode_instructions(demos, config.tla, tokenizer) if config.family == "tla" else None
     data = policy_data(demos, train_idx, normalizers, touch, instruction, config.clock)
     val_data = policy_data(demos, val_idx, normalizers, touch, instruction, config.clock) if len(val_idx) and config.val_batches else None
 
@@ -568,7 +588,7 @@ def load_policy(directory: str | Path, method: str | None = None) -> tuple[Any, 
 
 
 __all__ = [
-    "TLA_FROZEN", "PolicyTrainConfig", "preset", "optimizer_config", "run_dir", "make_model", "instruction_tokens", "stack",
+    "TLA_FROZEN", "PolicyTrainConfig", "preset", "optimizer_config", "run_dir", "make_model", "instruction_tokens", "episode_instructions", "stack",
     "seed_slice", "merged", "inference_params", "trainable_count", "loss_fn", "train_step", "check_finite", "TrainResult",
     "train_seeds", "load_policy",
 ]
