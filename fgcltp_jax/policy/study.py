@@ -461,12 +461,16 @@ def saved_results(config: PolicyStudyConfig, shifted: bool = False) -> dict[str,
 
 def write_report(config: PolicyStudyConfig) -> str:
     results = saved_results(config)
-    main = {t: {a: r for a, r in arms_.items() if not a.startswith("tla_")} for t, arms_ in results.items()}
+    main = {t: main_arms for t, arms_ in results.items() if (main_arms := {a: r for a, r in arms_.items() if not a.startswith("tla_")})}
     ablations = {t: {a: r for a, r in arms_.items() if a.startswith("tla") or a in ("blind",)} for t, arms_ in results.items()
                  if any(a.startswith("tla_") for a in arms_)}
+    # The seeds the evaluation files hold (a report-only run's config may not say them).
+    ranges = {tuple(r["eval_seeds"]) for arms_ in results.values() for r in arms_.values() if "eval_seeds" in r}
+    first, last = ranges.pop() if len(ranges) == 1 else (config.eval_seed, config.eval_seed + config.episodes - 1)
     text = ["# 3D-TLA and baselines: Table IV", "",
-            f"Held-out evaluation seeds {config.eval_seed}-{config.eval_seed + config.episodes - 1} for every arm; "
-            "cells: pooled success % [Wilson 95 %], then mean +- std over training seeds.", "", report.table_iv(main)]
+            f"Held-out evaluation seeds {first}-{last} for every arm; "
+            "cells: pooled success % [Wilson 95 %], then mean +- std over training seeds.", "",
+            report.table_iv(main) if main else "No main-table arm or reference row has been evaluated yet."]
     if ablations:
         text += ["", "## Ablations (ours; the paper has none)", "", ablation_table(ablations)]
     shifted = saved_results(config, shifted=True)
