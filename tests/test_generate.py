@@ -105,7 +105,8 @@ def test_ensure_generated_regenerates_its_own_stale_dataset(tmp_path):
     assert first.complete and gen.ensure_generated(config, root).root == first.root  # present: used as it is
     manifest = root / store.MANIFEST_NAME
     m = json.loads(manifest.read_text())
-    m["metadata"]["generator_version"] = gen.GENERATOR_VERSION - 1  # as if an older generator wrote it
+    m["metadata"]["generator_version"] = gen.GENERATOR_VERSION - 1  # as if an older generator wrote it,
+    del m["metadata"]["config"]["proxy_units"]  # before a field (here at its default) existed
     manifest.write_text(json.dumps(m))
     again = gen.ensure_generated(config, root)
     assert again.metadata["generator_version"] == gen.GENERATOR_VERSION

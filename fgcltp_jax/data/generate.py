@@ -430,11 +430,28 @@ def generate(config: GeneratorConfig, root: str | Path, *, progress=None) -> sto
     )
 
 
+def _same_fields(recorded, mine, defaults) -> bool:
+    """``recorded`` (a manifest's JSON) equals ``mine``, where a key ``recorded`` lacks counts as equal if
+    ``mine`` holds its default there (a field added since), nested configs alike."""
+    if not (isinstance(recorded, dict) and isinstance(mine, dict)):
+        return recorded == mine
+    if set(recorded) - set(mine):
+        return False  # a field since removed: another config
+    return all(_same_fields(recorded[k], v, defaults.get(k)) if k in recorded else v == defaults.get(k) for k, v in mine.items())
+
+
+def _written_for(recorded, config: GeneratorConfig) -> bool:
+    """Whether a manifest's generator config ``recorded`` is ``config``'s own, also when an older
+    generator wrote it before some of ``config``'s fields existed (they must hold their defaults)."""
+    mine = store.normalize_json(dataclasses.asdict(config))
+    return _same_fields(recorded, mine, store.normalize_json(dataclasses.asdict(GeneratorConfig())))
+
+
 def ensure_generated(config: GeneratorConfig, root: str | Path, *, progress=None) -> store.Dataset:
     """The dataset at ``root``, generated from ``config`` first where the folder holds none.
 
-    A folder that holds ``config``'s own dataset (the same generator config in its manifest) is
-    resumed if unfinished; if an older ``GENERATOR_VERSION`` wrote it, its samples follow old label
+    A folder that holds ``config``'s own dataset (the same generator config in its manifest, fields added
+    since it was written at their defaults) is resumed if unfinished; if an older ``GENERATOR_VERSION`` wrote it, its samples follow old label
     rules, so it is moved aside to ``ROOT.v<version>`` and generated again (a regenerable cache: the
     CPU preset's small dataset). Any other dataset there is used as it is if this code's version
     wrote it, and refused otherwise (``store.check_generator_version``'s error, which says how to
@@ -444,7 +461,7 @@ def ensure_generated(config: GeneratorConfig, root: str | Path, *, progress=None
         return generate(config, root, progress=progress)
     found = store.Dataset(root)
     meta = found.metadata if isinstance(found.metadata, dict) else {}
-    if meta.get("config") != store.normalize_json(dataclasses.asdict(config)):
+    if not _written_for(meta.get("config"), config):
         store.check_generator_version(found)
         return found
     version = meta.get("generator_version")
