@@ -199,7 +199,8 @@ def arm_encoder(arm: str) -> str | None:
 
 
 def is_multitask(arm: str) -> bool:
-    return arm == "tla_multitask"
+    """Whether ``arm`` is trained on every task of the study (the multi-task 3D-TLA)."""
+    return arm.startswith("tla_") and ABLATIONS.get(arm.removeprefix("tla_"), {}).get("multitask", False)
 
 
 def trained_tasks(config: PolicyStudyConfig, task: str, arm: str) -> tuple[str, ...]:
