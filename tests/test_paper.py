@@ -78,7 +78,10 @@ def test_every_stage_writes_its_tables_plots_and_results(paper):
     for name in REPORT_FILES:
         assert (report / name).exists(), name
     assert set(paper.results["variants"]) == {"fgcltp", "image2d"}
-    assert set(paper.results["variants"]["fgcltp"]) == {"probes", "regression", "zero_shot", "zero_shot_regression", "transfer", "seconds"}
+    evaluators = {"probes", "regression", "zero_shot", "zero_shot_regression", "transfer"}
+    assert set(paper.results["variants"]["fgcltp"]) == evaluators | {"timing", "seconds"}
+    timing = paper.results["variants"]["fgcltp"]["timing"]  # the stage part by part: its inputs, then each evaluator
+    assert set(timing) == evaluators | {"inputs"} and all(t >= 0 for t in timing.values())
     assert json.dumps(paper.returned, sort_keys=True) == json.dumps(paper.results, sort_keys=True)
     assert "Table III" in paper.printed and "decoded:" in paper.printed
     assert "compiled ahead in" in paper.printed  # image2d's programs, while fgcltp trained
@@ -249,9 +252,11 @@ def test_a_newly_selected_evaluator_is_added_to_a_finished_stage(paper, tmp_path
     config = dataclasses.replace(copy_of(paper, tmp_path, "data", "eval", "runs"), variants=("fgcltp",), evals=("probes", "regression"))
     stage = config.out / "eval" / "fgcltp.json"
     stored = json.loads(stage.read_text())
-    stage.write_text(json.dumps({k: v for k, v in stored.items() if k != "regression"}))
+    timing = {k: v for k, v in stored["timing"].items() if k != "regression"}
+    stage.write_text(json.dumps({**{k: v for k, v in stored.items() if k != "regression"}, "timing": timing}))
     results = study.run(config)
     assert "adding regression to" in capsys.readouterr().out
+    assert set(results["variants"]["fgcltp"]["timing"]) == set(timing) | {"regression"}  # the earlier parts kept
     assert json.dumps(results["variants"]["fgcltp"]["regression"]) == json.dumps(stored["regression"])
     assert json.dumps(results["variants"]["fgcltp"]["probes"]) == json.dumps(stored["probes"])
 

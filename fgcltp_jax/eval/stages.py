@@ -3,7 +3,8 @@ the frozen features of one trained run, computed once per (dataset, split) in a 
 
 * :func:`stage` ``(path, fn)``: ``fn()`` unless ``path`` exists; the result gains ``seconds``.
 * :func:`stage_of` ``(path, names, fn)``: a stage holding several evaluators' results under their
-  names; a reused file that lacks some of ``names`` gets them added (``fn(missing)``).
+  names; a reused file that lacks some of ``names`` gets them added (``fn(missing)``). Its ``timing``
+  (seconds by part, where ``fn`` gives them) gathers the parts of every call that filled it.
 * :func:`read_stage` ``(path)``: a stage's result, or a ValueError naming the torn file.
 * :class:`FeatureCache`: ``features(dataset, split)``, and ``inputs(needs)`` for an evaluator.
 * :class:`SeedFeatures`: the features of all seeds of a several-seed run from one pass, a cache a seed.
@@ -49,7 +50,8 @@ def stage_of(path: Path, names: Sequence[str], fn: Callable[[list[str]], dict]) 
     start = time.perf_counter()
     added = fn(missing)
     seconds = result.pop("seconds", 0.0) + time.perf_counter() - start
-    report.write_json({**result, **added, "seconds": round(seconds, 1)}, path)
+    timing = {**result.get("timing", {}), **added.get("timing", {})}
+    report.write_json({**result, **added, **({"timing": timing} if timing else {}), "seconds": round(seconds, 1)}, path)
     return json.loads(path.read_text())
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
@@ -244,9 +245,16 @@ def evaluate(config: PaperConfig, variant: str, features: dict[str, FeatureCache
             print(f"[evaluate] {name}")
 
             def run_some(names, evaluators=evaluators, cache=features[name]):
+                # Timed part by part: the inputs (features, model), then each evaluator on them.
                 chosen = [e for e in evaluators if e.name in names]
+                began = time.perf_counter()
                 inputs = cache.inputs(registry.Needs.union(e.needs for e in chosen), seed=config.seed)
-                return {e.name: e.run(inputs) for e in chosen}
+                timing, out = {"inputs": round(time.perf_counter() - began, 1)}, {}
+                for e in chosen:
+                    began = time.perf_counter()
+                    out[e.name] = e.run(inputs)
+                    timing[e.name] = round(time.perf_counter() - began, 1)
+                return {**out, "timing": timing}
 
             results["variants"][name] = stage_of(_path(config, name), [e.name for e in evaluators], run_some)
         else:
