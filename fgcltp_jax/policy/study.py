@@ -70,9 +70,9 @@ class Observations:
     """What every policy observes beyond the paper's inputs (the same for every method)."""
 
     clock: bool = False
-    """Give every method the episode clock ``t / horizon`` as one more proprio input (the issue's remedy
-    should rollouts stall in the expert's state-ambiguous dwells). Off by default, as the paper; a study
-    with it goes into its own ``--out`` (``OUT/study.json`` refuses a mix)."""
+    """Give every method the episode clock ``t / horizon`` as one more proprio input, for rollouts that
+    stall in the expert's state-ambiguous dwells. Off by default, as the paper; a study with it goes into
+    its own ``--out`` (``OUT/study.json`` refuses a mix)."""
 
 
 @dataclasses.dataclass(frozen=True)
