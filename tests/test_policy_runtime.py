@@ -185,6 +185,7 @@ def test_a_policy_refuses_a_missing_encoder_or_one_of_another_width(env, encoder
         runtime.make_policy(config, policy.params, norms, wide)
 
 
+@pytest.mark.slow  # a demo collection and a rollout compile; the pre-flight probe runs once, before a gpu-full study
 def test_the_probe_rebuilds_each_demonstration_s_privileged_draw_from_its_seed(env, tmp_path):
     from fgcltp_jax.envs import demos as demo_files
     from fgcltp_jax.envs import experts
