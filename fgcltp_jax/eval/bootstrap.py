@@ -34,12 +34,8 @@ def touch_counts(correct, touch) -> dict[str, list[int]]:
     """``{"touch": ids, "correct": ..., "count": ...}``: per test touch (sorted ids) the number of its
     scored frames that are right and the number scored, from per-frame ``correct`` (N,) bools and
     ``touch`` (N,) ids of the scored frames."""
-    correct, touch = np.asarray(correct, bool).reshape(-1), np.asarray(touch).reshape(-1)
-    if correct.shape != touch.shape:
-        raise ValueError(f"touch_counts: correct {correct.shape} and touch {touch.shape} differ in length")
-    ids, inverse = np.unique(touch, return_inverse=True)
-    return {"touch": ids.astype(np.int64).tolist(), "correct": np.bincount(inverse, weights=correct, minlength=len(ids)).astype(np.int64).tolist(),
-            "count": np.bincount(inverse, minlength=len(ids)).astype(np.int64).tolist()}
+    sums = touch_sums(touch, correct=np.asarray(correct, bool))
+    return {"touch": sums["touch"], "correct": [round(x) for x in sums["correct"]], "count": sums["count"]}
 
 
 def touch_sums(touch, **values) -> dict[str, list]:
