@@ -199,6 +199,11 @@ def test_merged_tasks_keep_each_episode_its_steps_and_its_instruction(demos, tmp
     assert np.isfinite(np.asarray(actions)).all()  # no chunk reaches the padding
     with pytest.raises(ValueError, match="different tasks"):
         pdata.merge_demos([demos, demos])
+    lean = pdata.merge_demos([demos, pdata.load_task_demos(other)], markers=False)
+    assert lean.markers is None
+    np.testing.assert_array_equal(lean.action, merged.action)
+    with pytest.raises(ValueError, match="merged without their markers"):
+        tactile.TouchCache(tmp_path / "cache").get(tmp_path, lean)
 
 
 def test_stored_depth_goes_through_the_vision_preprocessing_unchanged():

@@ -46,7 +46,7 @@ class TaskDemos:
 
     root: Path
     manifest: dict
-    markers: np.ndarray  # (E, T, 2, N, 3) float16 mm
+    markers: np.ndarray | None  # (E, T, 2, N, 3) float16 mm; None: not kept (``merge_demos(markers=False)``)
     image: np.ndarray  # (E, T, H, W) uint8 depth
     proprio: np.ndarray  # (E, T, P) float32
     action: np.ndarray  # (E, T, A) float32
@@ -99,9 +99,11 @@ def pad_steps(x: np.ndarray, horizon: int) -> np.ndarray:
     return np.pad(x, [(0, 0), (0, horizon - x.shape[1])] + [(0, 0)] * (x.ndim - 2))
 
 
-def merge_demos(parts: Sequence[TaskDemos]) -> TaskDemos:
+def merge_demos(parts: Sequence[TaskDemos], markers: bool = True) -> TaskDemos:
     """Several tasks' demonstrations as one set, task ``multitask``: episodes concatenated, each padded
-    to the longest horizon and keeping its own task's instruction (``instructions``) and seed."""
+    to the longest horizon and keeping its own task's instruction (``instructions``) and seed.
+    ``markers=False`` leaves the pad markers out (None), for training on touch features computed per task:
+    a copy of every marker frame is the largest array of the set and training never reads it."""
     if len({p.task for p in parts}) != len(parts) or len(parts) < 2:
         raise ValueError(f"merge the demonstrations of two or more different tasks, got {[p.task for p in parts]}")
     horizon = max(p.action.shape[1] for p in parts)
@@ -111,8 +113,8 @@ def merge_demos(parts: Sequence[TaskDemos]) -> TaskDemos:
         "instruction": None, "instructions": [text for p in parts for text in p.instructions],
         "seeds": [int(s) for p in parts for s in p.seeds],
     }
-    return TaskDemos(parts[0].root.parent / MULTITASK, manifest, cat("markers"), cat("image"), cat("proprio"), cat("action"),
-                     np.concatenate([p.length for p in parts]))
+    return TaskDemos(parts[0].root.parent / MULTITASK, manifest, cat("markers") if markers else None, cat("image"), cat("proprio"),
+                     cat("action"), np.concatenate([p.length for p in parts]))
 
 
 def split_episodes(seeds, train=TRAIN_SEEDS, val=VAL_SEEDS) -> tuple[np.ndarray, np.ndarray]:

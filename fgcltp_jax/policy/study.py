@@ -343,7 +343,7 @@ def train_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDemos
         features = [touch_of(config, arm_encoder(arm), p) for p in parts]
         data, touch = parts[0], features[0]
         if len(parts) > 1:
-            data = merge_demos(parts)
+            data = merge_demos(parts, markers=False)
             touch = None if touch is None else np.concatenate([pad_steps(f, data.action.shape[1]) for f in features])
         out = {}
         for s in stages_of(config, arm):

@@ -138,6 +138,9 @@ class TouchCache:
 
     def get(self, encoder_workdir: str | Path, demos) -> np.ndarray:
         """(E, T, 2, F) float32 of a ``data.TaskDemos``: read from the cache, else computed and written atomically."""
+        if demos.markers is None:
+            raise ValueError(f"the demonstrations of {demos.task!r} were merged without their markers: compute touch "
+                             "features per task, before merge_demos(..., markers=False)")
         path = self.path(encoder_workdir, demos)
         if path.exists():
             features = np.load(path)
