@@ -12,6 +12,7 @@ import pytest
 from scipy import stats
 
 from fgcltp_jax.policy import report, study
+from fgcltp_jax.policy import train as ptrain
 from fgcltp_jax.policy.probe import cross_validated
 
 
@@ -30,7 +31,8 @@ def test_shards_partition_the_jobs_and_put_the_expert_rows_first():
 @pytest.mark.parametrize("bad, match", [({"shard": "3/2"}, "K must be"), ({"shard": "two"}, "K/N"),
                                         ({"methods": ("pi0",)}, "unknown method"), ({"ablations": ("x",)}, "unknown ablation"),
                                         ({"tasks": ("juggle",)}, "unknown task"), ({"episodes": 0}, "positive"),
-                                        ({"references": ("oracle",)}, "unknown reference")])
+                                        ({"references": ("oracle",)}, "unknown reference"),
+                                        ({"checkpoint_every": 0}, "checkpoint_every")])
 def test_bad_study_settings_are_refused(bad, match):
     with pytest.raises(ValueError, match=match):
         study.PolicyStudyConfig(**bad)
@@ -63,6 +65,9 @@ def test_each_arm_gets_its_method_touch_encoder_and_seeds():
     assert study.arm_config(gpu, "insert_tube", "tla_no_stage1", 2).steps == 25_000
     dp = study.arm_config(study.POLICY_PRESETS["gpu-full"], "wipe_board", "dp_t")
     assert (dp.steps, dp.ema, dp.use_touch, dp.dp.down_dims) == (50_000, True, True, (256, 512, 1024))
+    # A full DP seed's state is about 1 GB: gpu-full saves every arm every 5,000 steps; elsewhere each method's own.
+    assert dp.checkpoint_every == 5_000 and study.arm_config(gpu, "insert_tube", "tla", 2).checkpoint_every == 5_000
+    assert study.arm_config(config, "insert_tube", "act").checkpoint_every == ptrain.preset("act", size="cpu-small").checkpoint_every
 
 
 def test_mcnemar_matches_the_exact_binomial_test():

@@ -115,6 +115,10 @@ class PolicyStudyConfig:
     shard: str = "1/1"
     report_only: bool = False
     compilation_cache: bool = True
+    checkpoint_every: int | None = None
+    """Steps between the checkpoints of every arm (None: each method's own, 1,000 at full size). A full DP
+    seed's train state (weights, EMA, Adam) is about 1 GB: saved every 1,000 steps, its writes outlast the
+    steps between them on a GPU."""
     trajectories: int = 0
     """Draw this many evaluation worlds of 3D-TLA (seed 0), the expert and the blind expert on the first task."""
     obs: Observations = Observations()
@@ -143,6 +147,8 @@ class PolicyStudyConfig:
         shard_index, shard_count = parse_shard(self.shard)
         if not 1 <= shard_index <= shard_count:
             raise ValueError(f"shard {self.shard!r}: K must be in 1..N")
+        if self.checkpoint_every is not None and self.checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be positive (or None: each method's own), got {self.checkpoint_every}")
 
 
 POLICY_PRESETS = {
@@ -150,7 +156,7 @@ POLICY_PRESETS = {
     "gpu-full": PolicyStudyConfig(
         out=Path("outputs/policy/gpu-full"), ablations=tuple(ABLATIONS), seeds=(0, 1, 2), ablation_seeds=(0, 1, 2),
         episodes=1024, demos=166, demo_batch=166, networks="full", tla_steps=(5_000, 20_000), tla_batch=64,
-        dp_steps=50_000, act_steps=40_000, paper="gpu-full",
+        dp_steps=50_000, act_steps=40_000, paper="gpu-full", checkpoint_every=5_000,
     ),
     # The README's main command: a tiny 3D-TLA on a few insert_tube demonstrations against the blind expert
     # (no probe, no expert row: the whole command stays short on a 2-core CPU).
@@ -235,6 +241,8 @@ def arm_config(config: PolicyStudyConfig, task: str, arm: str, stage: int = 1) -
     else:
         size = "full" if config.networks == "full" else "cpu-small"
         changes["steps"] = config.dp_steps if method.startswith("dp") else config.act_steps
+    if config.checkpoint_every is not None:
+        changes["checkpoint_every"] = config.checkpoint_every
     return ptrain.preset(method, stage, size, **changes)
 
 
