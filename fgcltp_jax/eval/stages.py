@@ -21,7 +21,7 @@ from fgcltp_jax.eval import Inputs, Needs, report
 from fgcltp_jax.eval import features as feats
 from fgcltp_jax.train import restore
 from fgcltp_jax.train.loop import PretrainConfig, seed_configs
-from fgcltp_jax.train.seeds import stack
+from fgcltp_jax.train.seeds import stack, take
 
 
 def stage(path: Path, fn: Callable[[], dict]) -> dict:
@@ -97,7 +97,12 @@ class FeatureCache:
     @property
     def trained(self):
         if self._trained is None:
-            self._trained = restore(self.run.workdir)[:2]
+            if self._shared is not None:  # its run's weights, restored once for every seed
+                group, k = self._shared
+                model, params = group.trained
+                self._trained = model, take(params, k)
+            else:
+                self._trained = restore(self.run.workdir)[:2]
         return self._trained
 
     def loader(self, dataset: str, split: str):
@@ -129,11 +134,13 @@ class SeedFeatures:
     with all seeds' towers (``features.extract(..., seeds=True)``); ``caches()`` gives one
     ``FeatureCache`` a seed that reads them."""
 
-    def __init__(self, run: PretrainConfig, data: dict[str, Path], batch_size: int, *, batches: feats.EvalBatches | None = None):
+    def __init__(self, run: PretrainConfig, data: dict[str, Path], batch_size: int, *, batches: feats.EvalBatches | None = None,
+                 trained: tuple | None = None):
         self.runs = seed_configs(run)
         self.data, self.batch_size = data, batch_size
         self._batches = batches or feats.EvalBatches(keep=False)
-        self._trained = None
+        # ``(model, params stacked over seeds)`` given rather than restored: a benchmark's untrained towers.
+        self._trained = trained
         self._done: dict[tuple[str, str], dict] = {}
 
     def caches(self) -> list[FeatureCache]:

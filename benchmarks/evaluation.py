@@ -1,0 +1,104 @@
+"""Evaluation of one variant's seeds, as the paper study runs it: the features of every seed from one pass
+over each split, then each evaluator on each seed's row.
+
+    python -m benchmarks.evaluation [--quick] [--preset gpu-full] [--variant fgcltp] [--seeds 5] [--out DIR] [--evals ...]
+
+The datasets are the preset's three (``OUT/data``, generated first when missing and not timed; ``--quick``:
+the ``cpu-small`` towers on 512 source and 256 target frames). The towers are each seed's untrained init
+(``train.loop.build``, the text tower from MiniLM as a run starts): an evaluation's cost does not depend on
+the weights, and restoring them is left out. Figures: seconds for each split's features of all seeds, for each
+evaluator over all seeds (its first seed apart: that one compiles), and for the whole evaluation. Target
+(``gpu-full``, 5 seeds, one H100): the whole evaluation in <= 60 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+from benchmarks.common import report
+from fgcltp_jax.eval import Needs
+from fgcltp_jax.eval import features as feats
+from fgcltp_jax.eval import study
+from fgcltp_jax.eval.stages import SeedFeatures
+from fgcltp_jax.train.loop import build, loader_for, seed_configs
+from fgcltp_jax.train.seeds import stack
+
+TARGET_S = 60.0
+
+
+def paper_config(preset: str, quick: bool, seeds: int, out: Path, evals: tuple[str, ...] | None) -> study.PaperConfig:
+    config = study.PAPER_PRESETS[preset]
+    changes = {"out": out, "seeds": seeds, "evals": evals or config.evals}
+    if quick:
+        changes.update(source_samples=512, target_samples=256)
+    return dataclasses.replace(config, **changes)
+
+
+def untrained(run, seeds: int):
+    """``(model, params stacked over seeds)``: every seed's init as its run's first step sees it."""
+    loader = loader_for(dataclasses.replace(seed_configs(run)[0], batch_size=2, loader_workers=0), "test")
+    try:
+        sample = next(iter(loader.epoch(0)))
+    finally:
+        loader.close()
+    model, _, state = build(run, sample)
+    params = state.params if seeds > 1 else stack([state.params])
+    return model, jax.block_until_ready(params)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="cpu-small towers, small datasets (a CPU check of the harness)")
+    parser.add_argument("--preset", default=None, choices=sorted(study.PAPER_PRESETS), help="default: gpu-full, or cpu-small with --quick")
+    parser.add_argument("--variant", default="fgcltp")
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--out", type=Path, default=None, help="where the datasets are (or go); default: a temporary folder")
+    parser.add_argument("--evals", nargs="+", default=None, help="default: the preset's")
+    args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error(f"--seeds must be positive, got {args.seeds}")
+    preset = args.preset or ("cpu-small" if args.quick else "gpu-full")
+    with tempfile.TemporaryDirectory() as tmp:
+        config = paper_config(preset, args.quick, args.seeds, args.out or Path(tmp), tuple(args.evals) if args.evals else None)
+        data = study.datasets(config)
+        run = study.run_config(config, args.variant, data["gelstereo2"])
+        model, params = untrained(run, args.seeds)
+        group = SeedFeatures(run, data, config.eval_batch, trained=(model, params))
+        caches = dict(zip(study.rows(config, args.variant), group.caches()))
+        plan = [(row, evaluators) for row, evaluators in study.stages(config, args.variant) if row in caches]
+        plan += [(study.rows(config, args.variant)[0], evaluators) for row, evaluators in study.stages(config, args.variant)
+                 if row not in caches]  # an evaluator of this variant's encoder alone: on its first seed
+
+        rows, figures, began = [], {}, time.perf_counter()
+        for dataset, split in Needs.union(e.needs for _, es in plan for e in es).features:
+            t = time.perf_counter()
+            group(dataset, split)
+            seconds = time.perf_counter() - t
+            rows.append([f"features {dataset}/{split}", "all", f"{seconds:.1f}"])
+            figures[f"features_{dataset}_{split}_s"] = round(seconds, 2)
+        spent: dict[str, list[float]] = {}
+        for row, evaluators in plan:
+            for e in evaluators:
+                t = time.perf_counter()
+                e.run(caches[row].inputs(e.needs, seed=config.seed))
+                spent.setdefault(e.name, []).append(time.perf_counter() - t)
+        for name, seconds in spent.items():
+            rows.append([name, len(seconds), f"{sum(seconds):.1f} (first {seconds[0]:.1f})"])
+            figures[f"{name}_s"], figures[f"{name}_first_s"] = round(sum(seconds), 2), round(seconds[0], 2)
+        whole = time.perf_counter() - began
+        rows.append(["whole evaluation", args.seeds, f"{whole:.1f}"])
+    samples = {"source_samples": config.source_samples, "target_samples": config.target_samples}
+    figures = {"preset": preset, "variant": args.variant, "seeds": args.seeds, **samples, **figures,
+               "whole_s": round(whole, 2), "target_whole_s": TARGET_S}
+    report("evaluation", ["part", "seeds", "seconds"], rows, figures)
+    return figures
+
+
+if __name__ == "__main__":
+    main()
