@@ -1,6 +1,6 @@
 """Speed of the policies: training steps, the touch-feature cache, batched MJX evaluation, one 3D-TLA chunk.
 
-    python -m benchmarks.policy [--quick] [--methods tla dp act] [--batch-worlds 1024] [--bf16-note]
+    python -m benchmarks.policy [--quick] [--methods tla dp act] [--batch-worlds 1024] [--no-eval] [--random-text]
 
 Full-size networks (3D-TLA on MiniLM's size with its weights, DP's UNet1D (256, 512, 1024), ACT's
 d 512) with random weights elsewhere, on synthetic demonstrations of the stored shapes (16 x 16 depth,
@@ -8,7 +8,8 @@ d 512) with random weights elsewhere, on synthetic demonstrations of the stored 
 
 * train steps/s: one seed, the method's batch (3D-TLA and DP 64, ACT 8), touch features cached,
   timed between two step counts of the same compiled program (compilation excluded);
-* touch-feature cache: clouds/s of the frozen base FG-CLTP point tower over pad markers;
+* touch-feature cache: clouds/s of the frozen FG-CLTP point tower over pad markers, as the study caches them
+  (the ``gpu-full`` encoder's config: base, bf16, xyz alone; ``tactile.CACHE_BATCH`` clouds a call);
 * evaluation: insert_tube episodes/s at B worlds, the policy in the rollout's scan (full horizon,
   done worlds included), second call of one compiled program;
 * 3D-TLA chunk at B = 1: the prefix once and 10 Euler steps of the suffix, KV cached, in ms.
@@ -32,7 +33,8 @@ import numpy as np
 
 from benchmarks.common import report, time_call
 from fgcltp_jax.envs import evaluate, make
-from fgcltp_jax.models.fgcltp import FGCLTP, ModelConfig
+from fgcltp_jax.eval.study import PAPER_PRESETS
+from fgcltp_jax.models.fgcltp import FGCLTP
 from fgcltp_jax.policy import runtime
 from fgcltp_jax.policy import train as ptrain
 from fgcltp_jax.policy.data import NORMALIZER_KIND, TaskDemos, fit_normalizers
@@ -56,8 +58,11 @@ def synthetic_demos(episodes: int, horizon: int, seed: int = 0) -> TaskDemos:
 
 
 def base_encoder(quick: bool) -> TouchEncoder:
-    config = ModelConfig(variant="fgcltp", point_preset="tiny" if quick else "base", displacement_channels=True)
-    params = jax.jit(lambda k: FGCLTP(config).init(k, {"points": jnp.zeros((1, 529, 6))}, method=FGCLTP.encode))(
+    """The fgcltp point tower as the study's encoder runs it (``gpu-full``: base, bf16, xyz alone), random weights."""
+    paper = PAPER_PRESETS["cpu-small" if quick else "gpu-full"]
+    config = dataclasses.replace(paper.pretrain.model, variant="fgcltp", displacement_channels=paper.displacement_channels)
+    channels = 6 if config.displacement_channels else 3
+    params = jax.jit(lambda k: FGCLTP(config).init(k, {"points": jnp.zeros((1, 529, channels))}, method=FGCLTP.encode))(
         jax.random.PRNGKey(0))["params"]
     return TouchEncoder.from_params(params, config)
 
@@ -74,6 +79,8 @@ def method_config(method: str, quick: bool, random_text: bool) -> ptrain.PolicyT
     config = ptrain.preset(method, size="cpu-small" if quick else "full", seeds=(0,), checkpoint_every=10**9, log_every=10**9)
     if method == "tla" and not quick:
         config = dataclasses.replace(config, pretrained_text=not random_text)
+    if method == "tla" and quick:  # the tiny network keeps the issue's chunking (H = 16, E = 8), as the study's
+        config = dataclasses.replace(config, tla=dataclasses.replace(config.tla, horizon=16))
     return config
 
 
@@ -121,9 +128,9 @@ def main(argv: list[str] | None = None) -> dict:
     rows, figures = [], {}
 
     clouds = demos.markers[: 2 if quick else 16]  # (E, T, 2, N, 3)
-    touch_features(encoder, clouds[:, :4], batch=64 if quick else 2048)  # compile
+    touch_features(encoder, clouds[:, :4])  # compile; the batch the study's cache uses
     start = time.perf_counter()
-    touch_features(encoder, clouds, batch=64 if quick else 2048)
+    touch_features(encoder, clouds)
     figures["touch_clouds_per_s"] = round(2 * clouds.shape[0] * clouds.shape[1] / (time.perf_counter() - start), 1)
     rows.append(["touch-feature cache", "clouds/s", figures["touch_clouds_per_s"], TARGETS["touch_clouds"]])
 

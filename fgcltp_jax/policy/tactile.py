@@ -25,6 +25,8 @@ from fgcltp_jax.models.fgcltp import FGCLTP, ModelConfig
 from fgcltp_jax.sensor.profiles import get_profile
 
 NUM_PADS = 2
+CACHE_BATCH = 512
+"""Clouds per encoder call when a demo folder's features are cached."""
 
 
 def rest_lattice(profile: str = "dmtac") -> np.ndarray:
@@ -94,7 +96,7 @@ def _encode(encoder: TouchEncoder, markers: jax.Array) -> jax.Array:
     return encoder(markers)
 
 
-def touch_features(encoder: TouchEncoder | str | Path, markers: np.ndarray, batch: int = 512, profile: str = "dmtac") -> np.ndarray:
+def touch_features(encoder: TouchEncoder | str | Path, markers: np.ndarray, batch: int = CACHE_BATCH, profile: str = "dmtac") -> np.ndarray:
     """Frozen features (..., 2, F) float32 of pad markers (..., 2, N, 3) mm, e.g. (E, T, 2, F), in
     batches of ``batch`` clouds; ``encoder`` is a :class:`TouchEncoder` or a pretraining run's folder."""
     if not isinstance(encoder, TouchEncoder):
@@ -126,7 +128,7 @@ def encoder_stamp(encoder_workdir: str | Path) -> dict:
 class TouchCache:
     """Touch features on disk, one ``.npy`` per (encoder run at its latest step, demo folder)."""
 
-    def __init__(self, directory: str | Path, batch: int = 512):
+    def __init__(self, directory: str | Path, batch: int = CACHE_BATCH):
         self.directory = Path(directory)
         self.batch = batch  # pad clouds per encoder call
 
@@ -154,4 +156,4 @@ class TouchCache:
         return features
 
 
-__all__ = ["NUM_PADS", "rest_lattice", "TouchEncoder", "touch_features", "encoder_stamp", "TouchCache"]
+__all__ = ["NUM_PADS", "CACHE_BATCH", "rest_lattice", "TouchEncoder", "touch_features", "encoder_stamp", "TouchCache"]
