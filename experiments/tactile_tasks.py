@@ -42,7 +42,9 @@ def run(args: TaskEvalArgs) -> dict:
     for name in args.tasks:
         env = make(name)
         expert = experts.expert_for(env.task)
-        policies = {"expert": expert, "blind to the grasp": experts.Blind(expert)}
+        # The expert as a blind expert that sees the whole offset: both rows run one compiled rollout.
+        policies = {"expert": experts.Blind(expert, seen=jnp.ones((), jnp.float32)), "blind to the grasp": experts.Blind(expert)}
+        record = jax.jit(lambda k, p: evaluate.rollout(env, p, k, record=True))
         summary[name] = {}
         paths = {}
         for label, policy in policies.items():
@@ -51,7 +53,7 @@ def run(args: TaskEvalArgs) -> dict:
             lo, hi = ev.interval
             print(f"{name:12s} {label:20s} success {ev.success_rate:6.1%}  95% CI [{lo:.2f}, {hi:.2f}]  unstable {len(ev.unstable_seeds)}")
             keys = jax.vmap(jax.random.key)(jnp.arange(args.plot_worlds, dtype=jnp.uint32))
-            states, trace = jax.jit(lambda k, p=policy: evaluate.rollout(env, p, k, record=True))(keys)
+            states, trace = record(keys, policy)
             paths[label] = (np.asarray(trace["obs"]["proprio"][..., :3]), np.asarray(trace["active"]))
             if args.video and label == "expert":
                 params = jax.tree.map(lambda x: np.asarray(x[0]), states.params)

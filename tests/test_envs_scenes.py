@@ -68,6 +68,13 @@ def test_insert_expert_succeeds_and_needs_the_in_hand_offset(insert_env):
     assert ev.unstable_seeds == []
     blind = evaluate.evaluate(insert_env, experts.Blind(expert), seeds, horizon=110)
     assert blind.success_rate < ev.success_rate, blind.summary()
+    # Seeing the whole offset, the blind expert acts as the expert (the study's expert row, which so
+    # shares the blind row's compiled rollout).
+    seeing = evaluate.evaluate(insert_env, experts.Blind(expert, seen=jnp.ones(())), seeds, horizon=110)
+    np.testing.assert_array_equal(seeing.success, ev.success)
+    np.testing.assert_array_equal(seeing.steps, ev.steps)
+    for name, values in ev.metrics.items():
+        np.testing.assert_array_equal(seeing.metrics[name], values)
     lo, hi = ev.interval
     assert lo <= ev.success_rate <= hi
 

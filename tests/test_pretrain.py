@@ -315,6 +315,32 @@ def test_numeric_rows_freeze_where_no_caption_holds_a_token(dataset, tmp_path):
         np.testing.assert_allclose(after["frozen"][k], value, rtol=1e-5, atol=1e-6, err_msg=k)
 
 
+def test_compiled_programs_are_dropped_only_when_the_process_maps_too_many_regions(monkeypatch):
+    from fgcltp_jax.train import compilation_cache
+
+    traces = []
+
+    @jax.jit
+    def double(x):
+        traces.append(1)  # runs once a compile
+        return 2 * x
+
+    double(jnp.ones(3))
+    monkeypatch.setattr(compilation_cache, "mapped_regions", lambda: (100, 1000))
+    assert not compilation_cache.release_programs(above=0.5)
+    double(jnp.ones(3))
+    assert len(traces) == 1
+    monkeypatch.setattr(compilation_cache, "mapped_regions", lambda: (600, 1000))
+    assert compilation_cache.release_programs(above=0.5)
+    double(jnp.ones(3))
+    assert len(traces) == 2
+    monkeypatch.setattr(compilation_cache, "mapped_regions", lambda: None)  # off Linux: never
+    assert not compilation_cache.release_programs(above=0.0)
+    monkeypatch.undo()
+    regions = compilation_cache.mapped_regions()
+    assert regions is None or 0 < regions[0] < regions[1]
+
+
 def test_compile_ahead_leaves_the_run_a_cache_read(dataset, tmp_path):
     """``compile_ahead`` writes the init and the train step to the persistent cache exactly as ``train``
     compiles them: the run that follows writes no new step or init program."""

@@ -14,6 +14,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from fgcltp_jax.envs import rotations
 from fgcltp_jax.envs.base import State
@@ -178,15 +179,21 @@ def expert_for(task):
     raise ValueError(f"no expert for task {type(task).__name__}")
 
 
-@dataclasses.dataclass(frozen=True)
+@struct.dataclass
 class Blind:
     """An expert that believes the object sits in the hand with no offset: what a policy that cannot
-    sense the grasp would do. The gap between it and the expert is what touch is worth here."""
+    sense the grasp would do. The gap between it and the expert is what touch is worth here.
 
-    expert: object
+    It acts on ``seen`` times the true offset: 0, the default, is the grasp-blind expert, 1 the expert
+    itself. ``seen`` is an input of the rollout, not a constant of it, so both reference rows of a task
+    run one compiled program."""
+
+    expert: object = struct.field(pytree_node=False)
+    seen: jax.Array = struct.field(default_factory=lambda: jnp.zeros((), jnp.float32))
 
     def _hide(self, state: State) -> State:
-        return state.replace(params={**state.params, "offset": jnp.zeros_like(state.params["offset"])})
+        offset = state.params["offset"]
+        return state.replace(params={**state.params, "offset": offset * jnp.asarray(self.seen, offset.dtype)})
 
     def init(self, state: State):
         return self.expert.init(self._hide(state))

@@ -354,6 +354,8 @@ def run(config: PaperConfig) -> dict:
             features = row_features(config, variant, data, batches)
             evaluate(config, variant, features, results)
             del features  # a variant's features are not kept past its stages
+            if all(f.done() for f in ahead.values()):  # never while a compile runs ahead
+                compilation_cache.release_programs()  # a study's compiled programs would outgrow the process
     text, results = write_report(config, results)
     print(text)
     if "fgcltp" in config.variants:

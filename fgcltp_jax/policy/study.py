@@ -29,6 +29,7 @@ import json
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from fgcltp_jax.envs import TASKS, demos as demo_files, evaluate, experts, make, render
@@ -396,7 +397,9 @@ def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDe
         want_paths = config.trajectories > 0 and task == config.tasks[0] and not shifted
         if arm in ("expert", "blind"):
             expert = experts.expert_for(env.task)
-            ev = evaluate.evaluate(env, expert if arm == "expert" else experts.Blind(expert), seeds, paths=want_paths)
+            # The expert as a blind expert that sees the whole offset: both rows run one compiled rollout.
+            believer = experts.Blind(expert, seen=jnp.asarray(float(arm == "expert"), jnp.float32))
+            ev = evaluate.evaluate(env, believer, seeds, paths=want_paths)
             per_seed = [_episode_record(ev)]
             training_seeds = [0]
             if want_paths:
@@ -563,6 +566,7 @@ def run(config: PolicyStudyConfig) -> str:
         evaluate_stage(config, task, arm, demos.get(task))
         if config.shift:
             evaluate_stage(config, task, arm, demos.get(task), shifted=True)
+        compilation_cache.release_programs()  # a study's compiled programs would outgrow the process
     if config.trajectories:
         path = trajectory_plot(config)
         if path is not None:

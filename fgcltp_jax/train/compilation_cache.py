@@ -32,3 +32,28 @@ def active() -> Path | None:
     """The folder JAX's persistent cache writes to in this process, or None where it is off."""
     folder = jax.config.jax_compilation_cache_dir
     return Path(folder) if folder else None
+
+
+
+def mapped_regions() -> tuple[int, int] | None:
+    """(memory regions this process maps, the most Linux allows it), or None off Linux."""
+    try:
+        with open("/proc/self/maps") as maps:
+            used = sum(1 for _ in maps)
+        return used, int(Path("/proc/sys/vm/max_map_count").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def release_programs(above: float = 0.5) -> bool:
+    """Drop every compiled program this process holds (``jax.clear_caches``) once it maps more than
+    ``above`` of the memory regions Linux allows a process; returns whether it did. Called between the
+    independent jobs of a long study: on the CPU one compiled MJX rollout maps about 3,000 regions, one
+    variant's evaluation about as many, and the limit is usually 65,530, past which compiling aborts the
+    process ("LLVM ERROR: Unable to allocate section memory"). A program needed again is compiled again,
+    or read back from the persistent cache where it is on."""
+    regions = mapped_regions()
+    if regions is None or regions[0] <= above * regions[1]:
+        return False
+    jax.clear_caches()
+    return True
