@@ -23,7 +23,6 @@ import jax
 
 from benchmarks.common import report
 from fgcltp_jax.eval import Needs
-from fgcltp_jax.eval import features as feats
 from fgcltp_jax.eval import study
 from fgcltp_jax.eval.stages import SeedFeatures
 from fgcltp_jax.train.loop import build, loader_for, seed_configs
