@@ -6,8 +6,9 @@ over each split, then each evaluator on each seed's row.
 The datasets are the preset's three (``OUT/data``, generated first when missing and not timed; ``--quick``:
 the ``cpu-small`` towers on 512 source and 256 target frames). The towers are each seed's untrained init
 (``train.loop.build``, the text tower from MiniLM as a run starts): an evaluation's cost does not depend on
-the weights, and restoring them is left out. Figures: seconds for each split's features of all seeds, for each
-evaluator over all seeds (its first seed apart: that one compiles), and for the whole evaluation. Target
+the weights, and restoring them is left out. Figures, from the study's own evaluation and its timing: seconds for
+the inputs (the first seed's: every seed's features from one pass over each split), for each evaluator over all
+seeds (its first seed apart: that one compiles), and for the whole evaluation. Target
 (``gpu-full``, 5 seeds, one H100): the whole evaluation in <= 60 s.
 """
 
@@ -22,7 +23,6 @@ from pathlib import Path
 import jax
 
 from benchmarks.common import report
-from fgcltp_jax.eval import Needs
 from fgcltp_jax.eval import study
 from fgcltp_jax.eval.stages import SeedFeatures
 from fgcltp_jax.train.loop import build, loader_for, seed_configs
@@ -66,32 +66,22 @@ def main(argv: list[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         config = paper_config(preset, args.quick, args.seeds, args.out or Path(tmp), tuple(args.evals) if args.evals else None)
         data = study.datasets(config)
+        # The evaluation's files go to a folder of their own, never into a study's eval/.
+        config = dataclasses.replace(config, out=Path(tmp) / "evaluation")
         run = study.run_config(config, args.variant, data["gelstereo2"])
-        model, params = untrained(run, args.seeds)
-        group = SeedFeatures(run, data, config.eval_batch, trained=(model, params))
-        caches = dict(zip(study.rows(config, args.variant), group.caches()))
-        plan = [(row, evaluators) for row, evaluators in study.stages(config, args.variant) if row in caches]
-        plan += [(study.rows(config, args.variant)[0], evaluators) for row, evaluators in study.stages(config, args.variant)
-                 if row not in caches]  # an evaluator of this variant's encoder alone: on its first seed
-
-        rows, figures, began = [], {}, time.perf_counter()
-        for dataset, split in Needs.union(e.needs for _, es in plan for e in es).features:
-            t = time.perf_counter()
-            group(dataset, split)
-            seconds = time.perf_counter() - t
-            rows.append([f"features {dataset}/{split}", "all", f"{seconds:.1f}"])
-            figures[f"features_{dataset}_{split}_s"] = round(seconds, 2)
-        spent: dict[str, list[float]] = {}
-        for row, evaluators in plan:
-            for e in evaluators:
-                t = time.perf_counter()
-                e.run(caches[row].inputs(e.needs, seed=config.seed))
-                spent.setdefault(e.name, []).append(time.perf_counter() - t)
-        for name, seconds in spent.items():
-            rows.append([name, len(seconds), f"{sum(seconds):.1f} (first {seconds[0]:.1f})"])
-            figures[f"{name}_s"], figures[f"{name}_first_s"] = round(sum(seconds), 2), round(seconds[0], 2)
+        group = SeedFeatures(run, data, config.eval_batch, trained=untrained(run, args.seeds))
+        results: dict = {"variants": {}}
+        began = time.perf_counter()
+        study.evaluate(config, args.variant, dict(zip(study.rows(config, args.variant), group.caches())), results)
         whole = time.perf_counter() - began
-        rows.append(["whole evaluation", args.seeds, f"{whole:.1f}"])
+    # Each row's stage as the study times it: its inputs (the first row's: every seed's features), then each evaluator.
+    timings = [result["timing"] for result in results["variants"].values()]
+    rows, figures = [], {}
+    for part in timings[0]:
+        seconds = [t[part] for t in timings]
+        rows.append([part, len(seconds), f"{sum(seconds):.1f} (first {seconds[0]:.1f})"])
+        figures[f"{part}_s"], figures[f"{part}_first_s"] = round(sum(seconds), 2), round(seconds[0], 2)
+    rows.append(["whole evaluation", args.seeds, f"{whole:.1f}"])
     samples = {"source_samples": config.source_samples, "target_samples": config.target_samples}
     figures = {"preset": preset, "variant": args.variant, "seeds": args.seeds, **samples, **figures,
                "whole_s": round(whole, 2), "target_whole_s": TARGET_S}

@@ -451,8 +451,8 @@ def ensure_generated(config: GeneratorConfig, root: str | Path, *, progress=None
     """The dataset at ``root``, generated from ``config`` first where the folder holds none.
 
     A folder that holds ``config``'s own dataset (the same generator config in its manifest, fields added
-    since it was written at their defaults) is resumed if unfinished; if an older ``GENERATOR_VERSION`` wrote it, its samples follow old label
-    rules, so it is moved aside to ``ROOT.v<version>`` and generated again (a regenerable cache: the
+    since it was written at their defaults) is resumed if unfinished; if an older ``GENERATOR_VERSION``
+    wrote it, its samples follow old label rules, so it is moved aside to ``ROOT.v<version>`` and generated again (a regenerable cache: the
     CPU preset's small dataset). Any other dataset there is used as it is if this code's version
     wrote it, and refused otherwise (``store.check_generator_version``'s error, which says how to
     read it anyway): it is not this config's to replace."""

@@ -118,8 +118,7 @@ class PolicyStudyConfig:
     compilation_cache: bool = True
     checkpoint_every: int | None = None
     """Steps between the checkpoints of every arm (None: each method's own, 1,000 at full size). A full DP
-    seed's train state (weights, EMA, Adam) is about 1 GB: saved every 1,000 steps, its writes outlast the
-    steps between them on a GPU."""
+    seed's train state (weights, EMA, Adam) is about 1 GB, and a save of it takes seconds (docs/results.md)."""
     trajectories: int = 0
     """Draw this many evaluation worlds of 3D-TLA (seed 0), the expert and the blind expert on the first task."""
     obs: Observations = Observations()

@@ -34,7 +34,6 @@ def active() -> Path | None:
     return Path(folder) if folder else None
 
 
-
 def mapped_regions() -> tuple[int, int] | None:
     """(memory regions this process maps, the most Linux allows it), or None off Linux."""
     try:
