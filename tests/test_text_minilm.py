@@ -129,6 +129,11 @@ def test_missing_weights_message(monkeypatch, tmp_path):
     monkeypatch.setenv(pretrained.ENV_VAR, str(tmp_path))
     with pytest.raises(FileNotFoundError, match=pretrained.ENV_VAR):
         pretrained.find_minilm()
+    # The tokenizer alone needs tokenizer.json, not the weights (a run with random text weights).
+    (tmp_path / "tokenizer.json").write_text("{}")
+    with pytest.raises(FileNotFoundError, match="lacks model.safetensors"):
+        pretrained.find_minilm()
+    assert pretrained.find_minilm(files=pretrained.TOKENIZER_FILES) == tmp_path
 
 
 def test_hf_cache_layout_is_found(monkeypatch, tmp_path):

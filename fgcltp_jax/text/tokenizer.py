@@ -105,9 +105,9 @@ class TextTokenizer:
         """From a MiniLM folder (``text.pretrained.find_minilm(path)``) or a ``tokenizer.json`` file."""
         if path is not None and Path(path).is_file():
             return cls(path)
-        from fgcltp_jax.text.pretrained import find_minilm
+        from fgcltp_jax.text.pretrained import TOKENIZER_FILES, find_minilm
 
-        return cls(find_minilm(path) / "tokenizer.json")
+        return cls(find_minilm(path, TOKENIZER_FILES) / "tokenizer.json")
 
     @property
     def num_numeric(self) -> int:
