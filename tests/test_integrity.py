@@ -149,7 +149,19 @@ def ckpt_dir(saved, tmp_path):
     return directory
 
 
-def test_checksum_is_written_after_the_save_and_covers_every_leaf(ckpt_dir):
+def test_a_run_killed_after_its_save_committed_resumes_there(tmp_path):
+    # No later save and no close: the process ends with the step committed, as a killed job does.
+    directory = tmp_path / "checkpoints"
+    ckpt = Checkpointer(directory)
+    ckpt.save(1, small_state(1), {"step": 1}, {"loss": 1.0})
+    ckpt.manager.wait_until_finished()
+    with Checkpointer(directory) as again:
+        step, restored, _ = again.restore_latest(small_state(0))
+    assert step == 1 and same(restored, small_state(1))
+    ckpt.manager.close()
+
+
+def test_checksum_covers_every_leaf(ckpt_dir):
     assert json.loads((ckpt_dir / "2.checksum.json").read_text())["sha256"] == state_checksum(small_state(2))
     state = small_state(2)
     assert state_checksum(state) == state_checksum(jax.device_get(state))

@@ -6,7 +6,8 @@ restart from its work folder without being told.
 
 Nothing damaged is restored silently. Each checkpoint has a checksum of its arrays beside its step
 folder, ``DIR/STEP.checksum.json`` (``state_checksum``: sha256 over every leaf's key path, dtype, shape
-and bytes), written once the asynchronous save has finished. ``restore`` recomputes it from what it
+and bytes), written as the asynchronous save starts: orbax lists a step only once its save has
+committed, so a run killed at any moment leaves every listed step with its checksum. ``restore`` recomputes it from what it
 read and raises ``CorruptCheckpointError``, naming the step and the file or folder, for an unreadable
 checkpoint, a missing or different checksum, or non-finite arrays. ``restore_latest(fall_back=True)``
 moves such a checkpoint aside (``DIR.corrupt/STEP``, so the run can save that step again) and takes
@@ -106,7 +107,7 @@ class Checkpointer:
                  create: bool = True):
         self.directory = Path(directory).absolute()
         self.best_metric = best_metric
-        self._pending: dict[int, str] = {}  # step -> checksum, until its save has finished
+        self._started: int | None = None  # the step whose save may still be running
         policy = pp.AnyPreservationPolicy(
             [
                 pp.LatestN(n=keep),
@@ -129,24 +130,27 @@ class Checkpointer:
         if self.best_metric not in clean:
             clean = None
         if self.manager.save(step, args=args, metrics=clean):
-            self._write_checksums(finished=set(self._pending))  # orbax waited for the previous save to finish
-            self._pending[int(step)] = checksum
+            self._write_checksum(int(step), checksum)
+            self._started = int(step)
+            self._drop_stale_checksums()
 
-    def _write_checksums(self, finished: set[int]) -> None:
-        """Write the checksums of the finished saves; drop those of steps the preservation policy deleted."""
-        for step in sorted(finished):
-            checksum = self._pending.pop(step)
-            if jax.process_index() == 0 and (self.directory / str(step)).is_dir():
-                with atomic_path(self.checksum_path(step)) as tmp:
-                    with open(tmp, "w", encoding="utf-8") as f:
-                        json.dump({"step": step, "sha256": checksum}, f)
-                        f.flush()
-                        os.fsync(f.fileno())
+    def _write_checksum(self, step: int, checksum: str) -> None:
         if jax.process_index() == 0:
-            for path in self.directory.glob(f"*{CHECKSUM_SUFFIX}"):
-                stem = path.name[: -len(CHECKSUM_SUFFIX)]
-                if stem.isdigit() and int(stem) not in self._pending and not (self.directory / stem).is_dir():
-                    path.unlink(missing_ok=True)
+            with atomic_path(self.checksum_path(step)) as tmp:
+                with open(tmp, "w", encoding="utf-8") as f:
+                    json.dump({"step": step, "sha256": checksum}, f)
+                    f.flush()
+                    os.fsync(f.fileno())
+
+    def _drop_stale_checksums(self) -> None:
+        """Remove the checksums of steps that are gone (deleted by the preservation policy, or a save that
+        never committed), except the one whose save may still be running."""
+        if jax.process_index() != 0:
+            return
+        for path in self.directory.glob(f"*{CHECKSUM_SUFFIX}"):
+            stem = path.name[: -len(CHECKSUM_SUFFIX)]
+            if stem.isdigit() and int(stem) != self._started and not (self.directory / stem).is_dir():
+                path.unlink(missing_ok=True)
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
@@ -183,7 +187,7 @@ class Checkpointer:
             try:
                 want = json.loads(path.read_text(encoding="utf-8"))["sha256"]
             except FileNotFoundError:
-                raise CorruptCheckpointError(step, path, "checksum file missing (the save did not finish, or it was deleted)") from None
+                raise CorruptCheckpointError(step, path, "checksum file missing (deleted, or a save by an older version killed before it wrote it)") from None
             except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as err:
                 raise CorruptCheckpointError(step, path, f"checksum file unreadable ({_short(err)})") from None
             if state_checksum(host) != want:
@@ -239,7 +243,8 @@ class Checkpointer:
 
     def wait(self) -> None:
         self.manager.wait_until_finished()
-        self._write_checksums(finished=set(self._pending))
+        self._started = None
+        self._drop_stale_checksums()
 
     def close(self) -> None:
         self.wait()
