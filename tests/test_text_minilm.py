@@ -230,7 +230,7 @@ def test_masks():
 def test_magnitude_order_loss():
     n = len(nt.all_tokens())
     # Rows on a circle arc per kind: cosine falls monotonically with index distance -> zero loss.
-    rows, start = [], 0
+    rows = []
     for kind in nt.KINDS.values():
         span = 2 * np.pi if kind.circular else np.pi / 2
         ang = np.arange(kind.count) * span / kind.count

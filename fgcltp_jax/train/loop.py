@@ -15,6 +15,7 @@ with ``NonFiniteLossError`` naming that step, and no state after it is saved.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import itertools
@@ -189,6 +190,23 @@ def build(config: PretrainConfig, sample_batch: dict):
     if config.pretrained_text and config.model.text_tower != "minilm":
         raise ValueError(f"no pretrained weights ship for the {config.model.text_tower!r} text tower: set pretrained_text=False (random init)")
     model = FGCLTP(config.model)
+    with _on_host():
+        return model, *_initial_state(config, model, sample_batch)
+
+
+def _on_host():
+    """Where the initial state is made: the host CPU, as uncommitted arrays that the caller's device_put
+    moves. A GPU would compile the init's whole forward pass and every eager op of the optimizer's
+    init, the bulk of a cold start there. Where the CPU backend is switched off (``JAX_PLATFORMS=cuda``),
+    the default device."""
+    try:
+        host = jax.devices("cpu")[0]
+    except RuntimeError:
+        return contextlib.nullcontext()
+    return jax.default_device(host)
+
+
+def _initial_state(config: PretrainConfig, model: FGCLTP, sample_batch: dict):
     init, one, pretrained = _init_program(config, model, sample_batch)
     every = [jax.tree.map(lambda x: x, init(jax.random.key(s), one)["params"]) for s in seed_values(config.seed, config.seeds)]
     if pretrained:
@@ -203,7 +221,7 @@ def build(config: PretrainConfig, sample_batch: dict):
         every = [{**params, "text": text_params} for params in every]
     optimizer = make_optimizer(config.optimizer, every[0])
     states = [TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=optimizer.init(params)) for params in every]
-    return model, optimizer, states[0] if config.seeds == 1 else stack(states)
+    return optimizer, states[0] if config.seeds == 1 else stack(states)
 
 
 def loader_for(config: PretrainConfig, split: str = "train", tokenizer=None) -> TactileLoader:
@@ -348,8 +366,9 @@ def compile_ahead(config: PretrainConfig) -> float:
             return state
 
         shapes = jax.eval_shape(initial_state)
-        init, one, _ = _init_program(config, built["model"], first)
-        init.lower(jax.random.key(config.seed), one).compile()
+        with _on_host():
+            init, one, _ = _init_program(config, built["model"], first)
+            init.lower(jax.random.key(config.seed), one).compile()
         if _total_steps(config, len(loader)) == 0:  # the untrained control takes no step
             return time.perf_counter() - clock
         where = sharding.state_sharding(mesh)
