@@ -445,6 +445,11 @@ def test_worker_processes_give_the_same_batches(dataset, tokenizer):
     config = LoaderConfig(batch_size=6, seed=3, augment=AugmentConfig(marker_dropout=0.1, rotation_deg=20.0), prefetch=0)
     local = TactileLoader(dataset, config, tokenizer=tokenizer)
     pooled = TactileLoader(dataset, dataclasses.replace(config, workers=2, prefetch=1), tokenizer=tokenizer)
+    early = TactileLoader(dataset, dataclasses.replace(config, workers=2, prefetch=0), tokenizer=tokenizer)
+    early.start_workers()  # spawning in the background: a close at once neither hangs nor leaves them
+    early.close()
+    assert early._pool is None
+    pooled.start_workers()  # started ahead, as the train loop does, they give the same batches
     try:
         for epoch, start in ((0, 0), (1, 1)):
             a = list(local.epoch(epoch, start=start))

@@ -363,6 +363,13 @@ class TactileLoader:
             self._pool = WorkerPool(processes, functools.partial(_host_batch_builder, str(self.dataset.root), config, self.tokenizer))
         return self._pool
 
+    def start_workers(self) -> None:
+        """Start the batch-building processes now, in the background (no-op without workers): a caller that
+        builds a model next has them ready for its first epoch instead of waiting for their start then."""
+        pool = self._worker_pool()
+        if pool is not None:
+            pool.start()
+
     def close(self) -> None:
         """Stop the batch-building processes, if any (a later epoch starts them again)."""
         if self._pool is not None:

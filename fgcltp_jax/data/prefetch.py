@@ -149,6 +149,10 @@ def _call_worker(args: tuple):
     return _WORKER_FN(*args)
 
 
+def _ready() -> None:
+    """A call that does nothing: submitted once a process, it makes the pool spawn them all now."""
+
+
 class WorkerPool:
     """``processes`` spawned processes, kept until ``close``. Each runs ``init_host_worker`` and then
     builds its function once, ``fn = make()`` (``make`` is pickled: a module-level function, or a
@@ -162,6 +166,19 @@ class WorkerPool:
             self.processes, mp_context=multiprocessing.get_context("spawn"),
             initializer=_start_worker, initargs=(make,),
         )
+
+    def start(self) -> None:
+        """Spawn every process now, from a background thread (the pool otherwise spawns them at the first
+        ``map``): a spawn waits for its child to import the main module, and those waits and the
+        children's set-up then overlap whatever the caller does next."""
+        def spawn():
+            for _ in range(self.processes):
+                try:
+                    self._executor.submit(_ready)
+                except RuntimeError:  # closed meanwhile: nothing left to start
+                    return
+
+        threading.Thread(target=spawn, name="worker-pool-start", daemon=True).start()
 
     def map(self, calls: Iterable[tuple]) -> Iterator:
         """The results of ``fn(*args)`` for each ``args`` of ``calls``, in order, with two calls a

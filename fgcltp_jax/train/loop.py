@@ -406,13 +406,15 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     stacked = config.seeds > 1
     claim(config.workdir, seeds)
     loader = loader_for(config)
+    loader.start_workers()  # they start while the model is built and compiled
     steps_per_epoch = len(loader)
     total_steps = _total_steps(config, steps_per_epoch)
     config = fitted(config, steps_per_epoch)
     runs = seed_configs(config)
     mark("loader_s")
 
-    first = next(iter(loader.epoch(0)))
+    # The model needs a batch's shapes only: one built in this process, not the workers' first.
+    first = loader.batch(loader.order(0)[: config.batch_size], 0)
     mark("first_batch_s")
     model, optimizer, state = build(config, first)
     mark("model_s")
