@@ -48,7 +48,8 @@ def untrained(run, seeds: int):
         loader.close()
     model, _, state = build(run, sample)
     params = state.params if seeds > 1 else stack([state.params])
-    return model, jax.block_until_ready(params)
+    # On the accelerator once, as a restored run's are (``build`` leaves them on the host).
+    return model, jax.block_until_ready(jax.device_put(params, jax.devices()[0]))
 
 
 def main(argv: list[str] | None = None) -> dict:
