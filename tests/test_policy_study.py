@@ -119,6 +119,67 @@ def test_the_report_is_written_from_evaluation_files_alone(tmp_path):
     assert set(results["shift"]["summary"]["insert_tube"]) == {"tla", "expert"}
 
 
+def test_seeds_run_in_separate_calls_pool_into_one_record_and_each_report_reads_its_own(tmp_path, monkeypatch):
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from fgcltp_jax.envs.evaluate import Evaluation
+
+    trained, evaluated = [], []
+
+    def train_seeds(cfg, data, touch, out):
+        trained.append(cfg.seeds)
+        return SimpleNamespace(step=cfg.steps, trainable=7, metrics=[{"loss": float(s)} for s in cfg.seeds])
+
+    def evaluate(env, policy, seeds, paths=False):
+        seed = int(Path(policy).name.removeprefix("seed"))  # the fake load returns the run folder
+        evaluated.append(seed)
+        n = len(seeds)
+        return Evaluation(task="insert_tube", seeds=list(seeds), success=(np.arange(n) + seed) % 2 == 0, unstable=np.zeros(n, bool),
+                          steps=np.full(n, 5), metrics={"error": np.full(n, float(seed))}, invalid_actions=np.zeros(n, int))
+
+    monkeypatch.setattr(study.ptrain, "train_seeds", train_seeds)
+    monkeypatch.setattr(study.runtime, "load", lambda run, **_: run)
+    monkeypatch.setattr(study.evaluate, "evaluate", evaluate)
+    monkeypatch.setattr(study, "make", lambda task, shift=False: SimpleNamespace(horizon=150, instruction="insert the tube"))
+    demos = SimpleNamespace(manifest={})
+    one = study.PolicyStudyConfig(out=tmp_path, tasks=("insert_tube",), methods=("dp",), ablations=(), seeds=(0,), episodes=4)
+    three = dataclasses.replace(one, seeds=(0, 1, 2))
+    for config in (one, three, three):  # seed 0 in one call, then seeds 1 and 2, then nothing new
+        study.train_stage(config, "insert_tube", "dp", demos)
+        study.evaluate_stage(config, "insert_tube", "dp", demos)
+    assert trained == [(0,), (1, 2)] and evaluated == [0, 1, 2]
+    record = json.loads((tmp_path / "eval" / "insert_tube" / "dp.json").read_text())
+    assert record["seeds"] == [0, 1, 2] and [sum(s) for s in record["success"]] == [2, 2, 2] and record["metrics"] == {"error": 1.0}
+    assert [f["loss"] for f in json.loads((tmp_path / "train" / "insert_tube" / "dp.json").read_text())["stage1"]["final"]] == [0, 1, 2]
+    # Each study reports its own seeds from the pooled file.
+    assert study.saved_results(one)["insert_tube"]["dp"]["seeds"] == [0]
+    assert study.saved_results(one)["insert_tube"]["dp"]["metrics"] == {"error": 0.0}
+    assert report.summarize(study.saved_results(three)["insert_tube"]["dp"])["episodes"] == 12
+    # Another number of episodes cannot be paired with the held ones.
+    with pytest.raises(ValueError, match="evaluation seeds"):
+        study.evaluate_stage(dataclasses.replace(three, episodes=8), "insert_tube", "dp", demos)
+
+
+def test_an_older_record_pools_with_a_new_one_and_overlapping_seeds_are_refused():
+    from fgcltp_jax.policy.records import merge_seed_records, select_seeds
+
+    def record(seed, success, error, **extra):
+        n = len(success)
+        return {"task": "insert_tube", "arm": "tla", "seeds": [seed], "eval_seeds": [1, n], "success": [success],
+                "unstable": [[False] * n], "flagged": [[False] * n], "steps": [[5] * n], "metrics": {"error": error}, **extra}
+
+    old = record(0, [True, False, False, False], 2.0, device="NVIDIA H100")  # before per-seed devices and metrics
+    new = record(1, [True] * 4, 4.0, devices=["cpu"], seed_metrics=[{"error": 4.0}])
+    merged = merge_seed_records(old, new)
+    assert merged["seeds"] == [0, 1] and merged["devices"] == ["NVIDIA H100", "cpu"] and "device" not in merged
+    assert merged["metrics"] == {"error": 3.0} and report.summarize(merged)["pooled"] == 5 / 8
+    assert select_seeds(merged, [1])["metrics"] == {"error": 4.0} and select_seeds(merged, [1])["success"] == [[True] * 4]
+    assert select_seeds(merged, [2]) is None
+    with pytest.raises(ValueError, match="overlap"):
+        merge_seed_records(merged, new)
+
+
 def test_the_clock_reaches_every_arm_and_a_study_of_other_observations_is_refused(tmp_path):
     from fgcltp_jax.cli import parse_with_presets
 

@@ -33,7 +33,7 @@ def flat(params):
 def test_loss_falls_and_frozen_weights_do_not_move(dataset, tmp_path):
     from fgcltp_jax.train.loop import build, loader_for
 
-    config = tiny_config(dataset, tmp_path / "run", max_steps=48)
+    config = tiny_config(dataset, tmp_path / "run", max_steps=48, checkpoint_every=48)  # one save: checkpoints are tested elsewhere
     first = next(iter(loader_for(config).epoch(0)))
     _, _, initial = build(config, first)
     before = flat(initial.params)
@@ -70,7 +70,7 @@ def test_resume_gives_the_same_parameters(dataset, tmp_path):
         np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
 
-@pytest.mark.parametrize("variant", ["cltp", pytest.param("image2d", marks=pytest.mark.slow), "fgcltp_notoken"])  # image2d: test_paper
+@pytest.mark.parametrize("variant", [pytest.param("image2d", marks=pytest.mark.slow), "fgcltp_notoken"])  # cltp: compile_ahead's run; image2d: test_paper
 def test_every_variant_trains(dataset, tmp_path, variant):
     config = tiny_config(dataset, tmp_path / variant, max_steps=2, model=dataclasses.replace(tiny_config(dataset, tmp_path).model, variant=variant))
     result = train(config)
@@ -358,5 +358,6 @@ def test_compile_ahead_leaves_the_run_a_cache_read(dataset, tmp_path):
     ahead = programs()
     assert [name.split("-")[0] for name in ahead] == ["jit_init", "jit_step"]
     assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
-    train(config)
+    result = train(config)  # cltp's own run: it trains (no regression head) from the programs compiled ahead
+    assert result["step"] == 2 and np.isfinite(result["loss"]) and "regression" not in result
     assert programs() == ahead

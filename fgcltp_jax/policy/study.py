@@ -15,6 +15,8 @@ Stages, each reused from ``OUT`` when it is there (``eval.stages.stage``):
    as task ``multitask``); ``OUT/train/<task>/<arm>.json`` when done;
 6. evaluate: each seed's checkpoint in ``episodes`` batched MJX worlds, ``OUT/eval/<task>/<arm>.json``
    (every episode's success, so that arms can be paired);
+   both records hold one entry per training seed (``policy.records``): seeds run in separate calls pool
+   into them, and the report reads the seeds of its own config;
 7. report: ``OUT/report/table_iv.md``, ``results.json``.
 
 ``shard = "K/N"`` takes every N-th job from the K-th (jobs: each task's expert rows, then every
@@ -39,6 +41,7 @@ from fgcltp_jax.policy import report, runtime
 from fgcltp_jax.policy import train as ptrain
 from fgcltp_jax.policy.data import METHODS, MULTITASK, TRAIN_SEEDS, TaskDemos, load_task_demos, merge_demos, pad_steps
 from fgcltp_jax.policy.probe import probe
+from fgcltp_jax.policy.records import seeded_stage, select_seeds
 from fgcltp_jax.policy.tactile import TouchCache, TouchEncoder
 from fgcltp_jax.policy.tla import TLAConfig
 from fgcltp_jax.train import compilation_cache
@@ -345,8 +348,13 @@ def probe_stage(config: PolicyStudyConfig, task: str, demos: TaskDemos) -> dict:
     return stage(config.out / "probe" / f"{task}.json", run)
 
 
+def arm_seeds(config: PolicyStudyConfig, arm: str) -> tuple[int, ...]:
+    """The training seeds of ``arm`` in this study (the ablations' own, or the main table's)."""
+    return tuple(config.ablation_seeds if arm.startswith("tla_") else config.seeds)
+
+
 def train_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDemos) -> dict:
-    def run() -> dict:
+    def run(seeds: list[int]) -> dict:
         parts = [demos if t == task else demos_for(config, t) for t in trained_tasks(config, task, arm)]
         features = [touch_of(config, arm_encoder(arm), p) for p in parts]
         data, touch = parts[0], features[0]
@@ -355,14 +363,22 @@ def train_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDemos
             touch = None if touch is None else np.concatenate([pad_steps(f, data.action.shape[1]) for f in features])
         out = {}
         for s in stages_of(config, arm):
-            cfg = arm_config(config, task, arm, s)
+            cfg = dataclasses.replace(arm_config(config, task, arm, s), seeds=tuple(seeds))
             print(f"[train] {cfg.task} {arm} stage {s}: {cfg.steps} steps, seeds {cfg.seeds}")
             result = ptrain.train_seeds(cfg, data, touch, arm_root(config, arm))
             out[f"stage{s}"] = {"steps": result.step, "trainable": result.trainable, "final": result.metrics}
-        return {**out, "device": device()}
+        return {**out, "seeds": list(seeds), "devices": [device()] * len(seeds)}
 
     # The multi-task arm trains once, whichever task's job comes first.
-    return stage(config.out / "train" / (MULTITASK if is_multitask(arm) else task) / f"{arm}.json", run)
+    path = config.out / "train" / (MULTITASK if is_multitask(arm) else task) / f"{arm}.json"
+    if path.exists() and "seeds" not in (held := read_stage(path)):  # a record from before per-seed records
+        counts = {len(v["final"]) for k, v in held.items() if k.startswith("stage")}
+        if counts != {len(arm_seeds(config, arm))}:
+            raise ValueError(f"{path} records {counts} seeds but not which; this study trains seeds {arm_seeds(config, arm)}: "
+                             "delete it to train again")
+        eval_report.write_json({**held, "seeds": list(arm_seeds(config, arm))}, path)
+    print(f"[train] {task} {arm}")
+    return seeded_stage(path, arm_seeds(config, arm), run)
 
 
 def device() -> str:
@@ -390,7 +406,7 @@ def eval_dir(config: PolicyStudyConfig, shifted: bool = False) -> Path:
 def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDemos | None, shifted: bool = False) -> dict:
     seeds = eval_seeds(config)
 
-    def run() -> dict:
+    def run(training_seeds: list[int]) -> dict:
         env = make(task, shift=shifted)
         paths = {}
         want_paths = config.trajectories > 0 and task == config.tasks[0] and not shifted
@@ -400,7 +416,6 @@ def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDe
             believer = experts.Blind(expert, seen=jnp.asarray(float(arm == "expert"), jnp.float32))
             ev = evaluate.evaluate(env, believer, seeds, paths=want_paths)
             per_seed = [_episode_record(ev)]
-            training_seeds = [0]
             if want_paths:
                 paths[arm] = ev.paths
         else:
@@ -410,7 +425,7 @@ def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDe
             last = arm_config(config, task, arm, stages_of(config, arm)[-1])
             if 0 < last.clock < env.horizon:
                 raise ValueError(f"{arm} reads a clock of {last.clock} steps; the {task} scene runs {env.horizon}")
-            per_seed, training_seeds = [], list(last.seeds)
+            per_seed = []
             for s in training_seeds:
                 policy = runtime.load(ptrain.run_dir(arm_root(config, arm), last, s), encoder=encoder,
                                       instruction_text=env.instruction, method=last.method)
@@ -421,10 +436,11 @@ def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDe
             del encoder
         if paths:
             _save_paths(config, task, arm, paths[arm])
-        result = {"task": task, "arm": arm, "seeds": training_seeds, "eval_seeds": [seeds[0], seeds[-1]], "shifted": shifted,
-                  "device": device()}
+        result = {"task": task, "arm": arm, "seeds": list(training_seeds), "eval_seeds": [seeds[0], seeds[-1]], "shifted": shifted,
+                  "devices": [device()] * len(training_seeds)}
         for key in ("success", "unstable", "flagged", "steps"):
             result[key] = [r[key] for r in per_seed]
+        result["seed_metrics"] = [r["metrics"] for r in per_seed]
         result["metrics"] = {k: float(np.mean([r["metrics"][k] for r in per_seed])) for k in per_seed[0]["metrics"]}
         s = report.summarize(result)
         lo, hi = s["wilson_95"]
@@ -432,7 +448,13 @@ def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDe
         return result
 
     print(f"[evaluate{' shifted' if shifted else ''}] {task} {arm}")
-    return stage(eval_dir(config, shifted) / task / f"{arm}.json", run)
+    path = eval_dir(config, shifted) / task / f"{arm}.json"
+    if path.exists():  # the evaluation seeds must be the ones the file holds: arms are paired by episode
+        held = read_stage(path)
+        if held.get("eval_seeds") != [seeds[0], seeds[-1]]:
+            raise ValueError(f"{path} holds evaluation seeds {held.get('eval_seeds')}, this study's are {[seeds[0], seeds[-1]]}: "
+                             "run it into another --out")
+    return seeded_stage(path, [0] if arm in ("expert", "blind") else arm_seeds(config, arm), run)
 
 
 def _save_paths(config: PolicyStudyConfig, task: str, arm: str, paths) -> None:
@@ -465,8 +487,8 @@ def saved_results(config: PolicyStudyConfig, shifted: bool = False) -> dict[str,
     for task in config.tasks:
         for arm in ("expert", "blind", *arms(config, task)):
             path = eval_dir(config, shifted) / task / f"{arm}.json"
-            if path.exists():
-                results.setdefault(task, {})[arm] = read_stage(path)
+            if path.exists() and (result := select_seeds(read_stage(path), arm_seeds(config, arm))) is not None:
+                results.setdefault(task, {})[arm] = result
     return results
 
 
