@@ -35,14 +35,28 @@ def tiny_config(data, workdir, **changes) -> PretrainConfig:
     return dataclasses.replace(config, **changes)
 
 
+def _shared_folder(tmp_path_factory):
+    """The run's folder that every xdist worker sees (their temporary folders are siblings in it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
 @pytest.fixture(scope="session")
 def pretrain_data(tmp_path_factory):
-    """The pretraining tests' dataset: 96 frames in 2 shards (read only: copy it to damage it)."""
+    """The pretraining tests' dataset: 96 frames in 2 shards (read only: copy it to damage it). Made once
+    for the whole run: the first worker generates it under a lock and the other finds it finished. It is
+    verified under the lock too, so its hash stamp is written once, before any test reads or copies it."""
+    from filelock import FileLock
+
     from fgcltp_jax.data import generate as gen
+    from fgcltp_jax.data.store import open_dataset
     from fgcltp_jax.data.touches import TouchConfig
 
-    root = tmp_path_factory.mktemp("pretrain") / "data"
-    gen.generate(gen.GeneratorConfig(num_samples=96, touches_per_shard=8, touch=TouchConfig(points=16_384)), root)
+    shared = _shared_folder(tmp_path_factory)
+    root = shared / "pretrain_data_shared" / "data"
+    with FileLock(str(shared / "pretrain_data_shared.lock")):
+        gen.generate(gen.GeneratorConfig(num_samples=96, touches_per_shard=8, touch=TouchConfig(points=16_384)), root)
+        open_dataset(root).verify(cached=True)
     return root
 
 
@@ -50,8 +64,7 @@ def pretrain_data(tmp_path_factory):
 def _session_compilation_cache(tmp_path_factory):
     """One cache folder for the whole run, shared by the xdist workers (their temporary folders are
     siblings), so a program one worker compiled is read back by the other."""
-    base = tmp_path_factory.getbasetemp()
-    path = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "jax_cache_shared"
+    path = _shared_folder(tmp_path_factory) / "jax_cache_shared"
     path.mkdir(exist_ok=True)
     return path
 
