@@ -57,11 +57,15 @@ def merge_seed_records(held: dict, added: dict) -> dict:
             out[key] = [*_per_seed(held, key, n_held), *_per_seed(added, key, n_added)]
     for name, value in added.items():
         if name.startswith("stage") and isinstance(value, dict):  # a training record: each stage's final metrics
-            before = held.get(name, {})
-            out[name] = {**value, "final": [*before.get("final", [{}] * n_held), *value["final"]]}
-    if "metrics" in held or "metrics" in added:  # an evaluation's task metrics, the mean over its seeds
-        out["metrics"] = {k: float(np.mean([m[k] for m in out["seed_metrics"]])) for k in out["seed_metrics"][0]}
+            out[name] = {**value, "final": [*held[name]["final"], *value["final"]]}
+    if "seed_metrics" in out:  # an evaluation's task metrics, the mean over its seeds
+        out["metrics"] = mean_metrics(out["seed_metrics"])
     return out
+
+
+def mean_metrics(per_seed: Sequence[dict]) -> dict:
+    """Task metrics over training seeds: each metric's mean of the seeds' means (every seed has as many episodes)."""
+    return {k: float(np.mean([m[k] for m in per_seed])) for k in per_seed[0]}
 
 
 def _per_seed(record: dict, key: str, n: int) -> list:
@@ -87,8 +91,8 @@ def select_seeds(result: dict, seeds: Sequence[int]) -> dict | None:
         if key in result:
             out[key] = [result[key][i] for i in keep]
     if "seed_metrics" in out:
-        out["metrics"] = {k: float(np.mean([m[k] for m in out["seed_metrics"]])) for k in out["seed_metrics"][0]}
+        out["metrics"] = mean_metrics(out["seed_metrics"])
     return out
 
 
-__all__ = ["SEED_LISTS", "seeded_stage", "merge_seed_records", "select_seeds"]
+__all__ = ["SEED_LISTS", "seeded_stage", "merge_seed_records", "mean_metrics", "select_seeds"]

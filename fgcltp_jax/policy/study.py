@@ -41,7 +41,7 @@ from fgcltp_jax.policy import report, runtime
 from fgcltp_jax.policy import train as ptrain
 from fgcltp_jax.policy.data import METHODS, MULTITASK, TRAIN_SEEDS, TaskDemos, load_task_demos, merge_demos, pad_steps
 from fgcltp_jax.policy.probe import probe
-from fgcltp_jax.policy.records import seeded_stage, select_seeds
+from fgcltp_jax.policy.records import mean_metrics, seeded_stage, select_seeds
 from fgcltp_jax.policy.tactile import TouchCache, TouchEncoder
 from fgcltp_jax.policy.tla import TLAConfig
 from fgcltp_jax.train import compilation_cache
@@ -441,7 +441,7 @@ def evaluate_stage(config: PolicyStudyConfig, task: str, arm: str, demos: TaskDe
         for key in ("success", "unstable", "flagged", "steps"):
             result[key] = [r[key] for r in per_seed]
         result["seed_metrics"] = [r["metrics"] for r in per_seed]
-        result["metrics"] = {k: float(np.mean([r["metrics"][k] for r in per_seed])) for k in per_seed[0]["metrics"]}
+        result["metrics"] = mean_metrics(result["seed_metrics"])
         s = report.summarize(result)
         lo, hi = s["wilson_95"]
         print(f"  {task} {arm}: {100 * s['pooled']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] over {s['episodes']} episodes")
