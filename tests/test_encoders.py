@@ -17,6 +17,7 @@ from fgcltp_jax.models.point_encoder import (
     farthest_point_sample,
     group_points,
     knn_group,
+    max_pool,
 )
 
 N = 529
@@ -155,6 +156,39 @@ def test_point_encoder_jit_vmap(tiny):
     model, params, apply, x = tiny
     single = jax.jit(jax.vmap(lambda p: model.apply(params, p[None])[0]))(x)
     np.testing.assert_allclose(np.asarray(single), np.asarray(apply(params, x)), atol=1e-5)
+
+
+def test_max_pool_equals_jnp_max_and_its_gradient_without_ties():
+    x = jnp.asarray(np.random.default_rng(3).normal(size=(4, 7, 5)).astype(np.float32))
+    w = jnp.asarray(np.random.default_rng(4).normal(size=(4, 5)).astype(np.float32))
+    for axis, keepdims in ((1, False), (-2, True), (0, False)):
+        np.testing.assert_array_equal(np.asarray(max_pool(x, axis, keepdims)), np.asarray(x.max(axis=axis, keepdims=keepdims)))
+
+        def loss(v, pool):
+            return jnp.sum(jnp.sin(pool(v)) * (w if axis == 1 or axis == -2 else 1.0))
+
+        ours = jax.jit(jax.grad(lambda v: loss(v, lambda u: max_pool(u, axis, keepdims))))(x)
+        ref = jax.jit(jax.grad(lambda v: loss(v, lambda u: u.max(axis=axis, keepdims=keepdims))))(x)
+        np.testing.assert_allclose(np.asarray(ours), np.asarray(ref), rtol=1e-6, atol=0)
+    batched = jax.vmap(jax.grad(lambda v: max_pool(v, 0).sum()))(x)  # per row: one-hot at each column's max
+    np.testing.assert_array_equal(np.asarray(batched), np.asarray(x == x.max(axis=1, keepdims=True), np.float32))
+
+
+def test_max_pool_gives_a_tie_to_the_first_maximum():
+    x = jnp.asarray([[1.0, 3.0, 3.0, 0.0], [2.0, 2.0, 2.0, 2.0]])
+    grad = np.asarray(jax.grad(lambda v: max_pool(v, 1).sum())(x))
+    np.testing.assert_array_equal(grad, [[0, 1, 0, 0], [1, 0, 0, 0]])
+
+
+def test_point_tower_gradients_are_finite_at_backend_optimisation_level_0(tiny):
+    """Compiled at backend optimisation level 0, where ``jnp.max``'s derivative turned NaN by step 3 of a
+    tiny pretraining run, the tower's gradients are finite and equal the default compile's."""
+    model, params, _, x = tiny
+    grad = jax.grad(lambda p: jnp.sum(model.apply(p, x) ** 2))
+    fast = jax.jit(grad, compiler_options={"xla_backend_optimization_level": 0})(params)
+    leaves = jax.tree.leaves(fast)
+    assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-5), fast, jax.jit(grad)(params))
 
 
 def test_point_encoder_base_preset_runs():

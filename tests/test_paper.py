@@ -275,6 +275,7 @@ def test_the_registry():
         registry.register(Another)
 
 
+@pytest.mark.slow  # a second study's training; vmapped seeds: test_pretrain_seeds, the study's seed rows: test_rows_and_runs_of_the_extension_and_of_seeds
 def test_seeds_train_as_one_program_and_report_a_row_each(paper, tmp_path, capsys):
     config = dataclasses.replace(copy_of(paper, tmp_path, "data"), seeds=2, variants=("fgcltp",), evals=("probes",))
     results = study.run(config)

@@ -162,7 +162,8 @@ def test_a_world_acts_alike_whatever_the_batch_and_sees_nothing_privileged(env, 
 
 def test_nan_observations_hold_the_action_and_flag_the_episode(env, encoder):
     policy = policy_of("act_t", env, encoder)
-    obs = jax.jit(jax.vmap(env.reset))(jax.vmap(jax.random.key)(jnp.arange(2, dtype=jnp.uint32))).obs
+    reset = jax.jit(env.reset)  # the normalisers' compile, read back: a vmapped reset would be one more
+    obs = jax.tree.map(lambda *x: jnp.stack(x), *(reset(jax.random.key(s)).obs for s in (0, 1)))
     obs = {**obs, "proprio": obs["proprio"].at[1, 0].set(jnp.nan)}
     act = jax.jit(lambda p, o, k: p.act_batch(p.init_batch(o), o, jnp.zeros((), jnp.int32), k))
     _, actions = act(policy, obs, jax.random.split(jax.random.key(0), 2))

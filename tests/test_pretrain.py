@@ -170,6 +170,7 @@ INTERRUPTED = textwrap.dedent(
 )
 
 
+@pytest.mark.slow  # a subprocess compiling its own run; the interrupt's flag-then-raise: test_deferred_interrupt_sets_a_flag_then_raises_on_the_second
 def test_ctrl_c_with_loader_workers_exits_and_keeps_its_steps(dataset, tmp_path):
     """Ctrl-C (SIGINT to the process group, workers included) ends the run promptly with a checkpoint
     at the step reached; before, an interrupted worker could leave the main process hanging."""

@@ -79,6 +79,7 @@ def test_each_seed_is_a_run_of_its_own(three):
         restore(workdir)
 
 
+@pytest.mark.slow  # two more 3-seed runs; a one-seed exact resume: test_pretrain's test_resume_gives_the_same_parameters
 def test_a_killed_run_resumes_every_seed_exactly(pretrain_data, tmp_path, three):
     """Killed one step past a checkpoint, and between two seeds' saves of it: every seed resumes from
     the newest step all of them have, the one ahead set aside, and ends where the unbroken run did."""

@@ -15,10 +15,8 @@ from fgcltp_jax.sensor.real_proxy import RealProxyConfig
 
 
 @pytest.fixture(scope="module")
-def clean(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ablation") / "clean"
-    gen.generate(gen.GeneratorConfig(num_samples=96, touches_per_shard=8, touch=TouchConfig(points=16_384)), root)
-    return store.open_dataset(root)
+def clean(pretrain_data):
+    return store.open_dataset(pretrain_data)  # the run's shared dataset (conftest), read only
 
 
 def _test_rows(ds):

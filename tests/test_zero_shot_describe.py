@@ -12,8 +12,6 @@ import pytest
 from fgcltp_jax.data import labels, real_clouds
 from fgcltp_jax.objects import vocab
 from fgcltp_jax.text import numeric_tokens
-from fgcltp_jax.data import generate as gen
-from fgcltp_jax.data.touches import TouchConfig
 from fgcltp_jax.eval import describe as describe_mod
 from fgcltp_jax.eval.describe import describe_touch
 from fgcltp_jax.data.loader import BATCH_LABELS
@@ -29,10 +27,9 @@ TAC3D = Path(__file__).resolve().parents[2] / "shared" / "real" / "tac3d" / "res
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory, pretrain_data):
     root = tmp_path_factory.mktemp("zs")
-    data = root / "data"
-    gen.generate(gen.GeneratorConfig(num_samples=48, touches_per_shard=8, touch=TouchConfig(points=16_384)), data)
+    data = pretrain_data  # the run's shared dataset (conftest), read only
     config = tiny_config(data, root / "run", max_steps=10, checkpoint_every=5)
     train(config)
     model, params, restored = restore(config.workdir)
@@ -173,10 +170,10 @@ def test_describe_cli(run):
 
 def test_features_from_worker_processes_equal_in_process(run):
     """Eval loaders build batches in the run's loader workers: the same features and labels, in order,
-    the last partial batch included (48 samples in batches of 20)."""
+    the last partial batch included (96 samples in batches of 20)."""
     config, model, params, _ = run
     got = [extract(model, params, eval_loader(dataclasses.replace(config, loader_workers=w), config.data, "all", batch_size=20)) for w in (0, 2)]
-    assert got[0].keys() == got[1].keys() and len(got[0]["features"]) == 48
+    assert got[0].keys() == got[1].keys() and len(got[0]["features"]) == 96
     for key in got[0]:
         np.testing.assert_array_equal(got[0][key], got[1][key], err_msg=key)
 
@@ -188,7 +185,8 @@ def test_eval_batches_replay_a_split_for_the_next_encoder(run, split):
     batches = EvalBatches()
     first = extract(model, params, batches.loader(config, config.data, "all", batch_size=16))
     replay = batches.loader(config, config.data, "all", batch_size=16)
-    assert type(replay).__name__ == "_Replay" and len(replay.batches) == 3 and set(replay.batches[0]) == {"points", *BATCH_LABELS}
+    assert type(replay).__name__ == "_Replay" and len(replay.batches) == -(-len(split["features"]) // 16)
+    assert set(replay.batches[0]) == {"points", *BATCH_LABELS}
     again = extract(model, params, replay)
     for key in split:
         np.testing.assert_array_equal(first[key], split[key], err_msg=key)

@@ -45,6 +45,7 @@ Parameter tree (``params`` collection)::
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -129,6 +130,27 @@ def knn_group(points: jax.Array, centers_xyz: jax.Array, k: int) -> jax.Array:
     return lax.top_k(-d, k)[1].astype(jnp.int32)
 
 
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
+def max_pool(x: jax.Array, axis: int, keepdims: bool = False) -> jax.Array:
+    """``x.max(axis)``, with its derivative sent to one element: the first maximum, chosen by index.
+
+    ``jnp.max``'s derivative finds the maxima by comparing the input with the output; where XLA computes
+    the input twice and the two copies round differently, no element matches and the derivative is 0/0
+    (seen as NaN gradients at ``--xla_backend_optimization_level=0``). Ties, measure zero in float32,
+    give the whole derivative to the first maximum instead of sharing it.
+    """
+    return x.max(axis=axis, keepdims=keepdims)
+
+
+@max_pool.defjvp
+def _max_pool_jvp(axis: int, keepdims: bool, primals, tangents):
+    (x,), (t,) = primals, tangents
+    first = jnp.argmax(x, axis=axis, keepdims=True)
+    positions = lax.broadcasted_iota(first.dtype, x.shape, axis % x.ndim)
+    # A mask, not a gather: its transpose is a select, with no scatter on the way back.
+    return x.max(axis=axis, keepdims=keepdims), jnp.where(positions == first, t, jnp.zeros_like(t)).sum(axis=axis, keepdims=keepdims)
+
+
 def group_points(points: jax.Array, num_groups: int, group_size: int) -> tuple[jax.Array, jax.Array]:
     """One cloud (N, C) -> (neighbourhoods (G, k, C) with xyz relative to the centre, centres (G, 3))."""
     points = jnp.asarray(points)
@@ -173,10 +195,10 @@ class GroupTokenizer(nn.Module):
         dense = lambda n, name: nn.Dense(n, dtype=self.dtype, name=name)  # noqa: E731
         ln = lambda name: nn.LayerNorm(dtype=self.dtype, name=name)  # noqa: E731
         f = dense(256, "conv2")(nn.relu(ln("ln1")(dense(128, "conv1")(groups))))  # (..., k, 256)
-        pooled = f.max(axis=-2, keepdims=True)  # (..., 1, 256), global first as PointBERT
+        pooled = max_pool(f, -2, True)  # (..., 1, 256), global first as PointBERT
         f = ConcatDense(512, self.dtype, name="conv3")(pooled, f)
         f = dense(self.width, "conv4")(nn.relu(ln("ln2")(f)))
-        return f.max(axis=-2)
+        return max_pool(f, -2)
 
 
 class PositionalEmbedding(nn.Module):
@@ -218,4 +240,4 @@ class PointEncoder(nn.Module):
         for i in range(c.depth):
             x = TransformerBlock(c.width, c.heads, dtype=c.dtype, gelu=c.gelu, attention=c.attention, name=f"block_{i}")(x)
         x = nn.LayerNorm(dtype=c.dtype, name="final_ln")(x).astype(jnp.float32)
-        return jnp.concatenate([x[:, 0], x[:, 1:].max(axis=1)], axis=-1)
+        return jnp.concatenate([x[:, 0], max_pool(x[:, 1:], 1)], axis=-1)
