@@ -171,27 +171,33 @@ def _model_batch(batch: dict) -> dict:
     return {k: batch[k] for k in MODEL_INPUTS if k in batch}
 
 
-def _init_program(config: PretrainConfig, model: FGCLTP, sample_batch: dict):
-    """(the jitted init ``build`` runs, its one-sample batch, whether the text tower is loaded pretrained)."""
+def _init_program(config: PretrainConfig, model: FGCLTP, sample_batch: dict, traced: bool = False):
+    """(the jitted init ``build`` runs, its one-sample batch, whether the text tower is loaded pretrained);
+    ``traced``: it runs inside a trace (``jax.eval_shape``), where a nested jit takes no compile options."""
     # Parameters depend on the shapes, not the batch size: initialise on one sample, jitted, which is
     # faster than an eager init on a full batch and gives the same values.
     one = jax.tree.map(lambda x: jnp.asarray(x)[:1], _model_batch(sample_batch))
     pretrained = config.pretrained_text and "text" in config.model.modalities
     # A pretrained text tower is loaded, not initialised: the init leaves it out (FGCLTP's text=False).
-    return jax.jit(functools.partial(model.init, text=not pretrained)), one, pretrained
+    # The init runs once, on the host CPU (``_on_host``): compiled at backend level 0 it compiles in about
+    # half the time, to the same values (the tiny and base towers checked; test_pretrain compares a build with a
+    # default-compiled init).
+    options = {"xla_backend_optimization_level": 0} if _host_cpu() is not None and not traced else None
+    return jax.jit(functools.partial(model.init, text=not pretrained), compiler_options=options), one, pretrained
 
 
-def build(config: PretrainConfig, sample_batch: dict):
+def build(config: PretrainConfig, sample_batch: dict, traced: bool = False):
     """(model, optimizer, initial state) for ``config``; the text tower from MiniLM if asked. With
     several seeds the state is stacked on a leading seed axis, seed k initialised exactly as a one-seed
-    run of that seed is. ``sample_batch``: a batch of one seed (only its shapes are used)."""
+    run of that seed is. ``sample_batch``: a batch of one seed (only its shapes are used); ``traced``: built
+    inside ``jax.eval_shape`` (``compile_ahead``)."""
     if config.model.num_targets != NUM_TARGETS:
         raise ValueError(f"model.num_targets is {config.model.num_targets}, but the data has {NUM_TARGETS} regression targets")
     if config.pretrained_text and config.model.text_tower != "minilm":
         raise ValueError(f"no pretrained weights ship for the {config.model.text_tower!r} text tower: set pretrained_text=False (random init)")
     model = FGCLTP(config.model)
     with _on_host():
-        return model, *_initial_state(config, model, sample_batch)
+        return model, *_initial_state(config, model, sample_batch, traced)
 
 
 def _on_host():
@@ -199,15 +205,20 @@ def _on_host():
     moves. A GPU would compile the init's whole forward pass and every eager op of the optimizer's
     init, the bulk of a cold start there. Where the CPU backend is switched off (``JAX_PLATFORMS=cuda``),
     the default device."""
+    host = _host_cpu()
+    return contextlib.nullcontext() if host is None else jax.default_device(host)
+
+
+def _host_cpu():
+    """The host CPU device, or None where the CPU backend is switched off."""
     try:
-        host = jax.devices("cpu")[0]
+        return jax.devices("cpu")[0]
     except RuntimeError:
-        return contextlib.nullcontext()
-    return jax.default_device(host)
+        return None
 
 
-def _initial_state(config: PretrainConfig, model: FGCLTP, sample_batch: dict):
-    init, one, pretrained = _init_program(config, model, sample_batch)
+def _initial_state(config: PretrainConfig, model: FGCLTP, sample_batch: dict, traced: bool = False):
+    init, one, pretrained = _init_program(config, model, sample_batch, traced)
     every = [jax.tree.map(lambda x: x, init(jax.random.key(s), one)["params"]) for s in seed_values(config.seed, config.seeds)]
     if pretrained:
         from fgcltp_jax.models.text_minilm import load_minilm
@@ -220,7 +231,9 @@ def _initial_state(config: PretrainConfig, model: FGCLTP, sample_batch: dict):
             raise ValueError("the pretrained MiniLM parameters do not fit the model's text tower config")
         every = [{**params, "text": text_params} for params in every]
     optimizer = make_optimizer(config.optimizer, every[0])
-    states = [TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=optimizer.init(params)) for params in every]
+    # One program: run op by op, the init compiles a small program for each leaf's shape (seconds on a CPU).
+    opt_init = jax.jit(optimizer.init)
+    states = [TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_init(params)) for params in every]
     return optimizer, states[0] if config.seeds == 1 else stack(states)
 
 
@@ -361,7 +374,7 @@ def compile_ahead(config: PretrainConfig) -> float:
         built = {}
 
         def initial_state():
-            model, optimizer, state = build(config, first)
+            model, optimizer, state = build(config, first, traced=True)
             built.update(model=model, optimizer=optimizer)
             return state
 
