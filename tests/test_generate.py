@@ -144,9 +144,9 @@ def test_command_lines(tiny, tmp_path, capsys):
     assert "ok" in capsys.readouterr().out
 
 
-def test_real_proxy_dataset_has_the_same_touches_and_labels(tiny, tmp_path):
+def test_real_proxy_dataset_has_the_same_touches_and_labels_and_its_twin_comes_from_one_simulation(tiny, tmp_path, capsys):
     root, clean = tiny
-    proxy = gen.generate(dataclasses.replace(TINY, real_proxy=True), tmp_path / "proxy")
+    proxy = gen.generate(gen.proxy_twin(TINY), tmp_path / "proxy_alone")
     for name in ("depth", "area", "object", "motion_depth", "axis_valid"):
         np.testing.assert_array_equal(proxy.field(name), clean.field(name))
     markers = proxy.field("markers")
@@ -166,6 +166,35 @@ def test_real_proxy_dataset_has_the_same_touches_and_labels(tiny, tmp_path):
     # A clean dataset: one ideal unit at the nominal rest, which took every frame.
     assert (clean.field("sensor_unit") == 0).all()
     assert clean.metadata["sensor_units"] == [{"geometry_scale": 1.0, "force_scale": 1.0, "marker_rest": clean.metadata["marker_rest"]}]
+
+    # The two from one simulation, both folders fresh: every file is the one each generation writes alone.
+    def files(folder):  # the dataset's own files (not a reader's cache beside them)
+        return {k: v for k, v in digest(folder).items() if not k.startswith(".")}
+
+    alone = tmp_path / "proxy_alone"
+    gen.generate(TINY, tmp_path / "clean", proxy_root=tmp_path / "proxy")
+    assert files(tmp_path / "clean") == files(root) and files(tmp_path / "proxy") == files(alone)
+    # The clean folder complete and the twin's killed after its first shard: each resumes on its own.
+    manifest = json.loads((alone / store.MANIFEST_NAME).read_text())
+    manifest["shards"] = manifest["shards"][:1]
+    manifest["num_samples"] = manifest["shards"][0]["num_samples"]
+    (tmp_path / "proxy" / store.MANIFEST_NAME).write_text(json.dumps(manifest))
+    before = files(tmp_path / "clean")
+    gen.generate(TINY, tmp_path / "clean", proxy_root=tmp_path / "proxy")
+    assert files(tmp_path / "clean") == before and files(tmp_path / "proxy") == files(alone)
+    with pytest.raises(ValueError, match="real_proxy=False"):
+        gen.generate(gen.proxy_twin(TINY), tmp_path / "x", proxy_root=tmp_path / "y")
+    # The command line's --proxy-twin writes DIR and DIR_proxy.
+    from data_tools import generate as generate_cli
+
+    args = ["--out", str(tmp_path / "cli"), "--config.num-samples", "24", "--config.touches-per-shard", "4", "--config.touch.points", "16384"]
+    generate_cli.main([*args, "--proxy-twin"])
+    cli, twin = store.open_dataset(tmp_path / "cli"), store.open_dataset(tmp_path / "cli_proxy")
+    assert len(cli) == len(twin) == 24 and twin.metadata["config"]["real_proxy"] and not cli.metadata["config"]["real_proxy"]
+    np.testing.assert_array_equal(twin.field("depth"), cli.field("depth"))
+    with pytest.raises(SystemExit):
+        generate_cli.main([*args, "--proxy-twin", "--config.real-proxy"])
+    assert "leave --config.real-proxy off" in capsys.readouterr().err
 
 
 def test_every_short_run_of_touches_holds_out_its_share():

@@ -184,10 +184,16 @@ def _heights_fn(profile: SensorProfile, touch: TouchConfig):
     return jax.jit(run)
 
 
+PROXY_FIELDS = ("markers", "image", "wrench")
+"""The stored fields the real-proxy perturbation changes; the labels are the clean readings'."""
+
+
 @functools.lru_cache(maxsize=8)
-def _simulate_fn(profile: SensorProfile, touch: TouchConfig, proxy: bool = False):
+def _simulate_fn(profile: SensorProfile, touch: TouchConfig, outputs: str = "clean"):
     """Jitted: B touches' height fields and motions -> their readings and labels, (B, T, ...), in the
-    stored dtypes (converted on the device: the images come back as uint8, a quarter of the float32 bytes)."""
+    stored dtypes (converted on the device: the images come back as uint8, a quarter of the float32 bytes).
+    ``outputs``: "clean" (the sensor's readings), "proxy" (as the real-proxy's units see them) or
+    "twins" (both from one simulation: the clean fields, then the proxy's ``PROXY_FIELDS``)."""
 
     def one_touch(height, motions):
         readings = jax.vmap(lambda m: model.sense(profile, height, m))(motions)
@@ -199,13 +205,7 @@ def _simulate_fn(profile: SensorProfile, touch: TouchConfig, proxy: bool = False
         seen = jax.vmap(lambda r, k: real_proxy.perturb(profile, r, k, calibration=calibration))(readings, keys)
         return readings.replace(markers=seen.markers, image=seen.image, wrench=seen.wrench)
 
-    def run(heights, motions, keys, calibration):
-        # As many touches per vectorised chunk as the sensor's default chunk has frames.
-        chunk = model.default_chunk()
-        touches = None if chunk is None else max(1, chunk // motions.depth.shape[1])
-        readings, labels = model.chunked(lambda a: one_touch(*a), (heights, motions), touches)
-        if proxy:
-            readings = jax.vmap(perturbed)(readings, keys, calibration)
+    def stored(readings, labels):
         out = {
             "markers": readings.markers,
             "image": jnp.clip(jnp.round(readings.image * 255.0), 0.0, 255.0),
@@ -217,7 +217,28 @@ def _simulate_fn(profile: SensorProfile, touch: TouchConfig, proxy: bool = False
         dtypes = {spec.name: spec.dtype for spec in fields(profile)}  # the one schema
         return {name: x.astype(dtypes[name]) for name, x in out.items()}
 
+    def run(heights, motions, keys, calibration):
+        # As many touches per vectorised chunk as the sensor's default chunk has frames.
+        chunk = model.default_chunk()
+        touches = None if chunk is None else max(1, chunk // motions.depth.shape[1])
+        readings, labels = model.chunked(lambda a: one_touch(*a), (heights, motions), touches)
+        if outputs == "clean":
+            return stored(readings, labels)
+        proxy = stored(jax.vmap(perturbed)(readings, keys, calibration), labels)
+        if outputs == "proxy":
+            return proxy
+        return stored(readings, labels), {name: proxy[name] for name in PROXY_FIELDS}
+
+    if outputs not in ("clean", "proxy", "twins"):
+        raise ValueError(f"outputs must be clean, proxy or twins, got {outputs!r}")
     return jax.jit(run)
+
+
+def proxy_twin(config: GeneratorConfig) -> GeneratorConfig:
+    """The real-proxy dataset of ``config``'s touches (the same plans, seeds and labels)."""
+    if config.real_proxy:
+        raise ValueError("proxy_twin takes a clean dataset's config (real_proxy=False)")
+    return dataclasses.replace(config, real_proxy=True)
 
 
 def _plan(config: GeneratorConfig, shard: int, touch: int):
@@ -310,22 +331,32 @@ class _Dispatched:
     motions: object
     device: dict
     redrawn: int  # poses drawn again because they would have indented deeper than commanded
+    proxy: dict | None = None  # the proxy twin's PROXY_FIELDS, when both are simulated at once
+
+    def twin(self) -> _Dispatched:
+        """The same shard as the real-proxy twin's units see it."""
+        return dataclasses.replace(self, device={**self.device, **self.proxy}, proxy=None)
 
 
-def _dispatch(config: GeneratorConfig, index: int) -> _Dispatched:
-    """Plan shard ``index`` on the host and queue its simulation; returns before the device is done."""
+def _dispatch(config: GeneratorConfig, index: int, twins: bool = False) -> _Dispatched:
+    """Plan shard ``index`` on the host and queue its simulation; returns before the device is done.
+    ``twins``: also the proxy twin's readings (``proxy_twin(config)``), from the same simulation."""
     profile = get_profile(config.profile)
     touches = _shard_size(config, index)[1]
     # Waits for the height fields (behind the previous shard on the device) to check the depths.
     planned, heights, redrawn = _planned_heights(config, [_plan(config, index, t) for t in range(touches)])
     motions = jax.tree.map(lambda *x: np.stack(x), *[p[1].motion for p in planned])
-    simulate = _simulate_fn(profile, config.touch, config.real_proxy)
+    simulate = _simulate_fn(profile, config.touch, "twins" if twins else "proxy" if config.real_proxy else "clean")
     # The proxy's noise has its own seed stream, apart from the touches'.
     frames = config.touch.frames
     keys = jax.random.split(jax.random.fold_in(jax.random.key(config.seed ^ 0x5EA1), index), touches * frames).reshape(touches, frames)
-    units = unit_of_touch(config, index * config.touches_per_shard + np.arange(touches))
-    calibration = jax.tree.map(lambda table: table[units], sensor_units(config))
+    seen_by = proxy_twin(config) if twins else config
+    units = unit_of_touch(seen_by, index * config.touches_per_shard + np.arange(touches))
+    calibration = jax.tree.map(lambda table: table[units], sensor_units(seen_by))
     device = simulate(heights, motions, keys, calibration)
+    if twins:
+        device, proxy = device
+        return _Dispatched(index, planned, motions, device, redrawn, proxy)
     return _Dispatched(index, planned, motions, device, redrawn)
 
 
@@ -403,31 +434,39 @@ def metadata(config: GeneratorConfig, objects: tuple[TactileObject, ...]) -> dic
     }
 
 
-def generate(config: GeneratorConfig, root: str | Path, *, progress=None) -> store.Dataset:
+def generate(config: GeneratorConfig, root: str | Path, *, progress=None, proxy_root: str | Path | None = None) -> store.Dataset:
     """Write (or resume) the dataset of ``config`` under ``root``. The poses drawn again per shard are
     in its manifest entry (``Dataset.shard_info``; ``info_totals()["redrawn_poses"]`` in all).
+
+    ``proxy_root``: also write the real-proxy twin of the dataset (``proxy_twin(config)``) there, from
+    the same simulation: each shard is simulated once for both, and the twin's bytes are those
+    ``generate(proxy_twin(config), proxy_root)`` writes alone. Each folder resumes on its own.
 
     The next shard is planned and queued on the device before this one is copied back, hashed and
     written, so the host's work overlaps the device's. The bytes are those of ``make_shard``.
     """
     objects = load_objects(config)
     profile = get_profile(config.profile)
+
+    def writer(spec: GeneratorConfig, folder) -> store.DatasetWriter:
+        return store.DatasetWriter(folder, fields=fields(profile), num_shards=spec.num_shards, metadata=metadata(spec, objects))
+
+    writers = [(config, writer(config, root))]
+    if proxy_root is not None:
+        writers.append((proxy_twin(config), writer(proxy_twin(config), proxy_root)))
+    todo = sorted(set().union(*(w.missing() for _, w in writers)))
+    twins = proxy_root is not None
     queued: dict[int, _Dispatched] = {}
-
-    def shard(i: int) -> tuple[dict[str, np.ndarray], dict]:
-        job = queued.pop(i, None) or _dispatch(config, i)
-        if i + 1 < config.num_shards:
-            queued[i + 1] = _dispatch(config, i + 1)
-        return _collect(config, objects, job)
-
-    return store.write_dataset(
-        root,
-        fields=fields(profile),
-        num_shards=config.num_shards,
-        make_shard=shard,
-        metadata=metadata(config, objects),
-        progress=progress,
-    )
+    for n, i in enumerate(todo):
+        job = queued.pop(i, None) or _dispatch(config, i, twins)
+        if n + 1 < len(todo):
+            queued[todo[n + 1]] = _dispatch(config, todo[n + 1], twins)
+        for spec, w in writers:
+            if i not in w.done:
+                w.write(i, _collect(spec, objects, job.twin() if spec.real_proxy and twins else job))
+        if progress is not None:
+            progress(config.num_shards - len(todo) + n + 1, config.num_shards)
+    return writers[0][1].dataset()
 
 
 def _same_fields(recorded, mine, defaults) -> bool:

@@ -291,6 +291,106 @@ def _clean_leftovers(root: Path, finished: set[int]) -> None:
 # ------------------------------------------------------------------------------------------------ writer
 
 
+class DatasetWriter:
+    """A dataset folder opened for writing: its manifest checked (or started) and its finished shards
+    known, so that shards can be written one at a time, in any order, beside another writer's
+    (``generate.generate`` writes a dataset and its real-proxy twin from one simulation).
+    ``write_dataset`` is the loop over one writer.
+
+    A folder whose manifest describes a different dataset (metadata, fields or shard count) raises
+    DatasetError instead of mixing two datasets."""
+
+    def __init__(self, root: str | os.PathLike, *, fields: Sequence[FieldSpec], num_shards: int, metadata: dict):
+        root = Path(root)
+        fields = tuple(fields)
+        if not fields:
+            raise ValueError("write_dataset needs at least one field")
+        if not all(isinstance(f, FieldSpec) for f in fields):
+            raise ValueError("fields must be FieldSpec instances")
+        names = [f.name for f in fields]
+        if len(set(names)) != len(names):
+            raise ValueError(f"duplicate field names in {names}")
+        if isinstance(num_shards, bool) or not isinstance(num_shards, int) or num_shards < 1:
+            raise ValueError(f"num_shards must be a positive int, got {num_shards!r}")
+        if not isinstance(metadata, dict):
+            raise ValueError(f"metadata must be a dict, got {type(metadata).__name__}")
+        metadata = normalize_json(metadata)
+        fields_json = [f.to_json() for f in fields]
+        self.root, self.fields, self.num_shards = root, fields, num_shards
+        self._manifest_path = root / MANIFEST_NAME
+
+        if self._manifest_path.exists():
+            existing = _load_manifest(root)
+            diffs = []
+            if existing.get("metadata") != metadata:
+                old = existing.get("metadata") if isinstance(existing.get("metadata"), dict) else {}
+                keys = sorted(k for k in set(old) | set(metadata) if old.get(k) != metadata.get(k))
+                diffs.append(f"metadata (keys differing: {', '.join(keys) or '?'})")
+            if existing.get("fields") != fields_json:
+                diffs.append(f"fields (folder: {existing.get('fields')}, call: {fields_json})")
+            if existing.get("num_shards") != num_shards:
+                diffs.append(f"num_shards (folder: {existing.get('num_shards')}, call: {num_shards})")
+            if diffs:
+                raise DatasetError(
+                    f"{self._manifest_path}: this folder holds a different dataset; differs in " + "; ".join(diffs)
+                    + ". Use a new folder (or delete this one) instead of mixing datasets."
+                )
+            # Opening checks that every finished shard is still intact before building on it.
+            Dataset(root)
+            shards = list(existing["shards"])
+        else:
+            if root.exists() and any(root.iterdir()):
+                raise DatasetError(f"{root}: folder is not empty and has no {MANIFEST_NAME}; refusing to write into it")
+            shards = []
+
+        self._manifest = {
+            "schema_version": SCHEMA_VERSION,
+            "metadata": metadata,
+            "fields": fields_json,
+            "num_shards": num_shards,
+            "shards": shards,
+            "num_samples": sum(s["num_samples"] for s in shards),
+        }
+        self.done = {s["index"] for s in shards}
+        if not self.complete:
+            _clean_leftovers(root, self.done)
+            # Written before any shard so that the folder commits to this dataset from the first moment.
+            _write_manifest(self._manifest_path, self._manifest)
+            (root / SHARDS_DIR).mkdir(parents=True, exist_ok=True)
+
+    @property
+    def complete(self) -> bool:
+        return len(self.done) == self.num_shards
+
+    def missing(self) -> list[int]:
+        """The shards not yet written, in order."""
+        return [i for i in range(self.num_shards) if i not in self.done]
+
+    def write(self, index: int, made) -> None:
+        """Write shard ``index`` from ``made``: its arrays, or ``(arrays, info)`` with a JSON-able dict of
+        counts about how the shard was made (kept in its manifest entry, summed by ``Dataset.info_totals``)."""
+        if not 0 <= index < self.num_shards:
+            raise ValueError(f"shard index {index} is outside 0..{self.num_shards - 1}")
+        if index in self.done:
+            raise ValueError(f"{self.root}: shard {index} is already written")
+        arrays, info = made if isinstance(made, tuple) else (made, None)
+        if info is not None and not isinstance(info, dict):
+            raise ValueError(f"make_shard({index}): info must be a dict, got {type(info).__name__}")
+        arrays = _validate_shard(index, arrays, self.fields)
+        entry = _write_shard(self.root / SHARDS_DIR, index, arrays)
+        if info:
+            entry["info"] = normalize_json(info)
+        shards = self._manifest["shards"]
+        shards.append(entry)
+        shards.sort(key=lambda s: s["index"])
+        self.done.add(index)
+        self._manifest["num_samples"] = sum(s["num_samples"] for s in shards)
+        _write_manifest(self._manifest_path, self._manifest)
+
+    def dataset(self) -> Dataset:
+        return Dataset(self.root)
+
+
 def write_dataset(
     root: str | os.PathLike,
     *,
@@ -308,84 +408,12 @@ def write_dataset(
     ``Dataset.info_totals``). A folder whose manifest describes a different dataset
     (metadata, fields or shard count) raises DatasetError instead of mixing two datasets.
     """
-    root = Path(root)
-    fields = tuple(fields)
-    if not fields:
-        raise ValueError("write_dataset needs at least one field")
-    if not all(isinstance(f, FieldSpec) for f in fields):
-        raise ValueError("fields must be FieldSpec instances")
-    names = [f.name for f in fields]
-    if len(set(names)) != len(names):
-        raise ValueError(f"duplicate field names in {names}")
-    if isinstance(num_shards, bool) or not isinstance(num_shards, int) or num_shards < 1:
-        raise ValueError(f"num_shards must be a positive int, got {num_shards!r}")
-    if not isinstance(metadata, dict):
-        raise ValueError(f"metadata must be a dict, got {type(metadata).__name__}")
-    metadata = normalize_json(metadata)
-    fields_json = [f.to_json() for f in fields]
-    manifest_path = root / MANIFEST_NAME
-
-    if manifest_path.exists():
-        existing = _load_manifest(root)
-        diffs = []
-        if existing.get("metadata") != metadata:
-            old = existing.get("metadata") if isinstance(existing.get("metadata"), dict) else {}
-            keys = sorted(k for k in set(old) | set(metadata) if old.get(k) != metadata.get(k))
-            diffs.append(f"metadata (keys differing: {', '.join(keys) or '?'})")
-        if existing.get("fields") != fields_json:
-            diffs.append(f"fields (folder: {existing.get('fields')}, call: {fields_json})")
-        if existing.get("num_shards") != num_shards:
-            diffs.append(f"num_shards (folder: {existing.get('num_shards')}, call: {num_shards})")
-        if diffs:
-            raise DatasetError(
-                f"{manifest_path}: this folder holds a different dataset; differs in " + "; ".join(diffs)
-                + ". Use a new folder (or delete this one) instead of mixing datasets."
-            )
-        # Opening checks that every finished shard is still intact before building on it.
-        Dataset(root)
-        shards = list(existing["shards"])
-    else:
-        if root.exists() and any(root.iterdir()):
-            raise DatasetError(f"{root}: folder is not empty and has no {MANIFEST_NAME}; refusing to write into it")
-        shards = []
-
-    manifest = {
-        "schema_version": SCHEMA_VERSION,
-        "metadata": metadata,
-        "fields": fields_json,
-        "num_shards": num_shards,
-        "shards": shards,
-        "num_samples": sum(s["num_samples"] for s in shards),
-    }
-    done = {s["index"] for s in shards}
-    if len(done) == num_shards:
-        return Dataset(root)
-    _clean_leftovers(root, done)
-    # Written before any shard so that the folder commits to this dataset from the first moment.
-    _write_manifest(manifest_path, manifest)
-    shards_dir = root / SHARDS_DIR
-    shards_dir.mkdir(parents=True, exist_ok=True)
-
-    for index in range(num_shards):
-        if index in done:
-            continue
-        made = make_shard(index)
-        arrays, info = made if isinstance(made, tuple) else (made, None)
-        if info is not None and not isinstance(info, dict):
-            raise ValueError(f"make_shard({index}): info must be a dict, got {type(info).__name__}")
-        arrays = _validate_shard(index, arrays, fields)
-        entry = _write_shard(shards_dir, index, arrays)
-        if info:
-            entry["info"] = normalize_json(info)
-        del arrays
-        shards.append(entry)
-        shards.sort(key=lambda s: s["index"])
-        done.add(index)
-        manifest["num_samples"] = sum(s["num_samples"] for s in shards)
-        _write_manifest(manifest_path, manifest)
+    writer = DatasetWriter(root, fields=fields, num_shards=num_shards, metadata=metadata)
+    for index in writer.missing():
+        writer.write(index, make_shard(index))
         if progress is not None:
-            progress(len(done), num_shards)
-    return Dataset(root)
+            progress(len(writer.done), num_shards)
+    return writer.dataset()
 
 
 # ------------------------------------------------------------------------------------------------ reader

@@ -19,7 +19,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 from fgcltp_jax import eval as registry
-from fgcltp_jax.data.generate import GeneratorConfig, generate
+from fgcltp_jax.data.generate import GeneratorConfig, generate, proxy_twin
 from fgcltp_jax.eval import paper_report
 from fgcltp_jax.eval.features import EvalBatches
 from fgcltp_jax.io_utils import atomic_path
@@ -159,9 +159,14 @@ def check_identity(config: PaperConfig, *, write: bool) -> None:
 def datasets(config: PaperConfig) -> dict[str, Path]:
     root = config.out / "data"
     specs = dataset_specs(config)
+    # The real-proxy twin comes out of the clean dataset's simulation (the same touches, perturbed).
+    twins = {"gelstereo2": "gelstereo2_proxy"} if specs["gelstereo2_proxy"] == proxy_twin(specs["gelstereo2"]) else {}
     for name, spec in specs.items():
-        print(f"[data] {name}: {spec.num_samples} samples")
-        generate(spec, root / name)  # resumes; a finished dataset returns at once
+        if name in twins.values():
+            continue
+        print(f"[data] {name}: {spec.num_samples} samples" + (f", and its twin {twins[name]}" if name in twins else ""))
+        # resumes; a finished dataset returns at once
+        generate(spec, root / name, proxy_root=root / twins[name] if name in twins else None)
     return {name: root / name for name in specs}
 
 

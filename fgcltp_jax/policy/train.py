@@ -43,7 +43,7 @@ from fgcltp_jax.policy.dp import DiffusionPolicy, DPConfig
 from fgcltp_jax.policy.normalize import Normalizer
 from fgcltp_jax.policy import tla as tla_model
 from fgcltp_jax.policy.tla import TLA, TLAConfig, with_minilm
-from fgcltp_jax.train import guards
+from fgcltp_jax.train import compilation_cache, guards
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.metrics import MetricsWriter
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, count_params, make_optimizer, trainable_mask
@@ -263,7 +263,7 @@ def _static(config: PolicyTrainConfig) -> PolicyTrainConfig:
 
 def _jit(fun, **kwargs) -> dict:
     """``{compile_fast: jitted fun}``."""
-    return {False: jax.jit(fun, **kwargs), True: jax.jit(fun, compiler_options={"xla_backend_optimization_level": 0}, **kwargs)}
+    return {False: jax.jit(fun, **kwargs), True: jax.jit(fun, compiler_options=compilation_cache.FAST_COMPILE_OPTIONS, **kwargs)}
 
 
 def _init_params_one(family: str, model_config, key: jax.Array, data: PolicyData) -> dict:

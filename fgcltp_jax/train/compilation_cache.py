@@ -14,6 +14,11 @@ from pathlib import Path
 
 import jax
 
+FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0}
+"""``jax.jit(..., compiler_options=FAST_COMPILE_OPTIONS)``: XLA's backend at optimisation level 0, for
+programs whose compile costs more than their runs (a model's one-off init, tiny networks on a CPU):
+about half the compile time, slower code. Not inside a trace: a nested jit takes no compile options."""
+
 
 def enable(directory: str | Path | None) -> Path | None:
     """Cache compiled programs under ``directory`` (None or "" leaves the cache off)."""

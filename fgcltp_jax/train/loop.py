@@ -34,7 +34,7 @@ from fgcltp_jax.data.augment import AugmentConfig
 from fgcltp_jax.data.loader import LoaderConfig, TactileLoader
 from fgcltp_jax.data.targets import NUM_TARGETS
 from fgcltp_jax.text.tokenizer import TextTokenizer
-from fgcltp_jax.train import losses, sharding
+from fgcltp_jax.train import compilation_cache, losses, sharding
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.guards import NonFiniteLossError, check_finite
 from fgcltp_jax.train.interrupt import DeferredInterrupt
@@ -182,7 +182,7 @@ def _init_program(config: PretrainConfig, model: FGCLTP, sample_batch: dict, tra
     # The init runs once, on the host CPU (``_on_host``): compiled at backend level 0 it compiles in about
     # half the time, to the same values (the tiny and base towers checked; test_pretrain compares a build with a
     # default-compiled init).
-    options = {"xla_backend_optimization_level": 0} if _host_cpu() is not None and not traced else None
+    options = compilation_cache.FAST_COMPILE_OPTIONS if _host_cpu() is not None and not traced else None
     return jax.jit(functools.partial(model.init, text=not pretrained), compiler_options=options), one, pretrained
 
 
