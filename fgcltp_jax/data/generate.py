@@ -463,7 +463,7 @@ def generate(config: GeneratorConfig, root: str | Path, *, progress=None, proxy_
             queued[todo[n + 1]] = _dispatch(config, todo[n + 1], twins)
         for spec, w in writers:
             if i not in w.done:
-                w.write(i, _collect(spec, objects, job.twin() if spec.real_proxy and twins else job))
+                w.write(i, _collect(spec, objects, job if spec is config else job.twin()))
         if progress is not None:
             progress(config.num_shards - len(todo) + n + 1, config.num_shards)
     return writers[0][1].dataset()

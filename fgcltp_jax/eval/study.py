@@ -105,9 +105,10 @@ PAPER_PRESETS = {
 def dataset_specs(config: PaperConfig) -> dict[str, GeneratorConfig]:
     """The three datasets of the data stage, by name (their folders are ``OUT/data/<name>``)."""
     common = {"touches_per_shard": config.touches_per_shard, "split_by_object": config.split_by_object}
+    source = GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, seed=config.data_seed, **common)
     return {
-        "gelstereo2": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, seed=config.data_seed, **common),
-        "gelstereo2_proxy": GeneratorConfig(profile="gelstereo2", num_samples=config.source_samples, seed=config.data_seed, real_proxy=True, **common),
+        "gelstereo2": source,
+        "gelstereo2_proxy": proxy_twin(source),
         "dmtac": GeneratorConfig(profile="dmtac", num_samples=config.target_samples, seed=config.data_seed + 1, **common),
     }
 
@@ -159,14 +160,11 @@ def check_identity(config: PaperConfig, *, write: bool) -> None:
 def datasets(config: PaperConfig) -> dict[str, Path]:
     root = config.out / "data"
     specs = dataset_specs(config)
-    # The real-proxy twin comes out of the clean dataset's simulation (the same touches, perturbed).
-    twins = {"gelstereo2": "gelstereo2_proxy"} if specs["gelstereo2_proxy"] == proxy_twin(specs["gelstereo2"]) else {}
-    for name, spec in specs.items():
-        if name in twins.values():
-            continue
-        print(f"[data] {name}: {spec.num_samples} samples" + (f", and its twin {twins[name]}" if name in twins else ""))
-        # resumes; a finished dataset returns at once
-        generate(spec, root / name, proxy_root=root / twins[name] if name in twins else None)
+    # The real-proxy twin comes out of the clean dataset's simulation (dataset_specs makes it proxy_twin's).
+    print(f"[data] gelstereo2: {specs['gelstereo2'].num_samples} samples, and its twin gelstereo2_proxy")
+    generate(specs["gelstereo2"], root / "gelstereo2", proxy_root=root / "gelstereo2_proxy")  # resumes; done returns at once
+    print(f"[data] dmtac: {specs['dmtac'].num_samples} samples")
+    generate(specs["dmtac"], root / "dmtac")
     return {name: root / name for name in specs}
 
 
