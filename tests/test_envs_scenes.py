@@ -96,9 +96,25 @@ def test_demos_collect_resume_load_and_corruption(tmp_path):
     env = make("insert_tube", horizon=6)
     expert = experts.expert_for(env.task)
     root = tmp_path / "insert_tube"
-    calls = []
-    demos.collect(env, expert, root, episodes=3, batch=2, progress=lambda d, t: calls.append(d))
+    calls, compiled = [], []
+
+    def on_compile(event, secs, fun_name="", **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiled.append(fun_name)
+
+    jax.monitoring.register_event_duration_secs_listener(on_compile)
+    try:
+        demos.collect(env, expert, root, episodes=3, batch=2, progress=lambda d, t: calls.append(d))
+        collected, compiled[:] = list(compiled), []
+        # An evaluation with paths at the demonstrations' batch size, in an equal scene of another make call,
+        # runs the collection's compiled program: nothing new compiles, and its paths are the demos' hands.
+        ev = evaluate.evaluate(make("insert_tube", horizon=6), expert, [0, 1], paths=True)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(on_compile)
+    assert any("recorded" in name for name in collected) and not any("recorded" in name for name in compiled), (collected, compiled)
     manifest, arrays = demos.load(root)
+    np.testing.assert_array_equal(np.swapaxes(ev.paths[0], 0, 1), arrays["proprio"][:2, :, :3])
+    assert ev.success.tolist() == manifest["success"][:2]
     assert manifest["task"] == "insert_tube" and len(manifest["seeds"]) == 3 and calls[-1] == 2
     assert arrays["tactile_markers"].shape == (3, 6, 2, env.profile.num_markers, 3)
     assert arrays["action"].shape == (3, 6, ACTION_DIM) and arrays["active"].all()

@@ -223,6 +223,14 @@ class TactileEnv:
         self.instruction = task.instruction
         self.horizon = task.horizon
 
+    # A scene is a function of its (frozen) task and config: equal scenes share jax.jit's compiled
+    # programs (the env is a static argument of every rollout), whichever ``make`` call built them.
+    def __eq__(self, other) -> bool:
+        return isinstance(other, TactileEnv) and type(other.task) is type(self.task) and (other.task, other.config) == (self.task, self.config)
+
+    def __hash__(self) -> int:
+        return hash((type(self.task), self.task, self.config))
+
     # -- model ------------------------------------------------------------------------------
     def xml(self) -> str:
         c, held, cam = self.config, self.task.held, self.task.camera

@@ -72,7 +72,6 @@ def collect(env: TactileEnv, policy, root: str | Path, episodes: int, batch: int
     else:
         with atomic_path(stamp) as tmp:
             tmp.write_text(json.dumps(settings, indent=1))
-    run = jax.jit(lambda keys: evaluate.rollout(env, policy, keys, record=True))
     starts = list(range(0, episodes, batch))
     for i, start in enumerate(starts):
         final = root / f"chunk_{i:05d}"
@@ -81,7 +80,7 @@ def collect(env: TactileEnv, policy, root: str | Path, episodes: int, batch: int
             # A short last batch is padded (and trimmed after) so that every batch reuses one compile.
             padded = seeds + [seeds[-1]] * (batch - len(seeds))
             keys = jax.vmap(jax.random.key)(jnp.asarray(padded, jnp.uint32))
-            states, trace = run(keys)
+            states, trace, _ = evaluate.recorded_rollout(env, policy, keys)
             n = len(seeds)
             states = jax.tree.map(lambda x: x[:n], states)
             trace = jax.tree.map(lambda x: x[:, :n], trace)

@@ -107,28 +107,53 @@ def _run(env: TactileEnv, policy: Policy, keys: jax.Array, horizon: int | None, 
     return states, trace, invalid
 
 
-def _final(env: TactileEnv, policy, keys: jax.Array, horizon: int | None, paths: bool = False):
-    """Final states, invalid-action counts and, with ``paths``, the hand positions (T, B, 3) and active masks (T, B)."""
-    states, trace, invalid = _run(env, policy, keys, horizon, paths)
-    return states, invalid, (trace["obs"]["proprio"][..., :3], trace["active"]) if paths else None
+def _final(env: TactileEnv, policy, keys: jax.Array, horizon: int | None):
+    """Final states and invalid-action counts."""
+    states, _, invalid = _run(env, policy, keys, horizon, False)
+    return states, invalid
 
 
-# A pytree policy is an argument (its weights are inputs: one compile per shape); any other policy is
-# part of the program, keyed by its hash. jax.jit's own cache keeps the compiled programs.
-_final_with_weights = jax.jit(_final, static_argnums=(0, 3, 4))
-_final_of_policy = jax.jit(_final, static_argnums=(0, 1, 3, 4))
+def _recorded(env: TactileEnv, policy, keys: jax.Array, horizon: int | None):
+    return _run(env, policy, keys, horizon, True)
+
+
+def _jitted(fun):
+    """``fun(env, policy, keys, horizon)`` jitted: a pytree policy is an argument (its weights are inputs:
+    one compile per shape), any other policy part of the program, keyed by its hash; jax.jit's own cache
+    keeps the compiled programs."""
+    with_weights = jax.jit(fun, static_argnums=(0, 3))
+    of_policy = jax.jit(fun, static_argnums=(0, 1, 3))
+
+    def call(env: TactileEnv, policy, keys: jax.Array, horizon: int | None = None):
+        if _is_pytree(policy):
+            return with_weights(env, policy, keys, horizon)
+        try:
+            hash(policy)
+        except TypeError:
+            return jax.jit(functools.partial(fun, env, policy, horizon=horizon))(keys)
+        return of_policy(env, policy, keys, horizon)
+
+    return call
+
+
+_final_jitted = _jitted(_final)
+_recorded_jitted = _jitted(_recorded)
+
+
+def recorded_rollout(env: TactileEnv, policy, keys: jax.Array, horizon: int | None = None):
+    """``rollout(..., record=True)`` jitted, with the invalid-action counts: (final states, trace, invalid (B,)).
+    One compiled program per (scene, policy structure, batch size): demonstration collection
+    (``envs.demos``) and ``evaluate(paths=True)`` both run it, so a reference row evaluated at the
+    demonstrations' batch size compiles nothing new."""
+    return _recorded_jitted(env, policy, keys, horizon)
 
 
 def _final_states(env: TactileEnv, policy, keys: jax.Array, horizon: int | None, jit: bool, paths: bool):
-    if not jit:
-        return _final(env, policy, keys, horizon, paths)
-    if _is_pytree(policy):
-        return _final_with_weights(env, policy, keys, horizon, paths)
-    try:
-        hash(policy)
-    except TypeError:
-        return jax.jit(functools.partial(_final, env, policy, horizon=horizon, paths=paths))(keys)
-    return _final_of_policy(env, policy, keys, horizon, paths)
+    """(final states, invalid counts, None or the hand positions (T, B, 3) and active masks (T, B))."""
+    if not paths:
+        return (*(_final_jitted(env, policy, keys, horizon) if jit else _final(env, policy, keys, horizon)), None)
+    states, trace, invalid = _recorded_jitted(env, policy, keys, horizon) if jit else _recorded(env, policy, keys, horizon)
+    return states, invalid, (trace["obs"]["proprio"][..., :3], trace["active"])
 
 
 @dataclasses.dataclass
@@ -177,7 +202,8 @@ class Evaluation:
 def evaluate(env: TactileEnv, policy: Policy | BatchedPolicy, seeds: Sequence[int], horizon: int | None = None,
              jit: bool = True, paths: bool = False) -> Evaluation:
     """Success and metrics of ``policy`` on the episodes of ``seeds`` (one world each, all at once);
-    ``paths`` keeps the hand's trajectory too (``render.trajectory_plot``'s input)."""
+    ``paths`` keeps the hand's trajectory too (``render.trajectory_plot``'s input), read from the
+    recorded rollout (``recorded_rollout``, the program demonstrations are collected with)."""
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("evaluate needs at least one seed")

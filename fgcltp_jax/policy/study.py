@@ -98,6 +98,8 @@ class PolicyStudyConfig:
     demos: int = 16
     """Demonstrations per task (seeds 0 .. demos-1: 0-149 train, 150-165 validate)."""
     demo_batch: int = 16
+    """Worlds per batch of the demonstration rollouts (a short last batch is padded). Equal to ``episodes``,
+    the reference rows evaluated with paths (``trajectories``) reuse the demonstrations' compiled rollout."""
     networks: str = "cpu-small"
     """DP and ACT sizes and schedules (``policy.train.preset``): cpu-small (tiny) or full."""
     tla_networks: str = "full"
@@ -145,8 +147,8 @@ class PolicyStudyConfig:
                 raise ValueError(f"unknown task {t!r}; choose from {tuple(TASKS)}")
         if "multitask" in self.ablations and len(self.tasks) < 2:
             raise ValueError(f"the multitask ablation trains on every task of the study: give two or more, got {self.tasks}")
-        if self.episodes < 1 or self.demos < 1:
-            raise ValueError(f"episodes and demos must be positive, got {self.episodes}, {self.demos}")
+        if self.episodes < 1 or self.demos < 1 or self.demo_batch < 1:
+            raise ValueError(f"episodes, demos and demo_batch must be positive, got {self.episodes}, {self.demos}, {self.demo_batch}")
         shard_index, shard_count = parse_shard(self.shard)
         if not 1 <= shard_index <= shard_count:
             raise ValueError(f"shard {self.shard!r}: K must be in 1..N")
@@ -165,7 +167,7 @@ POLICY_PRESETS = {
     # (no probe, no expert row: the whole command stays short on a 2-core CPU).
     "main": PolicyStudyConfig(
         out=Path("outputs/main/policy"), tasks=("insert_tube",), methods=("tla",), ablations=(), references=("blind",),
-        episodes=16, demos=8, demo_batch=8, tla_networks="tiny", tla_steps=(600, 0), tla_lr=1e-3, probe=False,
+        episodes=16, demos=8, demo_batch=16, tla_networks="tiny", tla_steps=(600, 0), tla_lr=1e-3, probe=False,
         paper_out=Path("outputs/main/paper"), trajectories=4,
     ),
 }
@@ -274,7 +276,10 @@ def demos_for(config: PolicyStudyConfig, task: str) -> TaskDemos:
 
     def collect() -> dict:
         env = make(task)
-        demo_files.collect(env, experts.expert_for(env.task), root, config.demos, min(config.demo_batch, config.demos))
+        # The expert as the reference rows run it (a blind expert that sees the whole offset, the same
+        # actions bit for bit): at the evaluation's batch size, a row drawn with paths reuses this compile.
+        expert = experts.Blind(experts.expert_for(env.task), seen=jnp.ones((), jnp.float32))
+        demo_files.collect(env, expert, root, config.demos, config.demo_batch)
         manifest = json.loads((root / "manifest.json").read_text())
         return {"episodes": len(manifest["seeds"]), "expert_success": float(np.mean(manifest["success"]))}
 
