@@ -111,7 +111,9 @@ def test_demos_collect_resume_load_and_corruption(tmp_path):
         ev = evaluate.evaluate(make("insert_tube", horizon=6), expert, [0, 1], paths=True)
     finally:
         jax.monitoring.unregister_event_duration_listener(on_compile)
-    assert any("recorded" in name for name in collected) and not any("recorded" in name for name in compiled), (collected, compiled)
+    rollout = ("_scene_", "_policy_", "_recorded_scan")  # the host loop's programs (a CPU's default), the scan's
+    assert any(part in name for name in collected for part in rollout), collected
+    assert not any(part in name for name in compiled for part in rollout), compiled
     manifest, arrays = demos.load(root)
     np.testing.assert_array_equal(np.swapaxes(ev.paths[0], 0, 1), arrays["proprio"][:2, :, :3])
     assert ev.success.tolist() == manifest["success"][:2]

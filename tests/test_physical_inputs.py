@@ -253,16 +253,18 @@ class _Sloppy:
         return carry, jnp.where(state.done, jnp.full_like(good, jnp.nan), action)
 
 
-def test_the_harness_counts_invalid_actions_and_flags_their_episodes():
+@pytest.mark.parametrize("host_loop", [True, False], ids=["host-loop", "scan"])
+def test_the_harness_counts_invalid_actions_and_flags_their_episodes(host_loop):
     from fgcltp_jax.envs import evaluate
 
-    ev = evaluate.evaluate(_Always(), _Sloppy(True), seeds=[10, 11])
+    ev = evaluate.evaluate(_Always(), _Sloppy(True), seeds=[10, 11], host_loop=host_loop)
     np.testing.assert_array_equal(ev.invalid_actions, [2, 2])  # those after the episode ended don't count
+    np.testing.assert_array_equal(ev.steps, [3, 3])  # done worlds are held
     assert ev.flagged_seeds == [10, 11]
     assert not ev.success.any() and ev.success_rate == 0.0  # the scene said success; a flagged episode is not one
     summary = ev.summary()
     assert summary["invalid_actions"] == 4 and summary["flagged_seeds"] == [10, 11]
-    clean = evaluate.evaluate(_Always(), _Sloppy(False), seeds=[10, 11])
+    clean = evaluate.evaluate(_Always(), _Sloppy(False), seeds=[10, 11], host_loop=host_loop)
     assert clean.success.all() and clean.summary()["invalid_actions"] == 0 and clean.flagged_seeds == []
 
 

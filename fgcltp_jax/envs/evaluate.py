@@ -1,4 +1,4 @@
-"""Batched evaluation: any policy over B worlds inside one jitted ``lax.scan``.
+"""Batched evaluation: any policy over B worlds, in one jitted ``lax.scan`` or stepped from the host.
 
 A policy is two pure functions of one world, vmapped here: ``init(state) -> carry`` and
 ``act(carry, obs, state, rng) -> (carry, action)``; ``state`` is passed for privileged experts only.
@@ -11,6 +11,11 @@ rollout as an argument, so its weights are inputs, not constants, and one compil
 every checkpoint of a shape. Worlds that are done (success held, horizon reached, unstable) are
 frozen: their state and carry (leading axis B) stop changing, so one scan of the horizon serves
 episodes of every length.
+
+Two loops run the same steps in the same order. The scan compiles scene and policy into one program:
+the faster on an accelerator, the default there. The host loop calls one compiled scene step per (scene,
+batch size), which every policy shares, and the policy's own small programs, once per control step: on a
+CPU, where compiling the scene is most of a short evaluation, the default there (``host_loop_default``).
 
 A policy's invalid actions (a NaN or inf entry, a degenerate 6D rotation: ``base.action_valid``) are
 held by the scene (``base.sanitize_action``) and counted per episode; an episode with any is flagged
@@ -76,31 +81,52 @@ def rollout(env: TactileEnv, policy: Policy, keys: jax.Array, horizon: int | Non
     return states, trace
 
 
+def _split_keys(keys: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(reset keys, action keys) of each world's key."""
+    reset_keys, act_keys = jax.vmap(lambda k: jnp.stack(jax.random.split(k)))(keys).transpose(1, 0)
+    return reset_keys, act_keys
+
+
+def _policy_start(policy, states: State):
+    return policy.init_batch(states.obs) if is_batched(policy) else jax.vmap(policy.init)(states)
+
+
+def _policy_step(policy, states: State, carry, t: jax.Array, act_keys: jax.Array):
+    """The actions at step ``t`` and the policy's next carry, held where a world is done."""
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
+    if is_batched(policy):
+        new_carry, actions = policy.act_batch(carry, states.obs, t, keys)
+    else:
+        new_carry, actions = jax.vmap(policy.act)(carry, states.obs, states, keys)
+    return _freeze(states.done, carry, new_carry), actions
+
+
+def _scene_step(env: TactileEnv, states: State, actions: jax.Array, invalid: jax.Array, record: bool):
+    """The worlds after ``actions`` (done ones held), the invalid-action counts, and with ``record`` the step's record."""
+    new = jax.vmap(env.step)(states, actions)
+    valid = jax.vmap(action_valid)(actions)
+    invalid = invalid + (~states.done & ~valid).astype(jnp.int32)
+    out = None
+    if record:
+        out = {
+            "obs": states.obs, "action": actions, "valid_action": valid, "active": ~states.done,
+            "force": states.metrics["force"], "qpos": states.data.qpos, "metrics": new.metrics,
+        }
+    return _freeze(states.done, states, new), invalid, out
+
+
 def _run(env: TactileEnv, policy: Policy, keys: jax.Array, horizon: int | None, record: bool):
     """``rollout``, and the invalid actions each world received while its episode ran (B,) int32."""
     horizon = env.horizon if horizon is None else horizon
-    reset_keys, act_keys = jax.vmap(lambda k: jnp.stack(jax.random.split(k)))(keys).transpose(1, 0)
+    reset_keys, act_keys = _split_keys(keys)
     states = jax.vmap(env.reset)(reset_keys)
-    batched = is_batched(policy)
-    carry = policy.init_batch(states.obs) if batched else jax.vmap(policy.init)(states)
+    carry = _policy_start(policy, states)
 
     def body(c, t):
         states, carry, invalid = c
-        keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
-        if batched:
-            new_carry, actions = policy.act_batch(carry, states.obs, t, keys)
-        else:
-            new_carry, actions = jax.vmap(policy.act)(carry, states.obs, states, keys)
-        new = jax.vmap(env.step)(states, actions)
-        valid = jax.vmap(action_valid)(actions)
-        invalid = invalid + (~states.done & ~valid).astype(jnp.int32)
-        out = None
-        if record:
-            out = {
-                "obs": states.obs, "action": actions, "valid_action": valid, "active": ~states.done,
-                "force": states.metrics["force"], "qpos": states.data.qpos, "metrics": new.metrics,
-            }
-        return (_freeze(states.done, states, new), _freeze(states.done, carry, new_carry), invalid), out
+        carry, actions = _policy_step(policy, states, carry, t, act_keys)
+        states, invalid, out = _scene_step(env, states, actions, invalid, record)
+        return (states, carry, invalid), out
 
     invalid = jnp.zeros(keys.shape[0], jnp.int32)
     (states, _, invalid), trace = jax.lax.scan(body, (states, carry, invalid), jnp.arange(horizon))
@@ -117,43 +143,101 @@ def _recorded(env: TactileEnv, policy, keys: jax.Array, horizon: int | None):
     return _run(env, policy, keys, horizon, True)
 
 
-def _jitted(fun):
-    """``fun(env, policy, keys, horizon)`` jitted: a pytree policy is an argument (its weights are inputs:
-    one compile per shape), any other policy part of the program, keyed by its hash; jax.jit's own cache
-    keeps the compiled programs."""
-    with_weights = jax.jit(fun, static_argnums=(0, 3))
-    of_policy = jax.jit(fun, static_argnums=(0, 1, 3))
-
-    def call(env: TactileEnv, policy, keys: jax.Array, horizon: int | None = None):
-        if _is_pytree(policy):
-            return with_weights(env, policy, keys, horizon)
-        try:
-            hash(policy)
-        except TypeError:
-            return jax.jit(functools.partial(fun, env, policy, horizon=horizon))(keys)
-        return of_policy(env, policy, keys, horizon)
-
-    return call
+def _with_policy(fun, policy, args: tuple, static: tuple = ()):
+    """``fun(policy, *args)`` jitted (``fun`` a ``{pytree?: jitted}`` pair): a pytree policy is an
+    argument (its weights are inputs: one compile per shape), any other policy part of the program, keyed
+    by its hash; jax.jit's own cache keeps the compiled programs."""
+    if _is_pytree(policy):
+        return fun[True](policy, *args)
+    try:
+        hash(policy)
+    except TypeError:
+        return jax.jit(functools.partial(fun["plain"], policy), static_argnums=tuple(i - 1 for i in static))(*args)
+    return fun[False](policy, *args)
 
 
-_final_jitted = _jitted(_final)
-_recorded_jitted = _jitted(_recorded)
+def _policy_jit(fun, static: tuple = ()) -> dict:
+    return {True: jax.jit(fun, static_argnums=static), False: jax.jit(fun, static_argnums=(0, *static)), "plain": fun}
 
 
-def recorded_rollout(env: TactileEnv, policy, keys: jax.Array, horizon: int | None = None):
+def _final_scan(policy, env: TactileEnv, keys: jax.Array, horizon: int | None):
+    return _final(env, policy, keys, horizon)
+
+
+def _recorded_scan(policy, env: TactileEnv, keys: jax.Array, horizon: int | None):
+    return _recorded(env, policy, keys, horizon)
+
+
+def _scene_reset(env: TactileEnv, keys: jax.Array):
+    reset_keys, act_keys = _split_keys(keys)
+    return jax.vmap(env.reset)(reset_keys), act_keys
+
+
+# The scan: scene and policy as one program per (scene, policy structure, batch size). The host loop: one
+# scene program per (scene, batch size, recorded or not) that every policy shares, and each policy's own.
+_final_scan_jit = _policy_jit(_final_scan, static=(1, 3))
+_recorded_scan_jit = _policy_jit(_recorded_scan, static=(1, 3))
+_scene_reset_jit = jax.jit(_scene_reset, static_argnums=0)
+_scene_advance = jax.jit(_scene_step, static_argnums=(0, 4))
+_policy_start_jit = _policy_jit(_policy_start)
+_policy_step_jit = _policy_jit(_policy_step)
+
+
+def _host_run(env: TactileEnv, policy, keys: jax.Array, horizon: int | None, record: bool):
+    """``_run`` stepped from Python over the jitted scene and policy programs: the same steps in the same
+    order, with the trace (on the host) stacked from each step's record."""
+    horizon = env.horizon if horizon is None else horizon
+    if horizon < 1:
+        raise ValueError(f"a rollout needs a horizon of at least one step, got {horizon}")
+    # Every input committed to the worlds' one device, so that each step's programs see the same input
+    # shardings as the first's (weights restored onto a mesh would give the policy's outputs that mesh's
+    # sharding, and an uncommitted first step a second lowering): one compile of each program.
+    device = next(iter(keys.devices()))
+    keys = jax.device_put(keys, device)
+    if _is_pytree(policy):
+        policy = jax.device_put(policy, device)
+    states, act_keys = _scene_reset_jit(env, keys)
+    carry = jax.device_put(_with_policy(_policy_start_jit, policy, (states,)), device)  # a constant comes out uncommitted
+    invalid = jax.device_put(jnp.zeros(keys.shape[0], jnp.int32), device)
+    steps = []
+    for t in range(horizon):
+        carry, actions = _with_policy(_policy_step_jit, policy, (states, carry, np.int32(t), act_keys))
+        states, invalid, out = _scene_advance(env, states, actions, invalid, record)
+        if record:
+            steps.append(out)
+    trace = jax.tree.map(lambda *x: np.stack(x), *jax.device_get(steps)) if record else None
+    return states, trace, invalid
+
+
+def host_loop_default() -> bool:
+    """Whether rollouts step from the host by default: on a CPU, where compiling is most of a short
+    evaluation and one compiled scene then serves every policy; elsewhere the scan, one program."""
+    return jax.default_backend() == "cpu"
+
+
+def _rolled(env: TactileEnv, policy, keys: jax.Array, horizon: int | None, record: bool, jit: bool = True,
+            host_loop: bool | None = None):
+    """(final states, trace or None, invalid counts) by the chosen loop."""
+    if not jit:
+        return _run(env, policy, keys, horizon, record)
+    if host_loop_default() if host_loop is None else host_loop:
+        return _host_run(env, policy, keys, horizon, record)
+    if record:
+        return _with_policy(_recorded_scan_jit, policy, (env, keys, horizon), static=(1, 3))
+    states, invalid = _with_policy(_final_scan_jit, policy, (env, keys, horizon), static=(1, 3))
+    return states, None, invalid
+
+
+def recorded_rollout(env: TactileEnv, policy, keys: jax.Array, horizon: int | None = None, host_loop: bool | None = None):
     """``rollout(..., record=True)`` jitted, with the invalid-action counts: (final states, trace, invalid (B,)).
-    One compiled program per (scene, policy structure, batch size): demonstration collection
-    (``envs.demos``) and ``evaluate(paths=True)`` both run it, so a reference row evaluated at the
-    demonstrations' batch size compiles nothing new."""
-    return _recorded_jitted(env, policy, keys, horizon)
 
-
-def _final_states(env: TactileEnv, policy, keys: jax.Array, horizon: int | None, jit: bool, paths: bool):
-    """(final states, invalid counts, None or the hand positions (T, B, 3) and active masks (T, B))."""
-    if not paths:
-        return (*(_final_jitted(env, policy, keys, horizon) if jit else _final(env, policy, keys, horizon)), None)
-    states, trace, invalid = _recorded_jitted(env, policy, keys, horizon) if jit else _recorded(env, policy, keys, horizon)
-    return states, invalid, (trace["obs"]["proprio"][..., :3], trace["active"])
+    ``host_loop`` (default :func:`host_loop_default`): step one compiled scene program and the policy's
+    programs from Python, so that every policy on a scene, at one batch size, shares the scene's compile;
+    or (False) run the scan, scene and policy compiled as one program (one per scene, policy structure and
+    batch size; the faster on an accelerator). Demonstration collection (``envs.demos``) and
+    ``evaluate(paths=True)`` both run the recorded program, so in the scan too a reference row evaluated at
+    the demonstrations' batch size compiles nothing new."""
+    return _rolled(env, policy, keys, horizon, True, host_loop=host_loop)
 
 
 @dataclasses.dataclass
@@ -200,15 +284,17 @@ class Evaluation:
 
 
 def evaluate(env: TactileEnv, policy: Policy | BatchedPolicy, seeds: Sequence[int], horizon: int | None = None,
-             jit: bool = True, paths: bool = False) -> Evaluation:
+             jit: bool = True, paths: bool = False, host_loop: bool | None = None) -> Evaluation:
     """Success and metrics of ``policy`` on the episodes of ``seeds`` (one world each, all at once);
     ``paths`` keeps the hand's trajectory too (``render.trajectory_plot``'s input), read from the
-    recorded rollout (``recorded_rollout``, the program demonstrations are collected with)."""
+    recorded rollout (``recorded_rollout``, the program demonstrations are collected with);
+    ``host_loop``: the loop, as there (default: stepped from the host on a CPU, the scan elsewhere)."""
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("evaluate needs at least one seed")
     keys = jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
-    states, invalid, trace = _final_states(env, policy, keys, horizon, jit, paths)
+    states, trace, invalid = _rolled(env, policy, keys, horizon, paths, jit, host_loop)
+    trace = None if trace is None else (trace["obs"]["proprio"][..., :3], trace["active"])
     unstable, invalid = np.asarray(states.unstable), np.asarray(invalid)
     return Evaluation(
         task=env.task.name, seeds=seeds, success=np.asarray(states.success) & ~unstable & (invalid == 0), unstable=unstable,
