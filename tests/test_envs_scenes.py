@@ -43,6 +43,8 @@ def test_reset_gives_observations_of_the_documented_shapes(insert_env):
     fz = np.asarray(obs["tactile_wrench"][:, 2])
     assert (fz < -1.0).all() and fz[0] == pytest.approx(fz[1], rel=1e-3)
     assert insert_env.instruction
+    # The start pose without the physics is the reset's own action.
+    np.testing.assert_array_equal(np.asarray(jax.jit(insert_env.initial_action)(jax.random.key(0))), np.asarray(state.action))
 
 
 def test_nan_action_holds_and_exploded_state_is_caught(insert_env, insert_step):

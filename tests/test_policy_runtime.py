@@ -44,16 +44,11 @@ def encoder():
     return TouchEncoder.from_params(params, config)
 
 
-_START: dict[int, np.ndarray] = {}
-
-
 def normalizers(env, kind: str) -> dict:
-    """Normalisers around the scene's start pose, so that random networks act near the hand (the
-    reset jitted once: run op by op, MJX's forward pass compiles over a thousand small programs)."""
+    """Normalisers around the scene's start pose, so that random networks act near the hand (the pose
+    alone, jitted: no scene physics to compile)."""
     rng = np.random.default_rng(0)
-    if id(env) not in _START:
-        _START[id(env)] = np.asarray(jax.jit(env.reset)(jax.random.key(0)).action)
-    start = _START[id(env)]
+    start = np.asarray(jax.jit(env.initial_action)(jax.random.key(0)))
     rows = start + rng.normal(0, 0.01, (64, 10))
     rows[:, 9] = 1.0  # the grip never moves: a constant dim
     return {"action": fit(rows, kind), "proprio": fit(rows, kind)}
@@ -162,8 +157,10 @@ def test_a_world_acts_alike_whatever_the_batch_and_sees_nothing_privileged(env, 
 
 def test_nan_observations_hold_the_action_and_flag_the_episode(env, encoder):
     policy = policy_of("act_t", env, encoder)
-    reset = jax.jit(env.reset)  # the normalisers' compile, read back: a vmapped reset would be one more
-    obs = jax.tree.map(lambda *x: jnp.stack(x), *(reset(jax.random.key(s)).obs for s in (0, 1)))
+    # Two worlds' observations of the reset's shapes (traced, not compiled) at the start pose.
+    shapes = jax.eval_shape(env.reset, jax.random.key(0)).obs
+    obs = {k: jnp.zeros((2, *v.shape), v.dtype) for k, v in shapes.items()}
+    obs["proprio"] = obs["proprio"].at[:, :10].set(jax.jit(env.initial_action)(jax.random.key(0)))
     obs = {**obs, "proprio": obs["proprio"].at[1, 0].set(jnp.nan)}
     act = jax.jit(lambda p, o, k: p.act_batch(p.init_batch(o), o, jnp.zeros((), jnp.int32), k))
     _, actions = act(policy, obs, jax.random.split(jax.random.key(0), 2))

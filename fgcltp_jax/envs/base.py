@@ -201,6 +201,11 @@ def _in_hand_offset(rng: jax.Array, along: float, across: float, tilt_deg: float
     return jnp.stack([u, v, phi])
 
 
+def _pose_action(pos: jax.Array, rot: jax.Array) -> jax.Array:
+    """The action (10,) commanding the hand to ``pos``, ``rot`` with the grip closed."""
+    return jnp.concatenate([pos, rotations.matrix_to_6d(rot), jnp.ones(1)])
+
+
 class TactileEnv:
     """``reset`` and ``step`` are pure functions of arrays: jit them, vmap them over worlds."""
 
@@ -292,18 +297,27 @@ class TactileEnv:
         params["mass_scale"] = jax.random.uniform(k_m, (), minval=0.7, maxval=1.3)
         return params
 
-    def reset(self, rng: jax.Array) -> State:
+    def _initial_pose(self, rng: jax.Array) -> tuple[dict, jax.Array, jax.Array]:
         k_params, k_hand = jax.random.split(rng)
         params = self.sample_params(k_params)
+        return (params, *self.task.initial_hand(params, k_hand))
+
+    def initial_action(self, rng: jax.Array) -> jax.Array:
+        """``reset(rng).action`` (the commanded start pose, 10,) without the scene's physics: cheap to
+        compile, for centring a policy's normalisers on where the hand starts."""
+        _, pos, rot = self._initial_pose(rng)
+        return _pose_action(pos, rot)
+
+    def reset(self, rng: jax.Array) -> State:
+        params, pos, rot = self._initial_pose(rng)
         m = self._model_for(params)
-        pos, rot = self.task.initial_hand(params, k_hand)
         quat = rotations.matrix_to_quat(rot)
         d = self._data0
         qpos = jnp.asarray(d.qpos).at[:3].set(pos).at[3:7].set(quat).at[self.mount_qpos].set(params["offset"])
         d = d.replace(qpos=qpos, mocap_pos=pos[None], mocap_quat=quat[None])
         d = mjx_compat.forward(m, d)
         heights, centers = tactile_pads.rest_heights(self.profile, self.task.held, params["offset"], self.config.pad_margin)
-        action = jnp.concatenate([pos, rotations.matrix_to_6d(rot), jnp.ones(1)])
+        action = _pose_action(pos, rot)
         reading = self._sense(d, heights, centers, params, action[9], None)
         progress = self.task.init_progress(self, params)
         _, metrics, _, _ = self.task.update(self, progress, d, jnp.zeros(3), params)

@@ -133,39 +133,37 @@ def _run(env: TactileEnv, policy: Policy, keys: jax.Array, horizon: int | None, 
     return states, trace, invalid
 
 
-def _final(env: TactileEnv, policy, keys: jax.Array, horizon: int | None):
-    """Final states and invalid-action counts."""
+class _PolicyPrograms:
+    """``fun(policy, *args)`` jitted two ways: with a pytree policy as an argument (its weights are
+    inputs: one compile per shape), or with a hashable policy static (part of the program);
+    ``static``: the static positions of ``fun``'s arguments after the policy."""
+
+    def __init__(self, fun, static: tuple = ()):
+        self.fun, self.static = fun, static
+        self.policy_input = jax.jit(fun, static_argnums=static)
+        self.policy_static = jax.jit(fun, static_argnums=(0, *static))
+
+
+def _with_policy(programs: _PolicyPrograms, policy, args: tuple):
+    """``programs.fun(policy, *args)`` jitted: a pytree policy as an input, a hashable one static, any
+    other (unhashable, not a pytree) compiled afresh; jax.jit's own cache keeps the compiled programs."""
+    if _is_pytree(policy):
+        return programs.policy_input(policy, *args)
+    try:
+        hash(policy)
+    except TypeError:
+        return jax.jit(functools.partial(programs.fun, policy), static_argnums=tuple(i - 1 for i in programs.static))(*args)
+    return programs.policy_static(policy, *args)
+
+
+def _final_scan(policy, env: TactileEnv, keys: jax.Array, horizon: int | None):
+    """The scan's final states and invalid-action counts."""
     states, _, invalid = _run(env, policy, keys, horizon, False)
     return states, invalid
 
 
-def _recorded(env: TactileEnv, policy, keys: jax.Array, horizon: int | None):
-    return _run(env, policy, keys, horizon, True)
-
-
-def _with_policy(fun, policy, args: tuple, static: tuple = ()):
-    """``fun(policy, *args)`` jitted (``fun`` a ``{pytree?: jitted}`` pair): a pytree policy is an
-    argument (its weights are inputs: one compile per shape), any other policy part of the program, keyed
-    by its hash; jax.jit's own cache keeps the compiled programs."""
-    if _is_pytree(policy):
-        return fun[True](policy, *args)
-    try:
-        hash(policy)
-    except TypeError:
-        return jax.jit(functools.partial(fun["plain"], policy), static_argnums=tuple(i - 1 for i in static))(*args)
-    return fun[False](policy, *args)
-
-
-def _policy_jit(fun, static: tuple = ()) -> dict:
-    return {True: jax.jit(fun, static_argnums=static), False: jax.jit(fun, static_argnums=(0, *static)), "plain": fun}
-
-
-def _final_scan(policy, env: TactileEnv, keys: jax.Array, horizon: int | None):
-    return _final(env, policy, keys, horizon)
-
-
 def _recorded_scan(policy, env: TactileEnv, keys: jax.Array, horizon: int | None):
-    return _recorded(env, policy, keys, horizon)
+    return _run(env, policy, keys, horizon, True)
 
 
 def _scene_reset(env: TactileEnv, keys: jax.Array):
@@ -175,12 +173,12 @@ def _scene_reset(env: TactileEnv, keys: jax.Array):
 
 # The scan: scene and policy as one program per (scene, policy structure, batch size). The host loop: one
 # scene program per (scene, batch size, recorded or not) that every policy shares, and each policy's own.
-_final_scan_jit = _policy_jit(_final_scan, static=(1, 3))
-_recorded_scan_jit = _policy_jit(_recorded_scan, static=(1, 3))
+_final_scan_jit = _PolicyPrograms(_final_scan, static=(1, 3))
+_recorded_scan_jit = _PolicyPrograms(_recorded_scan, static=(1, 3))
 _scene_reset_jit = jax.jit(_scene_reset, static_argnums=0)
 _scene_advance = jax.jit(_scene_step, static_argnums=(0, 4))
-_policy_start_jit = _policy_jit(_policy_start)
-_policy_step_jit = _policy_jit(_policy_step)
+_policy_start_jit = _PolicyPrograms(_policy_start)
+_policy_step_jit = _PolicyPrograms(_policy_step)
 
 
 def _host_run(env: TactileEnv, policy, keys: jax.Array, horizon: int | None, record: bool):
@@ -223,8 +221,8 @@ def _rolled(env: TactileEnv, policy, keys: jax.Array, horizon: int | None, recor
     if host_loop_default() if host_loop is None else host_loop:
         return _host_run(env, policy, keys, horizon, record)
     if record:
-        return _with_policy(_recorded_scan_jit, policy, (env, keys, horizon), static=(1, 3))
-    states, invalid = _with_policy(_final_scan_jit, policy, (env, keys, horizon), static=(1, 3))
+        return _with_policy(_recorded_scan_jit, policy, (env, keys, horizon))
+    states, invalid = _with_policy(_final_scan_jit, policy, (env, keys, horizon))
     return states, None, invalid
 
 
