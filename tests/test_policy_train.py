@@ -161,6 +161,8 @@ def test_dp_acts_with_its_ema_weights(dp):
 def test_resume_gives_the_same_params(dp_alone, demos, features, tmp_path):
     changes = dict(seeds=(0,), checkpoint_every=20)
     train("dp", demos, features, tmp_path, stop_after=30, **changes)  # preempted 10 steps past a checkpoint
+    # Windows are read back one late; the call still wrote its last (step 30) before it left.
+    assert [m["step"] for m in read_metrics(ptrain.run_dir(tmp_path, config("dp"), 0))] == [10, 20, 30]
     resumed = train("dp", demos, features, tmp_path, **changes)
     assert resumed.step == STEPS
     a, b = flat(dp_alone[0].state), flat(resumed.state)

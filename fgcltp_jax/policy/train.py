@@ -527,7 +527,19 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         writers = [_prepare(d, config, normalizers, start) for d in dirs]
         last = [_last_logged(d) for d in dirs]
         static = _static(config)
-        pending, first = [], start + 1
+        def write(window):
+            """Check and write one logging window (first step, last step, its metrics, validation losses)."""
+            first, step, metrics, val = jax.device_get(window)
+            check_finite(metrics, first, config.seeds)
+            for i, writer in enumerate(writers):
+                last[i] = {k: float(np.mean([v[k][i] for v in metrics])) for k in metrics[0]}
+                writer.write(step, last[i])
+                if val is not None:
+                    writer.write(step, {"loss": float(val[i])}, prefix="val")
+
+        # A window is read back one window late, so that reading it never waits on the steps the device
+        # is still running; a checkpoint first writes every window up to its step.
+        pending, first, in_flight = [], start + 1, None
         for step in range(start + 1, config.steps + 1):
             if stop_after is not None and step - start > stop_after:
                 break
@@ -535,23 +547,24 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
             pending.append(metrics)
             save = step % config.checkpoint_every == 0 or step == config.steps
             if save or step % config.log_every == 0:
-                values = jax.device_get(pending)
-                check_finite(values, first, config.seeds)
                 val = None
                 if val_data is not None:  # the weights inference uses: DP's EMA, 3D-TLA's LoRA in the tree
-                    val = jax.device_get(_val_loss[config.compile_fast](static, state["ema"] if config.ema else state["params"], val_data))
-                for i, writer in enumerate(writers):
-                    last[i] = {k: float(np.mean([v[k][i] for v in values])) for k in values[0]}
-                    writer.write(step, last[i])
-                    if val is not None:
-                        writer.write(step, {"loss": float(val[i])}, prefix="val")
-                pending, first = [], step + 1
+                    val = _val_loss[config.compile_fast](static, state["ema"] if config.ema else state["params"], val_data)
+                window = (first, step, pending, val)
+                jax.tree.map(lambda x: x.copy_to_host_async(), (pending, val))
+                if in_flight is not None:
+                    write(in_flight)
+                in_flight, pending, first = window, [], step + 1
             if save:
+                write(in_flight)
+                in_flight = None
                 record = {"method": config.method, "stage": config.stage, "step": step, "config": _record(config),
                           "normalizers": json.loads(normalizers_to_json(normalizers))}
                 host = jax.device_get(state)
                 for i, c in enumerate(checkpointers):
                     c.save(step, _to_saved(seed_slice(host, i)), {**record, "seed": config.seeds[i]}, {"loss": last[i]["loss"]})
+        if in_flight is not None:  # a call stopped early (``stop_after``) still writes what it logged
+            write(in_flight)
     finally:
         for c in checkpointers:
             c.close()
