@@ -268,6 +268,28 @@ def test_the_harness_counts_invalid_actions_and_flags_their_episodes(host_loop):
     assert clean.success.all() and clean.summary()["invalid_actions"] == 0 and clean.flagged_seeds == []
 
 
+def test_an_unhashable_policy_compiles_its_step_once_in_the_host_loop():
+    """A policy neither hashable nor a pytree is jitted once per rollout, not once per control step."""
+    from fgcltp_jax.envs import evaluate
+
+    class Unhashable(_Sloppy):
+        __hash__ = None
+
+    compiled = []
+
+    def on_compile(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiled.append(kwargs.get("fun_name", ""))
+
+    jax.monitoring.register_event_duration_secs_listener(on_compile)
+    try:
+        ev = evaluate.evaluate(_Always(), Unhashable(True), seeds=[20, 21], horizon=5, host_loop=True)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(on_compile)
+    np.testing.assert_array_equal(ev.invalid_actions, [2, 2])
+    assert sum("_policy_step" in name for name in compiled) == 1, compiled
+
+
 # ------------------------------------------------------------------------------- reading a workdir
 
 

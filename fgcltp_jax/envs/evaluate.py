@@ -144,16 +144,17 @@ class _PolicyPrograms:
         self.policy_static = jax.jit(fun, static_argnums=(0, *static))
 
 
-def _with_policy(programs: _PolicyPrograms, policy, args: tuple):
-    """``programs.fun(policy, *args)`` jitted: a pytree policy as an input, a hashable one static, any
-    other (unhashable, not a pytree) compiled afresh; jax.jit's own cache keeps the compiled programs."""
+def _bind(programs: _PolicyPrograms, policy):
+    """``programs.fun`` with ``policy`` bound, jitted: a pytree policy as an input, a hashable one static
+    (jax.jit's own cache keeps those programs), any other (unhashable, not a pytree) jitted here, so a
+    caller that steps it binds it once."""
     if _is_pytree(policy):
-        return programs.policy_input(policy, *args)
+        return functools.partial(programs.policy_input, policy)
     try:
         hash(policy)
     except TypeError:
-        return jax.jit(functools.partial(programs.fun, policy), static_argnums=tuple(i - 1 for i in programs.static))(*args)
-    return programs.policy_static(policy, *args)
+        return jax.jit(functools.partial(programs.fun, policy), static_argnums=tuple(i - 1 for i in programs.static))
+    return functools.partial(programs.policy_static, policy)
 
 
 def _final_scan(policy, env: TactileEnv, keys: jax.Array, horizon: int | None):
@@ -194,12 +195,13 @@ def _host_run(env: TactileEnv, policy, keys: jax.Array, horizon: int | None, rec
     keys = jax.device_put(keys, device)
     if _is_pytree(policy):
         policy = jax.device_put(policy, device)
+    start, act = _bind(_policy_start_jit, policy), _bind(_policy_step_jit, policy)
     states, act_keys = _scene_reset_jit(env, keys)
-    carry = jax.device_put(_with_policy(_policy_start_jit, policy, (states,)), device)  # a constant comes out uncommitted
+    carry = jax.device_put(start(states), device)  # a constant comes out uncommitted
     invalid = jax.device_put(jnp.zeros(keys.shape[0], jnp.int32), device)
     steps = []
     for t in range(horizon):
-        carry, actions = _with_policy(_policy_step_jit, policy, (states, carry, np.int32(t), act_keys))
+        carry, actions = act(states, carry, np.int32(t), act_keys)
         states, invalid, out = _scene_advance(env, states, actions, invalid, record)
         if record:
             steps.append(out)
@@ -221,8 +223,8 @@ def _rolled(env: TactileEnv, policy, keys: jax.Array, horizon: int | None, recor
     if host_loop_default() if host_loop is None else host_loop:
         return _host_run(env, policy, keys, horizon, record)
     if record:
-        return _with_policy(_recorded_scan_jit, policy, (env, keys, horizon))
-    states, invalid = _with_policy(_final_scan_jit, policy, (env, keys, horizon))
+        return _bind(_recorded_scan_jit, policy)(env, keys, horizon)
+    states, invalid = _bind(_final_scan_jit, policy)(env, keys, horizon)
     return states, None, invalid
 
 

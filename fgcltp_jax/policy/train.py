@@ -527,15 +527,16 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         writers = [_prepare(d, config, normalizers, start) for d in dirs]
         last = [_last_logged(d) for d in dirs]
         static = _static(config)
+
         def write(window):
-            """Check and write one logging window (first step, last step, its metrics, validation losses)."""
-            first, step, metrics, val = jax.device_get(window)
-            check_finite(metrics, first, config.seeds)
+            """Check and write one logging window: (its first step, its last, its metrics, the validation losses)."""
+            start_step, end_step, metrics, val = jax.device_get(window)
+            check_finite(metrics, start_step, config.seeds)
             for i, writer in enumerate(writers):
                 last[i] = {k: float(np.mean([v[k][i] for v in metrics])) for k in metrics[0]}
-                writer.write(step, last[i])
+                writer.write(end_step, last[i])
                 if val is not None:
-                    writer.write(step, {"loss": float(val[i])}, prefix="val")
+                    writer.write(end_step, {"loss": float(val[i])}, prefix="val")
 
         # A window is read back one window late, so that reading it never waits on the steps the device
         # is still running; a checkpoint first writes every window up to its step.
