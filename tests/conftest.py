@@ -60,12 +60,15 @@ def pretrain_data(tmp_path_factory):
     return root
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="session", autouse=True)
 def _session_compilation_cache(tmp_path_factory):
     """One cache folder for the whole run, shared by the xdist workers (their temporary folders are
-    siblings), so a program one worker compiled is read back by the other."""
+    siblings), so a program one worker compiled is read back by the other. Switched on here, before any
+    module's fixture runs: a fixture that trains a model as the first thing a worker does compiles
+    into it too, so later tests read those programs back."""
     path = _shared_folder(tmp_path_factory) / "jax_cache_shared"
     path.mkdir(exist_ok=True)
+    use_session_cache(path)
     return path
 
 
@@ -82,8 +85,8 @@ def _compilation_cache(_session_compilation_cache):
 
 
 def use_session_cache(path) -> None:
-    """Switch JAX's persistent cache to the session's folder ``path`` (a module-scoped fixture, set up
-    before the autouse one, calls it itself)."""
+    """Switch JAX's persistent cache to the session's folder ``path`` (a module-scoped fixture that runs
+    a study, which switches it to the study's own folder, calls it itself)."""
     import jax
     from jax.experimental.compilation_cache import compilation_cache as jax_cache
 

@@ -292,3 +292,40 @@ def test_schedule_values():
     np.testing.assert_allclose(float(s(500)), 1e-4, rtol=1e-5)
     with pytest.raises(ValueError):
         optim.ScheduleConfig(warmup_steps=10, total_steps=10)
+
+
+@pytest.mark.parametrize("schedule", [optim.ScheduleConfig(), optim.ScheduleConfig(1e-3, 6, 10), optim.ScheduleConfig(2.5e-5, 1000, 20000, 0.1),
+                                      optim.ScheduleConfig(1e-5, 0, 400, 1.0), optim.ScheduleConfig(1e-4, 0, 50)])
+def test_the_schedule_as_numbers_is_optaxs_warmup_cosine(schedule):
+    reference = optax.warmup_cosine_decay_schedule(0.0, schedule.peak_lr, schedule.warmup_steps, schedule.total_steps,
+                                                   schedule.peak_lr * schedule.end_lr_ratio)
+    counts = jnp.arange(schedule.total_steps + 20)
+    ours = jax.jit(optim.warmup_cosine)(counts, jnp.asarray(schedule.numbers()))  # traced numbers
+    np.testing.assert_allclose(ours, reference(counts), rtol=0, atol=1e-6 * schedule.peak_lr)
+    np.testing.assert_allclose(schedule.create()(counts), reference(counts), rtol=0, atol=1e-6 * schedule.peak_lr)
+
+
+def test_a_traced_schedule_updates_as_the_configs_and_compiles_none_in():
+    """The optimizer built with the schedule's numbers as an argument of the step moves the parameters as
+    the config's own schedule does, and two schedules lower to one program (the numbers are not in it)."""
+    params = {"w": {"kernel": jnp.ones((4, 3))}, "b": {"bias": jnp.zeros(3)}}
+    grads = jax.tree.map(lambda x: jnp.full_like(x, 0.3), params)
+
+    def three_steps(config, numbers):
+        tx = optim.make_optimizer(config, params, numbers)
+        state, p = tx.init(params), params
+        for _ in range(3):
+            updates, state = tx.update(grads, state, p)
+            p = optax.apply_updates(p, updates)
+        return p
+
+    configs = [optim.OptimizerConfig(schedule=optim.ScheduleConfig(peak_lr=lr, warmup_steps=w, total_steps=n))
+               for lr, w, n in ((1e-2, 2, 10), (3e-3, 1, 500))]
+    texts = set()
+    for config in configs:
+        plain = three_steps(config, None)
+        traced = jax.jit(three_steps, static_argnums=0)
+        moved = traced(config, jnp.asarray(config.schedule.numbers()))
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6), moved, plain)
+        texts.add(traced.lower(config, jnp.asarray(config.schedule.numbers())).as_text())
+    assert len(texts) == 1

@@ -151,6 +151,18 @@ def test_vmapped_seeds_equal_single_seed_runs(dp, dp_alone):
             np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
 
+def test_another_schedule_reuses_the_compiled_step(dp, demos, features, tmp_path):
+    """A run that differs only in its schedule (length, peak, warm-up, floor) trains through the step
+    already compiled: the schedule is an argument of the step, and the rate follows the run's own."""
+    sweep = dict(steps=6, peak_lr=1e-3, warmup_steps=2, end_lr_ratio=0.5)
+    assert ptrain._static(config("dp", **sweep)) == ptrain._static(config("dp"))
+    np.testing.assert_allclose(ptrain.schedule_of(config("dp", **sweep)), [1e-3, 2, 6, 5e-4])
+    step = ptrain._train_step[config("dp").compile_fast]
+    compiled = step._cache_size()
+    assert train("dp", demos, features, tmp_path / "sweep", **sweep).step == 6
+    assert step._cache_size() == compiled  # (the static config's schedule is zero: every loss that falls here read the run's)
+
+
 def test_dp_acts_with_its_ema_weights(dp):
     ema, raw = flat(jax.tree.map(lambda x: x[0], dp.state["ema"]["params"])), flat(dp.params[0])
     assert all(np.array_equal(ema[k], raw[k]) for k in ema)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from fgcltp_jax.models.fgcltp import ModelConfig
+from fgcltp_jax.train import optim
 from fgcltp_jax.train.loop import PretrainConfig, finished, train
 from tests.conftest import tiny_config
 from fgcltp_jax.train.metrics import read_metrics
@@ -93,9 +94,9 @@ SHARDED = textwrap.dedent(
     results = []
     for devices in (jax.devices()[:1], jax.devices()):
         mesh = sharding.make_mesh(devices)
-        model, optimizer, state = loop.build(config, batch)
+        model, _, state = loop.build(config, batch)
         state = jax.device_put(state, sharding.replicated(mesh))
-        step = loop.make_train_step(model, optimizer, config, mesh)
+        step = loop.make_train_step(model, config, mesh)
         state, metrics = step(state, sharding.shard_batch(batch, mesh))
         jax.block_until_ready(state)
         results.append((jax.device_get(state.params), float(metrics["loss"])))
@@ -287,7 +288,7 @@ def test_a_pretrained_text_tower_is_loaded_not_initialised(dataset, tmp_path):
 def test_numeric_rows_freeze_where_no_caption_holds_a_token(dataset, tmp_path):
     """A words-captioned run never reads the numeric-token rows: they are frozen (so the step skips the
     text tower's backward pass), and every other parameter moves exactly as with them trainable."""
-    from fgcltp_jax.train import optim, sharding
+    from fgcltp_jax.train import sharding
     from fgcltp_jax.train.loop import MODEL_INPUTS, build, loader_for, make_train_step, optimizer_of
 
     config = tiny_config(dataset, tmp_path / "run", model=dataclasses.replace(tiny_config(dataset, tmp_path).model, variant="cltp"))
@@ -301,12 +302,12 @@ def test_numeric_rows_freeze_where_no_caption_holds_a_token(dataset, tmp_path):
     after = {}
     for name, opt in (("frozen", optimizer_of(config.optimizer, config)), ("trainable", config.optimizer)):
         run = dataclasses.replace(config, optimizer=opt)
-        model, optimizer, state = build(run, batch)
+        model, _, state = build(run, batch)
         mask = flat(optim.trainable_mask(state.params, opt))
         numeric = [k for k in mask if "numeric" in k]
         assert numeric and all(mask[k] == (name == "trainable") for k in numeric)
         state = jax.device_put(state, sharding.replicated(mesh))
-        step = make_train_step(model, optimizer, run, mesh)
+        step = make_train_step(model, run, mesh)
         for _ in range(2):
             state, _ = step(state, sharding.shard_batch(inputs, mesh))
         after[name] = flat(jax.device_get(state.params))
@@ -361,4 +362,11 @@ def test_compile_ahead_leaves_the_run_a_cache_read(dataset, tmp_path):
     assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
     result = train(config)  # cltp's own run: it trains (no regression head) from the programs compiled ahead
     assert result["step"] == 2 and np.isfinite(result["loss"]) and "regression" not in result
+    assert programs() == ahead
+    # Another schedule (a sweep's next learning rate, another length) runs the same step program: the
+    # schedule is an argument of the step, not compiled into it.
+    schedule = optim.ScheduleConfig(peak_lr=3e-3, warmup_steps=1, total_steps=3)
+    swept = dataclasses.replace(config, workdir=str(tmp_path / "swept"), max_steps=3,
+                                optimizer=dataclasses.replace(config.optimizer, schedule=schedule))
+    assert train(swept)["step"] == 3
     assert programs() == ahead

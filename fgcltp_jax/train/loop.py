@@ -149,12 +149,33 @@ def trainable_grads(params, batch, model: FGCLTP, config: PretrainConfig):
     return jax.grad(loss_of_trainable, has_aux=True)(params)
 
 
-def make_train_step(model: FGCLTP, optimizer: optax.GradientTransformation, config: PretrainConfig, mesh):
-    """The jitted step: state donated, batch split over the mesh, everything else replicated; with
-    several seeds, vmapped over the leading seed axis of state, batch and metrics."""
+class TrainStep:
+    """The jitted train step with its schedule bound: called (and lowered) as ``step(state, batch)``, it
+    passes the schedule's numbers to the program as an argument, so runs that differ only in their
+    schedule (its peak, warm-up or length) share one compiled program."""
 
-    def step(state: TrainState, batch):
+    def __init__(self, program, schedule: jax.Array):
+        self.program, self.schedule = program, schedule  # program: jitted, or compiled by ``compiled``
+
+    def __call__(self, state, batch):
+        return self.program(state, batch, self.schedule)
+
+    def lower(self, state, batch):
+        return self.program.lower(state, batch, self.schedule)
+
+    def compiled(self, state, batch) -> TrainStep:
+        """The step compiled now for the shapes of ``state`` and ``batch``: calls then compile nothing."""
+        return TrainStep(self.lower(state, batch).compile(), self.schedule)
+
+
+def make_train_step(model: FGCLTP, config: PretrainConfig, mesh) -> TrainStep:
+    """The jitted step: state donated, batch split over the mesh, everything else replicated; with
+    several seeds, vmapped over the leading seed axis of state, batch and metrics. The optimizer is
+    ``config.optimizer``'s (``make_optimizer``), its schedule an argument of the program."""
+
+    def step(state: TrainState, batch, schedule):
         grads, metrics = trainable_grads(state.params, batch, model, config)
+        optimizer = make_optimizer(config.optimizer, state.params, schedule)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         params = {**params, "logit_scale": losses.clamp_logit_scale(params["logit_scale"])}
@@ -163,8 +184,10 @@ def make_train_step(model: FGCLTP, optimizer: optax.GradientTransformation, conf
 
     state_sharding = sharding.state_sharding(mesh)
     data = sharding.data_sharding(mesh)
-    fn = jax.vmap(step) if config.seeds > 1 else step
-    return jax.jit(fn, in_shardings=(state_sharding, data), out_shardings=(state_sharding, state_sharding), donate_argnums=0)
+    everywhere = sharding.replicated(mesh)
+    fn = jax.vmap(step, in_axes=(0, 0, None)) if config.seeds > 1 else step
+    jitted = jax.jit(fn, in_shardings=(state_sharding, data, everywhere), out_shardings=(state_sharding, state_sharding), donate_argnums=0)
+    return TrainStep(jitted, jax.device_put(config.optimizer.schedule.numbers(), everywhere))
 
 
 def _model_batch(batch: dict) -> dict:
@@ -374,8 +397,8 @@ def compile_ahead(config: PretrainConfig) -> float:
         built = {}
 
         def initial_state():
-            model, optimizer, state = build(config, first, traced=True)
-            built.update(model=model, optimizer=optimizer)
+            model, _, state = build(config, first, traced=True)
+            built.update(model=model)
             return state
 
         shapes = jax.eval_shape(initial_state)
@@ -388,7 +411,7 @@ def compile_ahead(config: PretrainConfig) -> float:
         state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=where, weak_type=x.weak_type), shapes)
         stacked = first_batch(seeds=seeds) if config.seeds > 1 else first
         batch = sharding.shard_batch(_model_batch(stacked), mesh)
-        make_train_step(built["model"], built["optimizer"], config, mesh).lower(state, batch).compile()
+        make_train_step(built["model"], config, mesh).lower(state, batch).compile()
     finally:
         loader.close()
     return time.perf_counter() - clock
@@ -429,7 +452,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     # The model needs a batch's shapes only: one built in this process, not the workers' first.
     first = loader.batch(loader.order(0)[: config.batch_size], 0)
     mark("first_batch_s")
-    model, optimizer, state = build(config, first)
+    model, _, state = build(config, first)
     mark("model_s")
     checkpoints = SeedCheckpoints([Path(run.workdir) for run in runs], keep=config.keep_checkpoints)
     try:
@@ -443,7 +466,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     start = _step_of(state)
     state = jax.device_put(state, sharding.state_sharding(mesh))
     mark("restore_s")
-    step_fn = make_train_step(model, optimizer, config, mesh)
+    step_fn = make_train_step(model, config, mesh)
     writers = [MetricsWriter(run.workdir) for run in runs]
     last: list[dict] = []
     bar = tqdm(total=total_steps, initial=start, unit="step", disable=not config.progress, dynamic_ncols=True)
@@ -466,8 +489,8 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                 if stop.requested:  # Ctrl-C came during the last step or the wait for this batch
                     raise KeyboardInterrupt
                 device_batch = sharding.shard_batch(_model_batch(batch), mesh)
-                if step == start and hasattr(step_fn, "lower"):  # compiled ahead: the start-up log tells compiling from stepping
-                    step_fn = step_fn.lower(state, device_batch).compile()
+                if step == start and isinstance(step_fn, TrainStep):  # compiled ahead: the start-up log tells compiling from stepping
+                    step_fn = step_fn.compiled(state, device_batch)
                     mark("compile_s")
                 state, metrics = step_fn(state, device_batch)
                 # Back-to-back sharded steps on many host CPU devices can stall a collective's

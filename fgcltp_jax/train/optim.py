@@ -29,6 +29,7 @@ import re
 from typing import Any, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 
@@ -62,14 +63,26 @@ class ScheduleConfig:
         if self.warmup_steps < 0 or self.total_steps <= self.warmup_steps:
             raise ValueError(f"need 0 <= warmup_steps < total_steps, got {self.warmup_steps}, {self.total_steps}")
 
+    def numbers(self) -> np.ndarray:
+        """The schedule as data, ``(peak_lr, warmup_steps, total_steps, end_lr)`` in float32, for
+        :func:`warmup_cosine`: a train step that takes them as an argument compiles once for every
+        schedule (a learning-rate sweep, another run length)."""
+        return np.asarray([self.peak_lr, self.warmup_steps, self.total_steps, self.peak_lr * self.end_lr_ratio], np.float32)
+
     def create(self) -> optax.Schedule:
-        return optax.warmup_cosine_decay_schedule(
-            init_value=0.0,
-            peak_value=self.peak_lr,
-            warmup_steps=self.warmup_steps,
-            decay_steps=self.total_steps,
-            end_value=self.peak_lr * self.end_lr_ratio,
-        )
+        numbers = self.numbers()
+        return lambda count: warmup_cosine(count, numbers)
+
+
+def warmup_cosine(count, numbers) -> jax.Array:
+    """The learning rate at update ``count`` of the schedule ``numbers`` (``ScheduleConfig.numbers``,
+    traced or not): ``optax.warmup_cosine_decay_schedule(0, peak, warmup, total, end)``'s value."""
+    peak, warmup, total, end = (numbers[i] for i in range(4))
+    count = jnp.asarray(count, jnp.float32)
+    rise = peak * jnp.clip(count / jnp.maximum(warmup, 1.0), 0.0, 1.0)
+    decay_steps = total - warmup
+    cosine = 0.5 * (1.0 + jnp.cos(jnp.pi * jnp.clip(count - warmup, 0.0, decay_steps) / decay_steps))
+    return jnp.where(count < warmup, rise, end + (peak - end) * cosine)
 
 
 def _key_name(k) -> str:
@@ -165,8 +178,12 @@ def numeric_rows_frozen(config: OptimizerConfig) -> OptimizerConfig:
     return dataclasses.replace(config, frozen_rules=(NUMERIC_ROWS_REGEX, *config.frozen_rules))
 
 
-def make_optimizer(config: OptimizerConfig, params) -> optax.GradientTransformation:
-    """The optimiser for ``params`` (only its tree structure and paths are used)."""
+def make_optimizer(config: OptimizerConfig, params, schedule=None) -> optax.GradientTransformation:
+    """The optimiser for ``params`` (only its tree structure and paths are used). ``schedule``: the
+    learning-rate schedule's numbers (``ScheduleConfig.numbers``) as an array of the step's, so that its
+    compiled program holds no schedule constant; None: ``config.schedule``'s. Either way the optimizer's
+    state is the same."""
+    learning_rate = config.schedule.create() if schedule is None else (lambda count: warmup_cosine(count, schedule))
     labels = optimizer_labels(params, config)
 
     # Called by optax on the trainable sub-tree (frozen leaves replaced by empty MaskedNodes), so
@@ -179,7 +196,7 @@ def make_optimizer(config: OptimizerConfig, params) -> optax.GradientTransformat
         parts.append(optax.clip_by_global_norm(config.grad_clip_norm))
     parts.append(
         optax.adamw(
-            config.schedule.create(),
+            learning_rate,
             b1=config.b1,
             b2=config.b2,
             eps=config.eps,
@@ -201,6 +218,7 @@ __all__ = [
     "DEFAULT_FROZEN_RULES",
     "DEFAULT_DECAY_RULES",
     "ScheduleConfig",
+    "warmup_cosine",
     "OptimizerConfig",
     "path_string",
     "param_labels",
