@@ -4,7 +4,10 @@
            [--workdir outputs/sweep] [--set max_steps=200 ...]
 
 Every combination trains in WORKDIR/<field=value,...>; ``sweep.json`` there collects each run's last
-metrics. Values are parsed as the field's type (int, float, bool, str, None).
+metrics. Values are parsed as the field's type (int, float, bool, str, None). Compiled programs go to
+JAX's persistent cache (``--compilation-cache``, default WORKDIR/jax_cache, or JAX's own
+``JAX_COMPILATION_CACHE_DIR`` where it is set): combinations that differ only in the schedule (peak rate,
+warm-up, length) train through one compiled step.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import typing
 from pathlib import Path
 
 from fgcltp_jax.io_utils import atomic_path
+from fgcltp_jax.train import compilation_cache
 from fgcltp_jax.train.loop import train
 from fgcltp_jax.train.presets import PRETRAIN_PRESETS as PRESETS, ensure_data
 
@@ -81,7 +85,9 @@ def main(argv=None) -> None:
     parser.add_argument("--grid", nargs="+", default=[], help="field=v1,v2 ... (dotted fields)")
     parser.add_argument("--set", dest="sets", nargs="*", default=[], help="field=value applied to every run")
     parser.add_argument("--workdir", type=Path, default=Path("outputs/sweep"))
+    parser.add_argument("--compilation-cache", type=Path, default=None, help="JAX's persistent compilation cache (default WORKDIR/jax_cache)")
     args = parser.parse_args(argv)
+    compilation_cache.enable(args.compilation_cache or compilation_cache.active() or args.workdir / "jax_cache")
     run(args.preset, args.grid, args.workdir, args.sets)
 
 
