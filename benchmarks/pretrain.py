@@ -90,9 +90,9 @@ def measure(config: loop.PretrainConfig, quick: bool) -> dict:
     step = loop.make_train_step(model, config, mesh)
     device_batch = sharding.shard_batch(batch, mesh)
     clock = time.perf_counter()
-    compiled = step.lower(state, device_batch).compile()
+    compiled = step.compiled(state, device_batch)
     compile_s = time.perf_counter() - clock
-    cost = compiled.cost_analysis()
+    cost = compiled.program.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float(matmul_flops(step, state, device_batch))  # before the first call donates ``state``
     holder = {"state": state}
