@@ -46,7 +46,7 @@ def untrained(run, seeds: int):
         sample = next(iter(loader.epoch(0)))
     finally:
         loader.close()
-    model, _, state = build(run, sample)
+    model, state = build(run, sample)
     params = state.params if seeds > 1 else stack([state.params])
     # On the accelerator once, as a restored run's are (``build`` leaves them on the host).
     return model, jax.block_until_ready(jax.device_put(params, jax.devices()[0]))

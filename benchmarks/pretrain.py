@@ -85,7 +85,7 @@ def measure(config: loop.PretrainConfig, quick: bool) -> dict:
     channels = 6 if config.model.displacement_channels else 3
     every = [synthetic_batch(config.batch_size, seed=k, channels=channels) for k in range(config.seeds)]
     batch = every[0] if config.seeds == 1 else {k: np.stack([b[k] for b in every]) for k in every[0]}
-    model, _, state = loop.build(config, every[0])
+    model, state = loop.build(config, every[0])
     state = jax.device_put(state, sharding.state_sharding(mesh))
     step = loop.make_train_step(model, config, mesh)
     device_batch = sharding.shard_batch(batch, mesh)

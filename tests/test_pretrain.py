@@ -36,7 +36,7 @@ def test_loss_falls_and_frozen_weights_do_not_move(dataset, tmp_path):
 
     config = tiny_config(dataset, tmp_path / "run", max_steps=48, checkpoint_every=48)  # one save: checkpoints are tested elsewhere
     first = next(iter(loader_for(config).epoch(0)))
-    _, _, initial = build(config, first)
+    _, initial = build(config, first)
     before = flat(initial.params)
     result = train(config)
     after = flat(result["params"])
@@ -94,7 +94,7 @@ SHARDED = textwrap.dedent(
     results = []
     for devices in (jax.devices()[:1], jax.devices()):
         mesh = sharding.make_mesh(devices)
-        model, _, state = loop.build(config, batch)
+        model, state = loop.build(config, batch)
         state = jax.device_put(state, sharding.replicated(mesh))
         step = loop.make_train_step(model, config, mesh)
         state, metrics = step(state, sharding.shard_batch(batch, mesh))
@@ -141,7 +141,7 @@ def test_trainable_grads_match_the_plain_gradient(dataset, tmp_path):
 
     config = tiny_config(dataset, tmp_path / "run")
     batch = next(iter(loop.loader_for(config).epoch(0)))
-    model, _, state = loop.build(config, batch)
+    model, state = loop.build(config, batch)
     inputs = jax.tree.map(jnp.asarray, loop._model_batch(batch))
     plain, _ = jax.jit(lambda p: jax.grad(loop.loss_fn, has_aux=True)(p, inputs, model, config))(state.params)
     stopped, _ = jax.jit(lambda p: loop.trainable_grads(p, inputs, model, config))(state.params)
@@ -260,7 +260,7 @@ def test_factorial_cells_and_controls(dataset, tmp_path):
     assert config.model.variant == "random_init"
     from fgcltp_jax.train import loop
 
-    _, _, init = loop.build(floor, next(iter(loop.loader_for(floor).epoch(0))))
+    _, init = loop.build(floor, next(iter(loop.loader_for(floor).epoch(0))))
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(init.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -275,7 +275,7 @@ def test_a_pretrained_text_tower_is_loaded_not_initialised(dataset, tmp_path):
     config = tiny_config(dataset, tmp_path / "run", pretrained_text=True,
                          model=ModelConfig(point_preset="tiny", image_preset="tiny", embed_dim=32))
     first = next(iter(loader_for(config).epoch(0)))
-    _, _, state = build(config, first)
+    _, state = build(config, first)
     one = {k: jnp.asarray(first[k])[:1] for k in MODEL_INPUTS if k in first}
     full = jax.jit(FGCLTP(config.model).init)(jax.random.key(config.seed), one)["params"]
     _, text, _ = load_minilm()
@@ -302,7 +302,7 @@ def test_numeric_rows_freeze_where_no_caption_holds_a_token(dataset, tmp_path):
     after = {}
     for name, opt in (("frozen", optimizer_of(config.optimizer, config)), ("trainable", config.optimizer)):
         run = dataclasses.replace(config, optimizer=opt)
-        model, _, state = build(run, batch)
+        model, state = build(run, batch)
         mask = flat(optim.trainable_mask(state.params, opt))
         numeric = [k for k in mask if "numeric" in k]
         assert numeric and all(mask[k] == (name == "trainable") for k in numeric)

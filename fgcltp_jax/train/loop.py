@@ -210,7 +210,7 @@ def _init_program(config: PretrainConfig, model: FGCLTP, sample_batch: dict, tra
 
 
 def build(config: PretrainConfig, sample_batch: dict, traced: bool = False):
-    """(model, optimizer, initial state) for ``config``; the text tower from MiniLM if asked. With
+    """(model, initial state) for ``config``; the text tower from MiniLM if asked. With
     several seeds the state is stacked on a leading seed axis, seed k initialised exactly as a one-seed
     run of that seed is. ``sample_batch``: a batch of one seed (only its shapes are used); ``traced``: built
     inside ``jax.eval_shape`` (``compile_ahead``)."""
@@ -220,7 +220,7 @@ def build(config: PretrainConfig, sample_batch: dict, traced: bool = False):
         raise ValueError(f"no pretrained weights ship for the {config.model.text_tower!r} text tower: set pretrained_text=False (random init)")
     model = FGCLTP(config.model)
     with _on_host():
-        return model, *_initial_state(config, model, sample_batch, traced)
+        return model, _initial_state(config, model, sample_batch, traced)
 
 
 def _on_host():
@@ -257,7 +257,7 @@ def _initial_state(config: PretrainConfig, model: FGCLTP, sample_batch: dict, tr
     # One program: run op by op, the init compiles a small program for each leaf's shape (seconds on a CPU).
     opt_init = jax.jit(optimizer.init)
     states = [TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_init(params)) for params in every]
-    return optimizer, states[0] if config.seeds == 1 else stack(states)
+    return states[0] if config.seeds == 1 else stack(states)
 
 
 def loader_for(config: PretrainConfig, split: str = "train", tokenizer=None) -> TactileLoader:
@@ -397,7 +397,7 @@ def compile_ahead(config: PretrainConfig) -> float:
         built = {}
 
         def initial_state():
-            model, _, state = build(config, first, traced=True)
+            model, state = build(config, first, traced=True)
             built.update(model=model)
             return state
 
@@ -452,7 +452,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     # The model needs a batch's shapes only: one built in this process, not the workers' first.
     first = loader.batch(loader.order(0)[: config.batch_size], 0)
     mark("first_batch_s")
-    model, _, state = build(config, first)
+    model, state = build(config, first)
     mark("model_s")
     checkpoints = SeedCheckpoints([Path(run.workdir) for run in runs], keep=config.keep_checkpoints)
     try:
