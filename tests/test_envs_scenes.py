@@ -49,7 +49,7 @@ def test_reset_gives_observations_of_the_documented_shapes(insert_env):
 
 def test_nan_action_holds_and_exploded_state_is_caught(insert_env, insert_step):
     state = jax.jit(insert_env.reset)(jax.random.key(1))
-    held = insert_step(state, jnp.full(ACTION_DIM, jnp.nan))
+    held = insert_step(state, jnp.full(ACTION_DIM, jnp.nan, jnp.float32))  # not weakly typed: the one compiled step
     assert not bool(held.unstable)
     assert np.allclose(held.action, state.action)
     # A zero 6D rotation names no rotation: it holds the last one (it used to become the identity).

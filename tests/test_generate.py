@@ -98,6 +98,18 @@ def test_different_seed_differs_and_split_by_object(tiny, tmp_path):
     assert not np.array_equal(objects, tiny[1].field("object"))  # seed 3 touches other objects than seed 0
 
 
+def test_shards_of_every_size_run_one_compiled_simulation(tiny, tmp_path):
+    """On the CPU a call of the simulation is a fixed number of touches (a short shard is padded), so
+    datasets of other shard sizes reuse the program the first one compiled (each size compiled its own)."""
+    profile = gen.get_profile(TINY.profile)
+    per_call = gen.touches_per_call(TINY.touch.frames)
+    assert per_call is not None and per_call != TINY.touches_per_shard
+    other = gen.generate(dataclasses.replace(TINY, num_samples=3 * TINY.touch.frames, touches_per_shard=2), tmp_path / "other")
+    assert len(other) == 18 and sorted(set(other.field("touch").tolist())) == [0, 1, 2] and other.complete
+    assert gen._simulate_fn(profile, TINY.touch, "clean")._cache_size() == 1
+    assert gen._heights_fn(profile, TINY.touch)._cache_size() == 1
+
+
 def test_ensure_generated_regenerates_its_own_stale_dataset(tmp_path):
     config = dataclasses.replace(TINY, num_samples=8, touches_per_shard=2)
     root = tmp_path / "small"

@@ -164,6 +164,37 @@ def _device_table(mesh_folder: str | None) -> surface.SurfaceTable:
     return jax.device_put(surface.build_table(objects))
 
 
+def touches_per_call(frames: int) -> int | None:
+    """Touches in one call of the jitted simulation: on the CPU as many as the sensor's default chunk
+    has frames, a fixed number, so that shards and datasets of every size run one compiled program
+    (each size used to compile its own, about 20 s on a laptop); None, the whole shard, on accelerators."""
+    chunk = model.default_chunk()
+    return None if chunk is None else max(1, chunk // frames)
+
+
+def _in_calls(fn, size: int | None, *args) -> list:
+    """``fn`` over the leading axis of the host arrays ``args`` (pytrees), ``size`` rows a call, the last
+    call padded with copies of its final row; ``size`` None, or exactly ``size`` rows: one call. The
+    calls' outputs in order, not waited for (JAX dispatch is asynchronous)."""
+    n = len(jax.tree.leaves(args)[0])
+    if size is None or n == size:
+        return [fn(*args)]
+
+    def part(x, start):
+        rows = np.asarray(x)[start : start + size]
+        return rows if len(rows) == size else np.concatenate([rows, np.repeat(rows[-1:], size - len(rows), axis=0)])
+
+    return [fn(*jax.tree.map(lambda x: part(x, start), args)) for start in range(0, n, size)]
+
+
+def _joined(parts: list, rows: int):
+    """The outputs ``parts`` of ``_in_calls`` as one array of ``rows`` rows: on the host when the calls
+    were split or padded, else the one call's own (device) array."""
+    if len(parts) == 1 and len(parts[0]) == rows:
+        return parts[0]
+    return np.concatenate([np.asarray(p) for p in parts])[:rows]
+
+
 @functools.lru_cache(maxsize=8)
 def _heights_fn(profile: SensorProfile, touch: TouchConfig):
     """Jitted: B planned touches -> their height fields (B, rows, cols), margin included, and the
@@ -177,8 +208,7 @@ def _heights_fn(profile: SensorProfile, touch: TouchConfig):
         return height, realised_depth(profile, height, motions)
 
     def run(table, obj, contact, frame, offset, seed, motions):
-        chunk = model.default_chunk()
-        touches = None if chunk is None else max(1, chunk // motions.depth.shape[1])
+        touches = touches_per_call(motions.depth.shape[1])
         return model.chunked(lambda a: one_touch(table, *a), (obj, contact, frame, offset, seed, motions), touches)
 
     return jax.jit(run)
@@ -217,11 +247,9 @@ def _simulate_fn(profile: SensorProfile, touch: TouchConfig, outputs: str = "cle
         dtypes = {spec.name: spec.dtype for spec in fields(profile)}  # the one schema
         return {name: x.astype(dtypes[name]) for name, x in out.items()}
 
-    def run(heights, motions, keys, calibration):
-        # As many touches per vectorised chunk as the sensor's default chunk has frames.
-        chunk = model.default_chunk()
-        touches = None if chunk is None else max(1, chunk // motions.depth.shape[1])
-        readings, labels = model.chunked(lambda a: one_touch(*a), (heights, motions), touches)
+    def run(heights, motions, key_data, calibration):
+        keys = jax.random.wrap_key_data(key_data)
+        readings, labels = model.chunked(lambda a: one_touch(*a), (heights, motions), touches_per_call(motions.depth.shape[1]))
         if outputs == "clean":
             return stored(readings, labels)
         proxy = stored(jax.vmap(perturbed)(readings, keys, calibration), labels)
@@ -265,26 +293,27 @@ def _planned_heights(config: GeneratorConfig, planned: list) -> tuple[list, jax.
     table = _device_table(config.mesh_folder)
     planned = list(planned)
 
-    def measure(rows):
+    per_call = touches_per_call(config.touch.frames)
+
+    def measure(rows, size):
         plans = [planned[i][1] for i in rows]
         motions = jax.tree.map(lambda *x: np.stack(x), *[p.motion for p in plans])
-        heights, realised = heights_of(
-            table, np.array([planned[i][0] for i in rows], np.int32), np.stack([p.contact for p in plans]),
+        parts = _in_calls(
+            lambda *a: heights_of(table, *a), size,
+            np.array([planned[i][0] for i in rows], np.int32), np.stack([p.contact for p in plans]),
             np.stack([p.frame for p in plans]), np.stack([p.contact_offset for p in plans]),
             np.array([p.sample_seed for p in plans], np.uint32), motions,
         )
+        heights = _joined([h for h, _ in parts], len(rows))
+        realised = np.concatenate([np.asarray(r) for _, r in parts])[: len(rows)]
         return heights, too_deep(profile, realised, motions.depth)
 
     def remeasure(rows):
         # Redraws are few: measured in batches of one fixed size, so that a single extra shape compiles.
-        size = max(1, len(planned) // 8)
-        parts = [rows[i : i + size] for i in range(0, len(rows), size)]
-        results = [measure(part + part[:1] * (size - len(part))) for part in parts]
-        heights = jnp.concatenate([h[: len(part)] for (h, _), part in zip(results, parts)])
-        bad = np.concatenate([b[: len(part)] for (_, b), part in zip(results, parts)])
+        heights, bad = measure(rows, per_call or max(1, len(planned) // 8))
         return heights, [r for r, b in zip(rows, bad) if b]
 
-    heights, bad = measure(list(range(len(planned))))
+    heights, bad = measure(list(range(len(planned))), per_call)
     bad = [int(i) for i in np.flatnonzero(bad)]
     redrawn = 0
     for _ in range(MAX_DRAWS):
@@ -295,10 +324,19 @@ def _planned_heights(config: GeneratorConfig, planned: list) -> tuple[list, jax.
             planned[i] = (obj_id, plan_touch(objects[obj_id], profile, config.touch, rng), split, rng)
         redrawn += len(bad)
         fresh, still = remeasure(bad)
-        heights = heights.at[np.asarray(bad)].set(fresh)
+        heights = _with_rows(heights, np.asarray(bad), fresh)
         bad = still
     names = sorted({objects[planned[i][0]].name for i in bad})
     raise RuntimeError(f"no pose within the commanded depth in {MAX_DRAWS} draws for {', '.join(names)}: check the mesh and config.touch")
+
+
+def _with_rows(heights, rows: np.ndarray, fresh):
+    """``heights`` with rows ``rows`` replaced by ``fresh``, on the host or the device, where it is."""
+    if isinstance(heights, np.ndarray):
+        heights = heights.copy()
+        heights[rows] = np.asarray(fresh)
+        return heights
+    return heights.at[rows].set(fresh)
 
 
 _GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
@@ -329,7 +367,7 @@ class _Dispatched:
     index: int
     planned: list
     motions: object
-    device: dict
+    device: dict  # field -> its arrays, one a call of the simulation (``_in_calls``), joined by ``_collect``
     redrawn: int  # poses drawn again because they would have indented deeper than commanded
     proxy: dict | None = None  # the proxy twin's PROXY_FIELDS, when both are simulated at once
 
@@ -353,11 +391,14 @@ def _dispatch(config: GeneratorConfig, index: int, twins: bool = False) -> _Disp
     seen_by = proxy_twin(config) if twins else config
     units = unit_of_touch(seen_by, index * config.touches_per_shard + np.arange(touches))
     calibration = jax.tree.map(lambda table: table[units], sensor_units(seen_by))
-    device = simulate(heights, motions, keys, calibration)
+    calls = _in_calls(simulate, touches_per_call(frames), heights, motions, np.asarray(jax.random.key_data(keys)), calibration)
+
+    def by_field(outputs: list[dict]) -> dict:
+        return {name: [out[name] for out in outputs] for name in outputs[0]}
+
     if twins:
-        device, proxy = device
-        return _Dispatched(index, planned, motions, device, redrawn, proxy)
-    return _Dispatched(index, planned, motions, device, redrawn)
+        return _Dispatched(index, planned, motions, by_field([c[0] for c in calls]), redrawn, by_field([c[1] for c in calls]))
+    return _Dispatched(index, planned, motions, by_field(calls), redrawn)
 
 
 def _collect(config: GeneratorConfig, objects: tuple[TactileObject, ...], job: _Dispatched) -> tuple[dict[str, np.ndarray], dict]:
@@ -377,7 +418,7 @@ def _collect(config: GeneratorConfig, objects: tuple[TactileObject, ...], job: _
         return np.repeat(np.asarray(values), frames)[:count]
 
     raw = {
-        **{name: flat(x) for name, x in job.device.items()},
+        **{name: flat(np.concatenate([np.asarray(part) for part in parts])) for name, parts in job.device.items()},
         "object_class": per_touch([vocab.class_index(vocab.SHAPE_CLASSES, objects[i].shape_class) for i in object_ids]),
         "texture": per_touch([vocab.class_index(vocab.TEXTURE_CLASSES, objects[i].texture_class) for i in object_ids]),
         "texture_valid": per_touch([label_rules.texture_resolvable(profile, objects[i].texture) for i in object_ids]),
