@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -305,11 +306,12 @@ def test_the_schedule_as_numbers_is_optaxs_warmup_cosine(schedule):
     np.testing.assert_allclose(schedule.create()(counts), reference(counts), rtol=0, atol=1e-6 * schedule.peak_lr)
 
 
-def test_a_traced_schedule_updates_as_the_configs_and_compiles_none_in():
-    """The optimizer built with the schedule's numbers as an argument of the step moves the parameters as
-    the config's own schedule does, and two schedules lower to one program (the numbers are not in it)."""
-    params = {"w": {"kernel": jnp.ones((4, 3))}, "b": {"bias": jnp.zeros(3)}}
-    grads = jax.tree.map(lambda x: jnp.full_like(x, 0.3), params)
+def test_traced_optimizer_numbers_update_as_the_configs_and_compile_none_in():
+    """The optimizer built with its numbers (schedule, AdamW's, the clipping norm) as an argument of the
+    step moves the parameters as the config's constants do, and configs that differ only in numbers lower
+    to one program (none of them is in it); clipping on or off is the program's own."""
+    params = {"w": {"kernel": jnp.linspace(-1.0, 1.0, 12).reshape(4, 3)}, "b": {"bias": jnp.zeros(3)}}
+    grads = {"w": {"kernel": jnp.full((4, 3), 0.3)}, "b": {"bias": jnp.asarray([2.0, -0.5, 1e-3])}}
 
     def three_steps(config, numbers):
         tx = optim.make_optimizer(config, params, numbers)
@@ -319,13 +321,20 @@ def test_a_traced_schedule_updates_as_the_configs_and_compiles_none_in():
             p = optax.apply_updates(p, updates)
         return p
 
-    configs = [optim.OptimizerConfig(schedule=optim.ScheduleConfig(peak_lr=lr, warmup_steps=w, total_steps=n))
-               for lr, w, n in ((1e-2, 2, 10), (3e-3, 1, 500))]
+    S = optim.ScheduleConfig
+    configs = [optim.OptimizerConfig(schedule=S(peak_lr=1e-2, warmup_steps=2, total_steps=10)),
+               optim.OptimizerConfig(schedule=S(3e-3, 1, 500), weight_decay=0.3, b1=0.8, b2=0.9, eps=1e-2, grad_clip_norm=0.5),
+               optim.OptimizerConfig(schedule=S(1e-3, 0, 20), weight_decay=0.0, b1=0.95, b2=0.999, eps=1e-8, grad_clip_norm=10.0)]
     texts = set()
     for config in configs:
         plain = three_steps(config, None)
         traced = jax.jit(three_steps, static_argnums=0)
-        moved = traced(config, jnp.asarray(config.schedule.numbers()))
-        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6), moved, plain)
-        texts.add(traced.lower(config, jnp.asarray(config.schedule.numbers())).as_text())
+        numbers = jnp.asarray(config.numbers())
+        moved = traced(config, numbers)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), moved, plain)
+        # One program for every config of the same rules (the numbers' values are not in it).
+        texts.add(traced.lower(configs[0], numbers).as_text())
     assert len(texts) == 1
+    unclipped = dataclasses.replace(configs[0], grad_clip_norm=None)
+    assert unclipped.numbers()[8] == 0.0 and len(configs[0].numbers()) == 9
+    np.testing.assert_allclose(three_steps(unclipped, jnp.asarray(unclipped.numbers()))["b"]["bias"], three_steps(unclipped, None)["b"]["bias"], rtol=1e-5)

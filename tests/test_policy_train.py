@@ -151,12 +151,13 @@ def test_vmapped_seeds_equal_single_seed_runs(dp, dp_alone):
             np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
 
-def test_another_schedule_reuses_the_compiled_step(dp, demos, features, tmp_path):
-    """A run that differs only in its schedule (length, peak, warm-up, floor) trains through the step
-    already compiled: the schedule is an argument of the step, and the rate follows the run's own."""
-    sweep = dict(steps=6, peak_lr=1e-3, warmup_steps=2, end_lr_ratio=0.5)
+def test_another_schedule_or_adamw_numbers_reuse_the_compiled_step(dp, demos, features, tmp_path):
+    """A run that differs only in its optimizer's numbers (length, peak, warm-up, floor, weight decay,
+    Adam's b2) trains through the step already compiled: they are an argument of the step, and the
+    rate follows the run's own."""
+    sweep = dict(steps=6, peak_lr=1e-3, warmup_steps=2, end_lr_ratio=0.5, weight_decay=1e-3, b2=0.99)
     assert ptrain._static(config("dp", **sweep)) == ptrain._static(config("dp"))
-    np.testing.assert_allclose(ptrain.schedule_of(config("dp", **sweep)), [1e-3, 2, 6, 5e-4])
+    np.testing.assert_allclose(ptrain.optimizer_numbers(config("dp", **sweep))[:7], [1e-3, 2, 6, 5e-4, 1e-3, 0.95, 0.99])
     step = ptrain._train_step[config("dp").compile_fast]
     compiled = step._cache_size()
     assert train("dp", demos, features, tmp_path / "sweep", **sweep).step == 6

@@ -256,15 +256,16 @@ def _touch_dim(data: PolicyData) -> int | None:
 
 def _static(config: PolicyTrainConfig) -> PolicyTrainConfig:
     """``config`` with the fields that do not change the compiled programs normalised, so that runs
-    differing only in them (other seeds, logging, checkpoints, the schedule: an argument of the step)
-    share one compile."""
+    differing only in them (other seeds, logging, checkpoints, the optimizer's numbers: an argument of
+    the step) share one compile. Whether the gradient is clipped stays: it is the program's."""
     return dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), log_every=1, checkpoint_every=1, keep_checkpoints=1,
-                               from_stage1=True, steps=1, warmup_steps=0, peak_lr=0.0, end_lr_ratio=0.0)
+                               from_stage1=True, steps=1, warmup_steps=0, peak_lr=0.0, end_lr_ratio=0.0, b1=0.0, b2=0.0, eps=0.0,
+                               weight_decay=0.0, grad_clip=None if config.grad_clip is None else 1.0)
 
 
-def schedule_of(config: PolicyTrainConfig) -> np.ndarray:
-    """The learning-rate schedule's numbers the step takes (``ScheduleConfig.numbers``)."""
-    return optimizer_config(config).schedule.numbers()
+def optimizer_numbers(config: PolicyTrainConfig) -> np.ndarray:
+    """The optimizer's numbers the step takes (``OptimizerConfig.numbers``: schedule, AdamW's, clip)."""
+    return optimizer_config(config).numbers()
 
 
 def _jit(fun, **kwargs) -> dict:
@@ -347,13 +348,13 @@ def loss_fn(config: PolicyTrainConfig, model, tree: dict, data: PolicyData, key:
     return loss, {"loss": loss, "l1": l1, "kl": kl}
 
 
-def _one_step(config: PolicyTrainConfig, state: dict, data: PolicyData, schedule: jax.Array) -> tuple[dict, dict]:
+def _one_step(config: PolicyTrainConfig, state: dict, data: PolicyData, numbers: jax.Array) -> tuple[dict, dict]:
     """One seed's optimizer step; model and optimizer are rebuilt from the (static) config and the
-    tree's paths, the learning rate from ``schedule`` (``schedule_of``), so the compiled step depends
-    on nothing else."""
+    tree's paths, the learning rate and AdamW's numbers from ``numbers`` (``optimizer_numbers``), so
+    the compiled step depends on nothing else."""
     model = make_model(config, _touch_dim(data))
     opt_config = optimizer_config(config)
-    optimizer = make_optimizer(opt_config, state["params"], schedule)
+    optimizer = make_optimizer(opt_config, state["params"], numbers)
     trainable = trainable_mask(state["params"], opt_config)
     key, sub = jax.random.split(state["key"])
 
@@ -376,8 +377,8 @@ def _opt_init_all(config: PolicyTrainConfig, trees: dict):
     return jax.vmap(make_optimizer(optimizer_config(config), seed_slice(trees, 0)).init)(trees)
 
 
-def _step_all(config: PolicyTrainConfig, state: dict, data: PolicyData, schedule: jax.Array) -> tuple[dict, dict]:
-    return jax.vmap(functools.partial(_one_step, config), in_axes=(0, None, None))(state, data, schedule)
+def _step_all(config: PolicyTrainConfig, state: dict, data: PolicyData, numbers: jax.Array) -> tuple[dict, dict]:
+    return jax.vmap(functools.partial(_one_step, config), in_axes=(0, None, None))(state, data, numbers)
 
 
 def _val_loss_all(config: PolicyTrainConfig, trees: dict, data: PolicyData) -> jax.Array:
@@ -396,11 +397,11 @@ _val_loss = _jit(_val_loss_all, static_argnums=0)
 _train_step = _jit(_step_all, static_argnums=0, donate_argnums=1)
 
 
-def train_step(config: PolicyTrainConfig, state: dict, data: PolicyData, schedule) -> tuple[dict, dict]:
+def train_step(config: PolicyTrainConfig, state: dict, data: PolicyData, numbers) -> tuple[dict, dict]:
     """Every seed's step at once, jitted: ``state`` (S, ...), donated -> (state, metrics (S,)); the data
-    and the schedule (``schedule_of`` the run's config) are shared. ``config`` is static: pass
-    ``_static(config)`` so that runs share compiles."""
-    return _train_step[config.compile_fast](config, state, data, schedule)
+    and the optimizer's numbers (``optimizer_numbers`` of the run's config) are shared. ``config`` is
+    static: pass ``_static(config)`` so that runs share compiles."""
+    return _train_step[config.compile_fast](config, state, data, numbers)
 
 
 # ------------------------------------------------------------------------------ run folders
@@ -534,7 +535,7 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         state = jax.device_put(state, jax.devices()[0])
         writers = [_prepare(d, config, normalizers, start) for d in dirs]
         last = [_last_logged(d) for d in dirs]
-        static, schedule = _static(config), jax.device_put(schedule_of(config), jax.devices()[0])
+        static, numbers = _static(config), jax.device_put(optimizer_numbers(config), jax.devices()[0])
 
         def write(window):
             """Check and write one logging window: (its first step, its last, its metrics, the validation losses)."""
@@ -552,7 +553,7 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         for step in range(start + 1, config.steps + 1):
             if stop_after is not None and step - start > stop_after:
                 break
-            state, metrics = train_step(static, state, data, schedule)
+            state, metrics = train_step(static, state, data, numbers)
             pending.append(metrics)
             save = step % config.checkpoint_every == 0 or step == config.steps
             if save or step % config.log_every == 0:
@@ -611,6 +612,6 @@ def load_policy(directory: str | Path, method: str | None = None) -> tuple[Any, 
 
 __all__ = [
     "TLA_FROZEN", "PolicyTrainConfig", "preset", "optimizer_config", "run_dir", "make_model", "instruction_tokens", "episode_instructions", "stack",
-    "seed_slice", "merged", "inference_params", "trainable_count", "loss_fn", "train_step", "schedule_of", "check_finite", "TrainResult",
+    "seed_slice", "merged", "inference_params", "trainable_count", "loss_fn", "train_step", "optimizer_numbers", "check_finite", "TrainResult",
     "train_seeds", "load_policy",
 ]

@@ -150,32 +150,33 @@ def trainable_grads(params, batch, model: FGCLTP, config: PretrainConfig):
 
 
 class TrainStep:
-    """The jitted train step with its schedule bound: called (and lowered) as ``step(state, batch)``, it
-    passes the schedule's numbers to the program as an argument, so runs that differ only in their
-    schedule (its peak, warm-up or length) share one compiled program."""
+    """The jitted train step with its optimizer's numbers bound: called (and lowered) as ``step(state,
+    batch)``, it passes ``OptimizerConfig.numbers`` (the schedule, AdamW's, the clipping norm) to the
+    program as an argument, so runs that differ only in them (a learning-rate or weight-decay sweep,
+    another length) share one compiled program."""
 
-    def __init__(self, program, schedule: jax.Array):
-        self.program, self.schedule = program, schedule  # program: jitted, or compiled by ``compiled``
+    def __init__(self, program, numbers: jax.Array):
+        self.program, self.numbers = program, numbers  # program: jitted, or compiled by ``compiled``
 
     def __call__(self, state, batch):
-        return self.program(state, batch, self.schedule)
+        return self.program(state, batch, self.numbers)
 
     def lower(self, state, batch):
-        return self.program.lower(state, batch, self.schedule)
+        return self.program.lower(state, batch, self.numbers)
 
     def compiled(self, state, batch) -> TrainStep:
         """The step compiled now for the shapes of ``state`` and ``batch``: calls then compile nothing."""
-        return TrainStep(self.lower(state, batch).compile(), self.schedule)
+        return TrainStep(self.lower(state, batch).compile(), self.numbers)
 
 
 def make_train_step(model: FGCLTP, config: PretrainConfig, mesh) -> TrainStep:
     """The jitted step: state donated, batch split over the mesh, everything else replicated; with
     several seeds, vmapped over the leading seed axis of state, batch and metrics. The optimizer is
-    ``config.optimizer``'s (``make_optimizer``), its schedule an argument of the program."""
+    ``config.optimizer``'s (``make_optimizer``), its numbers an argument of the program."""
 
-    def step(state: TrainState, batch, schedule):
+    def step(state: TrainState, batch, numbers):
         grads, metrics = trainable_grads(state.params, batch, model, config)
-        optimizer = make_optimizer(config.optimizer, state.params, schedule)
+        optimizer = make_optimizer(config.optimizer, state.params, numbers)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         params = {**params, "logit_scale": losses.clamp_logit_scale(params["logit_scale"])}
@@ -187,7 +188,7 @@ def make_train_step(model: FGCLTP, config: PretrainConfig, mesh) -> TrainStep:
     everywhere = sharding.replicated(mesh)
     fn = jax.vmap(step, in_axes=(0, 0, None)) if config.seeds > 1 else step
     jitted = jax.jit(fn, in_shardings=(state_sharding, data, everywhere), out_shardings=(state_sharding, state_sharding), donate_argnums=0)
-    return TrainStep(jitted, jax.device_put(config.optimizer.schedule.numbers(), everywhere))
+    return TrainStep(jitted, jax.device_put(config.optimizer.numbers(), everywhere))
 
 
 def _model_batch(batch: dict) -> dict:

@@ -130,6 +130,14 @@ class OptimizerConfig:
     frozen_rules: tuple[Any, ...] = DEFAULT_FROZEN_RULES
     decay_rules: tuple[tuple[str, str], ...] = DEFAULT_DECAY_RULES
 
+    def numbers(self) -> np.ndarray:
+        """Every number of the optimizer as data, float32: the schedule's (``ScheduleConfig.numbers``),
+        then ``weight_decay, b1, b2, eps`` and the clipping norm (0 when off). A train step that takes
+        them as an argument (``make_optimizer(..., numbers)``) compiles once for a sweep over any of them;
+        only whether clipping is on and the rules are part of the program."""
+        extra = [self.weight_decay, self.b1, self.b2, self.eps, self.grad_clip_norm or 0.0]
+        return np.concatenate([self.schedule.numbers(), np.asarray(extra, np.float32)])
+
 
 def _freeze_rules(config: OptimizerConfig) -> list[tuple[str, str]]:
     return [(r, FROZEN) if isinstance(r, str) else tuple(r) for r in config.frozen_rules]
@@ -178,12 +186,17 @@ def numeric_rows_frozen(config: OptimizerConfig) -> OptimizerConfig:
     return dataclasses.replace(config, frozen_rules=(NUMERIC_ROWS_REGEX, *config.frozen_rules))
 
 
-def make_optimizer(config: OptimizerConfig, params, schedule=None) -> optax.GradientTransformation:
-    """The optimiser for ``params`` (only its tree structure and paths are used). ``schedule``: the
-    learning-rate schedule's numbers (``ScheduleConfig.numbers``) as an array of the step's, so that its
-    compiled program holds no schedule constant; None: ``config.schedule``'s. Either way the optimizer's
-    state is the same."""
-    learning_rate = config.schedule.create() if schedule is None else (lambda count: warmup_cosine(count, schedule))
+def make_optimizer(config: OptimizerConfig, params, numbers=None) -> optax.GradientTransformation:
+    """The optimiser for ``params`` (only its tree structure and paths are used). ``numbers``: the
+    optimizer's numbers (``OptimizerConfig.numbers``: schedule, AdamW's, the clipping norm) as an array
+    of the step's, so that its compiled program holds none of them as a constant; None: ``config``'s own.
+    Either way the optimizer's state is the same."""
+    if numbers is None:
+        learning_rate = config.schedule.create()
+        weight_decay, b1, b2, eps, clip = config.weight_decay, config.b1, config.b2, config.eps, config.grad_clip_norm
+    else:
+        learning_rate = lambda count: warmup_cosine(count, numbers[:4])  # noqa: E731
+        weight_decay, b1, b2, eps, clip = (numbers[i] for i in range(4, 9))
     labels = optimizer_labels(params, config)
 
     # Called by optax on the trainable sub-tree (frozen leaves replaced by empty MaskedNodes), so
@@ -193,17 +206,8 @@ def make_optimizer(config: OptimizerConfig, params, schedule=None) -> optax.Grad
 
     parts = []
     if config.grad_clip_norm is not None:
-        parts.append(optax.clip_by_global_norm(config.grad_clip_norm))
-    parts.append(
-        optax.adamw(
-            learning_rate,
-            b1=config.b1,
-            b2=config.b2,
-            eps=config.eps,
-            weight_decay=config.weight_decay,
-            mask=decay_fn,
-        )
-    )
+        parts.append(optax.clip_by_global_norm(clip))
+    parts.append(optax.adamw(learning_rate, b1=b1, b2=b2, eps=eps, weight_decay=weight_decay, mask=decay_fn))
     return optax.multi_transform({TRAIN: optax.chain(*parts), FROZEN: optax.set_to_zero()}, labels)
 
 
