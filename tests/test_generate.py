@@ -104,10 +104,30 @@ def test_shards_of_every_size_run_one_compiled_simulation(tiny, tmp_path):
     profile = gen.get_profile(TINY.profile)
     per_call = gen.touches_per_call(TINY.touch.frames)
     assert per_call is not None and per_call != TINY.touches_per_shard
+    simulate, heights = gen._simulate_fn(profile, TINY.touch, "clean"), gen._heights_fn(profile, TINY.touch)
+    compiled = simulate._cache_size(), heights._cache_size()  # tiny's programs
     other = gen.generate(dataclasses.replace(TINY, num_samples=3 * TINY.touch.frames, touches_per_shard=2), tmp_path / "other")
     assert len(other) == 18 and sorted(set(other.field("touch").tolist())) == [0, 1, 2] and other.complete
-    assert gen._simulate_fn(profile, TINY.touch, "clean")._cache_size() == 1
-    assert gen._heights_fn(profile, TINY.touch)._cache_size() == 1
+    assert (simulate._cache_size(), heights._cache_size()) == compiled
+
+
+def test_the_accelerators_one_call_a_shard_gives_the_cpus_dataset(tmp_path, monkeypatch):
+    """Where the sensor vectorises a whole batch (accelerators: ``default_chunk`` None) a shard is one
+    call; its dataset is the CPU's fixed calls' up to rounding: the same labels, the floats within it."""
+    from fgcltp_jax.sensor import model
+
+    config = dataclasses.replace(TINY, num_samples=2 * TINY.touch.frames, touches_per_shard=2)
+    cpu = gen.generate(config, tmp_path / "cpu")
+    monkeypatch.setattr(model, "default_chunk", lambda: None)
+    assert gen.touches_per_call(TINY.touch.frames) is None
+    whole = gen.generate(config, tmp_path / "whole")
+    for spec in gen.fields(gen.get_profile(TINY.profile)):
+        a, b = cpu.field(spec.name), whole.field(spec.name)
+        if spec.name in ("markers", "wrench", "depth_map", "image") or np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a.astype(np.float64), b.astype(np.float64), rtol=1e-4, atol=2e-3 if spec.name != "image" else 1.0,
+                                       err_msg=spec.name)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=spec.name)
 
 
 def test_ensure_generated_regenerates_its_own_stale_dataset(tmp_path):
