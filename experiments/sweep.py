@@ -6,8 +6,9 @@
 Every combination trains in WORKDIR/<field=value,...>; ``sweep.json`` there collects each run's last
 metrics. Values are parsed as the field's type (int, float, bool, str, None). Compiled programs go to
 JAX's persistent cache (``--compilation-cache``, default WORKDIR/jax_cache, or JAX's own
-``JAX_COMPILATION_CACHE_DIR`` where it is set): combinations that differ only in the schedule (peak rate,
-warm-up, length) train through one compiled step.
+``JAX_COMPILATION_CACHE_DIR`` where it is set): combinations that differ only in the optimizer's numbers
+(peak rate, warm-up, length, weight decay, Adam's betas and eps, the clipping norm) train through one
+compiled step.
 """
 
 from __future__ import annotations

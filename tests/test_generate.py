@@ -123,7 +123,7 @@ def test_the_accelerators_one_call_a_shard_gives_the_cpus_dataset(tmp_path, monk
     whole = gen.generate(config, tmp_path / "whole")
     for spec in gen.fields(gen.get_profile(TINY.profile)):
         a, b = cpu.field(spec.name), whole.field(spec.name)
-        if spec.name in ("markers", "wrench", "depth_map", "image") or np.issubdtype(a.dtype, np.floating):
+        if spec.name == "image" or np.issubdtype(a.dtype, np.floating):
             np.testing.assert_allclose(a.astype(np.float64), b.astype(np.float64), rtol=1e-4, atol=2e-3 if spec.name != "image" else 1.0,
                                        err_msg=spec.name)
         else:

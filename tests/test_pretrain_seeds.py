@@ -53,7 +53,7 @@ def test_vmapped_seeds_equal_the_seeds_trained_alone(three):
         np.testing.assert_allclose([m["loss"] for m in steps], [m["loss"] for m in single], rtol=1e-4, err_msg=f"seed {seed}")
         diffs = np.concatenate([np.abs(a - b).ravel() for a, b in zip(leaves(take(together["params"], k)), leaves(alone[k]["params"]))])
         # No parameter half a step's lr (1e-3) off; a few in a million a tenth of a step, where a sum of
-        # nearly cancelling gradients amplifies the batched program's rounding (seen: 1 of 1.6M at 1.07e-4).
+        # nearly cancelling gradients amplifies the batched program's rounding (seen on one parameter).
         assert diffs.max() < 5e-4 and np.mean(diffs > 1e-4) < 1e-5, (seed, diffs.max(), int(np.sum(diffs > 1e-4)))
         assert np.median(diffs) < 1e-6  # another seed's data or init is off everywhere
     # The seeds differ from each other: own init, data order and augmentation.

@@ -167,7 +167,7 @@ def _device_table(mesh_folder: str | None) -> surface.SurfaceTable:
 def touches_per_call(frames: int) -> int | None:
     """Touches in one call of the jitted simulation: on the CPU as many as the sensor's default chunk
     has frames, a fixed number, so that shards and datasets of every size run one compiled program
-    (each size used to compile its own, about 20 s on a laptop); None, the whole shard, on accelerators."""
+    (one call a shard compiled a program for each shard size); None, the whole shard, on accelerators."""
     chunk = model.default_chunk()
     return None if chunk is None else max(1, chunk // frames)
 
@@ -309,7 +309,8 @@ def _planned_heights(config: GeneratorConfig, planned: list) -> tuple[list, jax.
         return heights, too_deep(profile, realised, motions.depth)
 
     def remeasure(rows):
-        # Redraws are few: measured in batches of one fixed size, so that a single extra shape compiles.
+        # Redraws are few: measured in calls of one fixed size (the CPU's own; on accelerators an eighth
+        # of the shard), so that at most one extra shape compiles.
         heights, bad = measure(rows, per_call or max(1, len(planned) // 8))
         return heights, [r for r, b in zip(rows, bad) if b]
 
