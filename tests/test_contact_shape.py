@@ -136,7 +136,7 @@ def test_sensor_presses_of_analytic_indenters():
     }
     heights = np.stack([h for h, _ in presses.values()])
     r = sensor.simulate(GS2, heights, sensor.Motion.make(depth=np.array([d for _, d in presses.values()])))
-    lab = jax.vmap(lambda d, c, w: labels.compute(GS2, d, c, w))(r.marker_displacement, r.contact_mask, r.wrench)
+    lab = jax.jit(jax.vmap(lambda d, c, w: labels.compute(GS2, d, c, w)))(r.marker_displacement, r.contact_mask, r.wrench)  # one compile
     got = [labels.SHAPE_CLASSES[int(s)] if bool(v) else None for s, v in zip(lab.shape, lab.shape_valid)]
     assert got == list(presses)
     assert int(lab.shape[-1]) == -1

@@ -51,7 +51,7 @@ def _fps_numpy(points: np.ndarray, k: int) -> np.ndarray:
 def tiny():
     model = PointEncoder(POINT_PRESETS["tiny"])
     x = jnp.asarray(np.stack([_cloud(0), _cloud(1)]))
-    return model, model.init(jax.random.key(0), x), jax.jit(model.apply), x
+    return model, jax.jit(model.init)(jax.random.key(0), x), jax.jit(model.apply), x  # jitted: one compile, not one an op
 
 
 # --- grouping ---------------------------------------------------------------------------------------
@@ -120,7 +120,7 @@ def test_point_encoder_tiny_shape_and_channels(tiny):
     cfg6 = PointEncoderConfig(num_groups=16, group_size=8, width=32, depth=1, heads=2, in_channels=6)
     x6 = jnp.concatenate([x, 0.1 * x], axis=-1)
     m6 = PointEncoder(cfg6)
-    assert m6.apply(m6.init(jax.random.key(1), x6), x6).shape == (2, 64)
+    assert jax.eval_shape(lambda k: m6.apply(m6.init(k, x6), x6), jax.random.key(1)).shape == (2, 64)
     with pytest.raises(ValueError):
         model.apply(params, x6)  # wrong channel count
 
@@ -213,7 +213,7 @@ def test_image_encoder_shapes_and_base_count():
     cfg = IMAGE_PRESETS["tiny"]
     model = ImageEncoder(cfg)
     imgs = jnp.asarray(np.random.default_rng(0).uniform(0, 1, (3, *cfg.image_size, 3)), jnp.float32)
-    params = model.init(jax.random.key(0), imgs)
+    params = jax.jit(model.init)(jax.random.key(0), imgs)
     out = jax.jit(model.apply)(params, imgs)
     assert out.shape == (3, cfg.width) and np.isfinite(np.asarray(out)).all()
     assert params["params"]["pos_embed"].shape == (1, 1 + cfg.num_patches, cfg.width)
@@ -228,11 +228,11 @@ def test_image_encoder_size_errors():
         ImageEncoderConfig(image_size=(120, 160), patch=16)
     cfg = IMAGE_PRESETS["tiny"]
     model = ImageEncoder(cfg)
-    params = model.init(jax.random.key(0), jnp.zeros((1, *cfg.image_size, 3)))
+    params = jax.eval_shape(model.init, jax.random.key(0), jnp.zeros((1, *cfg.image_size, 3)))  # the checks run while tracing
     with pytest.raises(ValueError, match="divisible"):
-        model.apply(params, jnp.zeros((1, 40, 32, 3)))
+        jax.eval_shape(model.apply, params, jnp.zeros((1, 40, 32, 3)))
     with pytest.raises(ValueError):
-        model.apply(params, jnp.zeros((1, 48, 32, 3)))  # divisible but not the configured size
+        jax.eval_shape(model.apply, params, jnp.zeros((1, 48, 32, 3)))  # divisible but not the configured size
 
 
 # --- heads ------------------------------------------------------------------------------------------

@@ -1,5 +1,7 @@
 """Contact labels: the rules of fgcltp_jax.data.labels on touches whose answers are known."""
 
+import functools
+
 import jax
 import numpy as np
 import pytest
@@ -13,9 +15,14 @@ from fgcltp_jax.objects import analytic
 GS2 = sensor.get_profile("gelstereo2")
 
 
+# Jitted once a batch shape (eagerly, every op of the rules would compile on its own).
+_labels_of = jax.jit(functools.partial(labels.compute, GS2))
+_labels_of_batch = jax.jit(jax.vmap(functools.partial(labels.compute, GS2)))
+
+
 def label(height, motion):
     r = sensor.simulate(GS2, height, motion)
-    return labels.compute(GS2, r.marker_displacement, r.contact_mask, r.wrench)
+    return _labels_of(r.marker_displacement, r.contact_mask, r.wrench)
 
 
 def test_sphere_press_is_round_with_no_axis():
@@ -70,7 +77,7 @@ def test_rotating_a_touch_rotates_slide_and_axis(phi, axis):
     heights = np.stack([analytic.capsule(GS2, 5.0, 12.0, axis), analytic.capsule(GS2, 5.0, 12.0, axis + phi)])
     motion = sensor.Motion.make(depth=[1.0, 1.0], slide=np.stack([slide, rot @ slide]))
     r = sensor.simulate(GS2, heights, motion)
-    lab = jax.vmap(lambda d, c, w: labels.compute(GS2, d, c, w))(r.marker_displacement, r.contact_mask, r.wrench)
+    lab = _labels_of_batch(r.marker_displacement, r.contact_mask, r.wrench)
     assert np.asarray(lab.slide_valid).all() and np.asarray(lab.axis_valid).all()
     d_slide = (float(lab.slide_deg[1] - lab.slide_deg[0]) - np.rad2deg(phi) + 180) % 360 - 180
     d_axis = (float(lab.axis_deg[1] - lab.axis_deg[0]) - np.rad2deg(phi) + 90) % 180 - 90

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -170,6 +171,7 @@ def test_logit_scale_clamp():
 _SMALL = text_minilm.MiniLMConfig(vocab_size=50, hidden_size=16, num_layers=2, num_heads=2, intermediate_size=32, max_position=16)
 
 
+@functools.cache  # one init for the file: the tests read it, never change it
 def _model_params():
     _, text = text_minilm.init_random(_SMALL)
     r = lambda k, s: jnp.asarray(_rand(k, s))  # noqa: E731

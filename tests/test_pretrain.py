@@ -370,3 +370,37 @@ def test_compile_ahead_leaves_the_run_a_cache_read(dataset, tmp_path):
                                 optimizer=dataclasses.replace(config.optimizer, schedule=schedule))
     assert train(swept)["step"] == 3
     assert programs() == ahead
+
+
+def test_fields_the_step_does_not_read_leave_its_program_and_runs_share_one_traced_step(dataset, tmp_path):
+    """``program_config`` normalises only fields the train step's program does not read: a config that
+    differs in each of them lowers to the same program text; so runs of one process that differ only
+    there share one jitted step and init (traced once), and a field the program reads makes another."""
+    from fgcltp_jax.data.augment import AugmentConfig
+    from fgcltp_jax.train import loop, sharding
+
+    config = loop.fitted(tiny_config(dataset, tmp_path / "a"), 6)
+    schedule = optim.ScheduleConfig(peak_lr=3e-2, warmup_steps=2, total_steps=40, end_lr_ratio=0.1)
+    other = dataclasses.replace(
+        config, data=str(tmp_path / "elsewhere"), workdir=str(tmp_path / "b"), epochs=3, max_steps=7, seed=5, pretrained_text=True,
+        paraphrases=True, augment=AugmentConfig(marker_dropout=0.1, rotation_deg=30.0), loader_workers=2, log_every=3, checkpoint_every=9, keep_checkpoints=2,
+        resume_from_last_good=True, progress=True,
+        optimizer=dataclasses.replace(config.optimizer, schedule=schedule, weight_decay=0.3, b1=0.8, b2=0.9, eps=1e-3, grad_clip_norm=4.0))
+    assert loop.program_config(other) == loop.program_config(config)
+    batch = next(iter(loop.loader_for(config).epoch(0)))
+    mesh = sharding.make_mesh(jax.devices()[:1])
+    model, state = loop.build(config, batch)
+    state = jax.device_put(state, sharding.replicated(mesh))
+    inputs = sharding.shard_batch(loop._model_batch(batch), mesh)
+
+    def text(run):  # the step as built from the raw config, no normalising, no sharing
+        return loop._step_program.__wrapped__(model, run, mesh).lower(state, inputs, run.optimizer.numbers()).as_text()
+
+    assert text(other) == text(config)
+    assert loop.make_train_step(model, other, mesh).program is loop.make_train_step(model, config, mesh).program
+    hits = loop._jitted_init.cache_info().hits
+    assert loop.build(dataclasses.replace(config, seed=5), batch)[0] == model and loop._jitted_init.cache_info().hits == hits + 1
+    # A field the program reads: another loss weight is another program.
+    weighted = dataclasses.replace(config, regression_weight=0.5)
+    assert loop.make_train_step(model, weighted, mesh).program is not loop.make_train_step(model, config, mesh).program
+    assert text(weighted) != text(config)

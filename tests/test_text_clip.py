@@ -65,8 +65,7 @@ def test_shapes_and_param_tree(params):
     assert "bias" not in params["text_projection"]
     # shorter sequences are fine; no projection -> text_embeds None
     cfg = dataclasses.replace(CFG, projection_dim=None)
-    p2 = text_clip.init_params(cfg, 1)
-    out2 = _apply(p2, ids[:, :6], cfg)
+    out2 = jax.eval_shape(lambda: _apply(text_clip.init_params(cfg, 1), ids[:, :6], cfg))  # shapes alone
     assert out2.text_embeds is None and out2.last_hidden_state.shape == (2, 6, CFG.hidden_size)
 
 

@@ -153,7 +153,7 @@ def test_hf_cache_layout_is_found(monkeypatch, tmp_path):
 
 def test_loaded_tree_matches_init_tree(minilm):
     module, params, _, _ = minilm
-    _, init = tm.init_random(module.config)
+    init = jax.eval_shape(lambda: tm.init_random(module.config)[1])  # shapes alone: nothing compiles
     assert jax.tree_util.tree_structure(init) == jax.tree_util.tree_structure(params)
     shapes = jax.tree_util.tree_map(lambda a: a.shape, params)
     assert shapes == jax.tree_util.tree_map(lambda a: a.shape, init)

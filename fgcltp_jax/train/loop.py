@@ -169,11 +169,29 @@ class TrainStep:
         return TrainStep(self.lower(state, batch).compile(), self.numbers)
 
 
+def program_config(config: PretrainConfig) -> PretrainConfig:
+    """``config`` with the fields its train step's program does not read normalised (the data and work
+    folders, the length, the seed, the loader, logging, checkpoints, the optimizer's numbers, whether the
+    text tower starts from MiniLM): runs that differ only in them run one traced step. That a normalised
+    field leaves the step's program as it is, is tested (test_pretrain)."""
+    return dataclasses.replace(
+        config, data="", workdir="", epochs=1, max_steps=None, seed=0, pretrained_text=False, paraphrases=False,
+        augment=AugmentConfig(), loader_workers=0, log_every=1, checkpoint_every=1, keep_checkpoints=1,
+        resume_from_last_good=False, progress=False, optimizer=config.optimizer.program())
+
+
 def make_train_step(model: FGCLTP, config: PretrainConfig, mesh) -> TrainStep:
     """The jitted step: state donated, batch split over the mesh, everything else replicated; with
     several seeds, vmapped over the leading seed axis of state, batch and metrics. The optimizer is
-    ``config.optimizer``'s (``make_optimizer``), its numbers an argument of the program."""
+    ``config.optimizer``'s (``make_optimizer``), its numbers an argument of the program. Runs in one
+    process with one ``program_config`` (a sweep's, a resumed run's) share the jitted function, so the
+    step is traced and compiled (or read from the persistent cache) once."""
+    everywhere = sharding.replicated(mesh)
+    return TrainStep(_step_program(model, program_config(config), mesh), jax.device_put(config.optimizer.numbers(), everywhere))
 
+
+@functools.lru_cache(maxsize=8)
+def _step_program(model: FGCLTP, config: PretrainConfig, mesh):
     def step(state: TrainState, batch, numbers):
         grads, metrics = trainable_grads(state.params, batch, model, config)
         optimizer = make_optimizer(config.optimizer, state.params, numbers)
@@ -187,8 +205,7 @@ def make_train_step(model: FGCLTP, config: PretrainConfig, mesh) -> TrainStep:
     data = sharding.data_sharding(mesh)
     everywhere = sharding.replicated(mesh)
     fn = jax.vmap(step, in_axes=(0, 0, None)) if config.seeds > 1 else step
-    jitted = jax.jit(fn, in_shardings=(state_sharding, data, everywhere), out_shardings=(state_sharding, state_sharding), donate_argnums=0)
-    return TrainStep(jitted, jax.device_put(config.optimizer.numbers(), everywhere))
+    return jax.jit(fn, in_shardings=(state_sharding, data, everywhere), out_shardings=(state_sharding, state_sharding), donate_argnums=0)
 
 
 def _model_batch(batch: dict) -> dict:
@@ -206,8 +223,22 @@ def _init_program(config: PretrainConfig, model: FGCLTP, sample_batch: dict, tra
     # The init runs once, on the host CPU (``_on_host``): compiled at backend level 0 it compiles in about
     # half the time, to the same values (the tiny and base towers checked; test_pretrain compares a build with a
     # default-compiled init).
-    options = compilation_cache.FAST_COMPILE_OPTIONS if _host_cpu() is not None and not traced else None
-    return jax.jit(functools.partial(model.init, text=not pretrained), compiler_options=options), one, pretrained
+    return _jitted_init(model, not pretrained, _host_cpu() is not None and not traced), one, pretrained
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_init(model: FGCLTP, text: bool, fast: bool):
+    """The jitted init, one a model in a process (a sweep's runs trace it once)."""
+    options = compilation_cache.FAST_COMPILE_OPTIONS if fast else None
+    return jax.jit(functools.partial(model.init, text=text), compiler_options=options)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_opt_init(optimizer: OptimizerConfig, tree):
+    """The jitted optimizer init for params of structure ``tree``: the state depends on the rules and the
+    structure, not the numbers (``OptimizerConfig.program``)."""
+    shapes = jax.tree.unflatten(tree, [0.0] * tree.num_leaves)
+    return jax.jit(make_optimizer(optimizer, shapes).init)
 
 
 def build(config: PretrainConfig, sample_batch: dict, traced: bool = False):
@@ -254,9 +285,8 @@ def _initial_state(config: PretrainConfig, model: FGCLTP, sample_batch: dict, tr
         if not fits:
             raise ValueError("the pretrained MiniLM parameters do not fit the model's text tower config")
         every = [{**params, "text": text_params} for params in every]
-    optimizer = make_optimizer(config.optimizer, every[0])
     # One program: run op by op, the init compiles a small program for each leaf's shape (seconds on a CPU).
-    opt_init = jax.jit(optimizer.init)
+    opt_init = _jitted_opt_init(config.optimizer.program(), jax.tree.structure(every[0]))
     states = [TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_init(params)) for params in every]
     return states[0] if config.seeds == 1 else stack(states)
 
