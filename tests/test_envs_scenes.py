@@ -95,7 +95,7 @@ def test_board_experts_succeed(name):
 
 
 def test_demos_collect_resume_load_and_corruption(tmp_path):
-    env = make("insert_tube", horizon=6)
+    env = make("insert_tube", horizon=10)  # test_policy_runtime's scene: one compile of its programs serves both
     expert = experts.expert_for(env.task)
     root = tmp_path / "insert_tube"
     calls, compiled = [], []
@@ -110,7 +110,7 @@ def test_demos_collect_resume_load_and_corruption(tmp_path):
         collected, compiled[:] = list(compiled), []
         # An evaluation with paths at the demonstrations' batch size, in an equal scene of another make call,
         # runs the collection's compiled program: nothing new compiles, and its paths are the demos' hands.
-        ev = evaluate.evaluate(make("insert_tube", horizon=6), expert, [0, 1], paths=True)
+        ev = evaluate.evaluate(make("insert_tube", horizon=10), expert, [0, 1], paths=True)
     finally:
         jax.monitoring.unregister_event_duration_listener(on_compile)
     rollout = ("_scene_", "_policy_", "_recorded_scan")  # the host loop's programs (a CPU's default), the scan's
@@ -120,8 +120,8 @@ def test_demos_collect_resume_load_and_corruption(tmp_path):
     np.testing.assert_array_equal(np.swapaxes(ev.paths[0], 0, 1), arrays["proprio"][:2, :, :3])
     assert ev.success.tolist() == manifest["success"][:2]
     assert manifest["task"] == "insert_tube" and len(manifest["seeds"]) == 3 and calls[-1] == 2
-    assert arrays["tactile_markers"].shape == (3, 6, 2, env.profile.num_markers, 3)
-    assert arrays["action"].shape == (3, 6, ACTION_DIM) and arrays["active"].all()
+    assert arrays["tactile_markers"].shape == (3, 10, 2, env.profile.num_markers, 3)
+    assert arrays["action"].shape == (3, 10, ACTION_DIM) and arrays["active"].all()
     # A rerun finds every chunk done and rewrites the same manifest.
     before = (root / "chunk_00000" / "action.npy").stat().st_mtime_ns
     demos.collect(env, expert, root, episodes=3, batch=2)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fgcltp_jax.envs import SceneConfig, evaluate, make
+from fgcltp_jax.envs import evaluate, make
 from fgcltp_jax.models.fgcltp import FGCLTP, ModelConfig
 from fgcltp_jax.policy import runtime
 from fgcltp_jax.policy import train as ptrain
@@ -33,7 +33,9 @@ INSTRUCTION = (np.array([1, 5, 7, 2, 0, 0, 0, 0], np.int32), np.array([1, 1, 1, 
 
 @pytest.fixture(scope="module")
 def env():
-    return make("insert_tube", SceneConfig(tactile=False))
+    # The scene of test_envs_scenes' demonstrations (its horizon, both pads sensing), whose recorded rollout
+    # at batch 2 compiles the host loop's scene programs: the rollout here reads them back.
+    return make("insert_tube", horizon=HORIZON)
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +88,7 @@ def test_every_method_acts_finitely_in_the_jitted_rollout(method, env, encoder, 
             return chunk(self, obs, keys)
 
         monkeypatch.setattr(runtime.TLAPolicy, "chunk", counted)
-    result = evaluate.evaluate(env, policy, seeds=range(2), horizon=HORIZON)
+    result = evaluate.evaluate(env, policy, seeds=range(2), paths=True)
     # Every action of every active step finite, with a valid rotation: none had to be held.
     assert result.invalid_actions.tolist() == [0, 0] and (result.steps > 0).all()
     if method == "tla":
