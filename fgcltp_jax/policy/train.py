@@ -258,9 +258,11 @@ def _static(config: PolicyTrainConfig) -> PolicyTrainConfig:
     """``config`` with the fields that do not change the compiled programs normalised, so that runs
     differing only in them (other seeds, logging, checkpoints, the optimizer's numbers: an argument of
     the step) share one compile. Whether the gradient is clipped stays: it is the program's."""
+    numbers = optimizer_config(config).program()  # which optimizer fields are data: OptimizerConfig's rule
     return dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), log_every=1, checkpoint_every=1, keep_checkpoints=1,
-                               from_stage1=True, steps=1, warmup_steps=0, peak_lr=0.0, end_lr_ratio=0.0, b1=0.0, b2=0.0, eps=0.0,
-                               weight_decay=0.0, grad_clip=None if config.grad_clip is None else 1.0)
+                               from_stage1=True, steps=numbers.schedule.total_steps, warmup_steps=numbers.schedule.warmup_steps,
+                               peak_lr=numbers.schedule.peak_lr, end_lr_ratio=numbers.schedule.end_lr_ratio, b1=numbers.b1, b2=numbers.b2,
+                               eps=numbers.eps, weight_decay=numbers.weight_decay, grad_clip=numbers.grad_clip_norm)
 
 
 def optimizer_numbers(config: PolicyTrainConfig) -> np.ndarray:

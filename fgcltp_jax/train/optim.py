@@ -139,9 +139,9 @@ class OptimizerConfig:
         return np.concatenate([self.schedule.numbers(), np.asarray(extra, np.float32)])
 
     def program(self) -> OptimizerConfig:
-        """This config with every number of ``numbers`` set to a placeholder: what a train step taking
-        the numbers as an argument compiles (whether clipping is on, the rules). Two configs with equal
-        ``program()`` run one compiled step."""
+        """This config with every number of ``numbers`` set to one fixed value (zero; a clipping norm to
+        1): what a train step taking the numbers as an argument compiles (whether clipping is on, the
+        rules). Two configs with equal ``program()`` run one compiled step."""
         return dataclasses.replace(self, schedule=ScheduleConfig(peak_lr=0.0, warmup_steps=0, total_steps=1, end_lr_ratio=0.0),
                                    weight_decay=0.0, b1=0.0, b2=0.0, eps=0.0, grad_clip_norm=None if self.grad_clip_norm is None else 1.0)
 
