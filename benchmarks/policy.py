@@ -1,6 +1,7 @@
 """Speed of the policies: training steps, the touch-feature cache, batched MJX evaluation, one 3D-TLA chunk.
 
     python -m benchmarks.policy [--quick] [--methods tla dp act] [--batch-worlds 1024] [--no-eval] [--random-text]
+                                [--steps-per-call K]
 
 Full-size networks (3D-TLA on MiniLM's size with its weights, DP's UNet1D (256, 512, 1024), ACT's
 d 512) with random weights elsewhere, on synthetic demonstrations of the stored shapes (16 x 16 depth,
@@ -17,6 +18,8 @@ d 512) with random weights elsewhere, on synthetic demonstrations of the stored 
 ``--quick`` shrinks everything (B = 8 worlds, 20 steps) for a CPU check of the harness.
 ``--random-text`` keeps 3D-TLA's MiniLM-sized backbone at its random init and feeds fixed instruction
 ids: the same programs and speed, for a machine without the MiniLM weights installed.
+``--steps-per-call K`` trains K steps a jitted call (``PolicyTrainConfig.steps_per_call``; it divides both step
+counts): against 1, the share of a step that was the host's dispatch of it.
 """
 
 from __future__ import annotations
@@ -75,8 +78,9 @@ class FixedTokenizer:
         return {"input_ids": ids, "attention_mask": np.ones_like(ids)}
 
 
-def method_config(method: str, quick: bool, random_text: bool) -> ptrain.PolicyTrainConfig:
-    config = ptrain.preset(method, size="cpu-small" if quick else "full", seeds=(0,), checkpoint_every=10**9, log_every=10**9)
+def method_config(method: str, quick: bool, random_text: bool, steps_per_call: int = 1) -> ptrain.PolicyTrainConfig:
+    config = ptrain.preset(method, size="cpu-small" if quick else "full", seeds=(0,), checkpoint_every=10**9, log_every=10**9,
+                           steps_per_call=steps_per_call)
     if method == "tla" and not quick:
         config = dataclasses.replace(config, pretrained_text=not random_text)
     if method == "tla" and quick:  # the tiny network keeps the issue's chunking (H = 16, E = 8), as the study's
@@ -89,9 +93,9 @@ def tokenizer(random_text: bool):
 
 
 def train_steps_per_second(method: str, demos: TaskDemos, features: np.ndarray, steps: tuple[int, int], quick: bool,
-                           random_text: bool) -> float:
+                           random_text: bool, steps_per_call: int = 1) -> float:
     """Steps/s between ``steps[0]`` and ``steps[1]`` steps of one compiled program (``stop_after``)."""
-    config = method_config(method, quick, random_text)
+    config = method_config(method, quick, random_text, steps_per_call)
     times = []
     for n in (steps[0], *steps):  # the first call compiles
         with tempfile.TemporaryDirectory() as out:
@@ -121,7 +125,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--batch-worlds", type=int, default=1024)
     parser.add_argument("--no-eval", action="store_true", help="skip the MJX evaluation figures")
     parser.add_argument("--random-text", action="store_true", help="3D-TLA's backbone at random init (module docstring)")
+    parser.add_argument("--steps-per-call", type=int, default=1, help="train steps a jitted call (module docstring)")
     args = parser.parse_args(argv)
+    steps = (5, 15) if args.quick else (20, 220)
+    if args.steps_per_call < 1 or any(n % args.steps_per_call for n in steps):
+        parser.error(f"--steps-per-call must be positive and divide the timed step counts {steps}")
     quick = args.quick
     demos = synthetic_demos(8 if quick else 64, 40 if quick else 150)
     encoder = base_encoder(quick)
@@ -136,8 +144,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     features = np.zeros((*demos.action.shape[:2], 2, encoder.dim), np.float32)
     for method in args.methods:
-        steps = (5, 15) if quick else (20, 220)
-        rate = train_steps_per_second(method, demos, features, steps, quick, args.random_text)
+        rate = train_steps_per_second(method, demos, features, steps, quick, args.random_text, args.steps_per_call)
         figures[f"train_{method}_steps_per_s"] = round(rate, 2)
         rows.append([f"train {method}, batch {method_config(method, quick, args.random_text).batch_size}", "steps/s", round(rate, 2), TARGETS[f"train_{method}"]])
 
@@ -162,7 +169,8 @@ def main(argv: list[str] | None = None) -> dict:
         figures[f"eval_{method}_episodes_per_s"] = round(rate, 2)
         rows.append([f"insert_tube eval {method}, B = {worlds}", "episodes/s", round(rate, 2), TARGETS[f"eval_{method}"]])
 
-    report("policies", ["what", "unit", "figure", "target"], rows, {**figures, "quick": quick, "random_text": args.random_text})
+    report("policies", ["what", "unit", "figure", "target"], rows, {**figures, "quick": quick, "random_text": args.random_text,
+                                                                       "steps_per_call": args.steps_per_call})
     return figures
 
 

@@ -32,7 +32,7 @@ def test_shards_partition_the_jobs_and_put_the_expert_rows_first():
                                         ({"methods": ("pi0",)}, "unknown method"), ({"ablations": ("x",)}, "unknown ablation"),
                                         ({"tasks": ("juggle",)}, "unknown task"), ({"episodes": 0}, "positive"),
                                         ({"references": ("oracle",)}, "unknown reference"),
-                                        ({"checkpoint_every": 0}, "checkpoint_every")])
+                                        ({"checkpoint_every": 0}, "checkpoint_every"), ({"steps_per_call": 0}, "steps_per_call")])
 def test_bad_study_settings_are_refused(bad, match):
     with pytest.raises(ValueError, match=match):
         study.PolicyStudyConfig(**bad)
@@ -68,6 +68,9 @@ def test_each_arm_gets_its_method_touch_encoder_and_seeds():
     # A full DP seed's state is about 1 GB: gpu-full saves every arm every 5,000 steps; elsewhere each method's own.
     assert dp.checkpoint_every == 5_000 and study.arm_config(gpu, "insert_tube", "tla", 2).checkpoint_every == 5_000
     assert study.arm_config(config, "insert_tube", "act").checkpoint_every == ptrain.preset("act", size="cpu-small").checkpoint_every
+    # Steps a jitted call, the study's for every arm.
+    fused = dataclasses.replace(gpu, steps_per_call=10)
+    assert {study.arm_config(fused, "insert_tube", a, s).steps_per_call for a, s in (("tla", 1), ("tla", 2), ("dp", 1), ("act", 1))} == {10}
 
 
 def test_mcnemar_matches_the_exact_binomial_test():

@@ -172,17 +172,25 @@ def test_dp_acts_with_its_ema_weights(dp):
 
 
 def test_resume_gives_the_same_params(dp_alone, demos, features, tmp_path):
+    """Preempted at step 33, five steps a jitted call (``steps_per_call``; its last three steps one a call),
+    then resumed from the checkpoint of step 20 one step a call: the run trained without a stop, to rounding."""
     changes = dict(seeds=(0,), checkpoint_every=20)
-    train("dp", demos, features, tmp_path, stop_after=30, **changes)  # preempted 10 steps past a checkpoint
+    train("dp", demos, features, tmp_path, stop_after=33, steps_per_call=5, **changes)
     # Windows are read back one late; the call still wrote its last (step 30) before it left.
     assert [m["step"] for m in read_metrics(ptrain.run_dir(tmp_path, config("dp"), 0))] == [10, 20, 30]
     resumed = train("dp", demos, features, tmp_path, **changes)
     assert resumed.step == STEPS
     a, b = flat(dp_alone[0].state), flat(resumed.state)
     for k in a:
-        np.testing.assert_allclose(a[k], b[k], rtol=1e-6, atol=1e-7, err_msg=k)
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
     steps = [m["step"] for m in read_metrics(ptrain.run_dir(tmp_path, config("dp"), 0))]
     assert steps == list(range(10, STEPS + 1, 10))  # the steps run twice are logged once
+
+
+def test_steps_per_call_divides_the_logging_and_checkpoint_steps():
+    assert config("dp", steps_per_call=5).steps_per_call == 5
+    with pytest.raises(ValueError, match="steps_per_call must be positive and divide log_every"):
+        config("dp", steps_per_call=3)
 
 
 def test_validation_episodes_are_held_out_and_their_loss_logged(features, tmp_path):

@@ -124,6 +124,9 @@ class PolicyStudyConfig:
     checkpoint_every: int | None = None
     """Steps between the checkpoints of every arm (None: each method's own, 1,000 at full size). A full DP
     seed's train state (weights, EMA, Adam) is about 1 GB, and a save of it takes seconds (docs/results.md)."""
+    steps_per_call: int = 1
+    """Train steps one jitted call of every arm runs (``PolicyTrainConfig.steps_per_call``); it divides the
+    arms' logging and checkpoint intervals. The same training whatever its value."""
     trajectories: int = 0
     """Draw this many evaluation worlds of 3D-TLA (seed 0), the expert and the blind expert on the first task."""
     obs: Observations = Observations()
@@ -152,6 +155,8 @@ class PolicyStudyConfig:
         shard_index, shard_count = parse_shard(self.shard)
         if not 1 <= shard_index <= shard_count:
             raise ValueError(f"shard {self.shard!r}: K must be in 1..N")
+        if self.steps_per_call < 1:
+            raise ValueError(f"steps_per_call must be positive, got {self.steps_per_call}")
         if self.checkpoint_every is not None and self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be positive (or None: each method's own), got {self.checkpoint_every}")
 
@@ -248,7 +253,7 @@ def arm_config(config: PolicyStudyConfig, task: str, arm: str, stage: int = 1) -
         changes["steps"] = config.dp_steps if method.startswith("dp") else config.act_steps
     if config.checkpoint_every is not None:
         changes["checkpoint_every"] = config.checkpoint_every
-    return ptrain.preset(method, stage, size, **changes)
+    return ptrain.preset(method, stage, size, steps_per_call=config.steps_per_call, **changes)
 
 
 def arm_root(config: PolicyStudyConfig, arm: str) -> Path:

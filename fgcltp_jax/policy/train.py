@@ -96,6 +96,10 @@ class PolicyTrainConfig:
     compile_fast: bool = False
     """Compile with XLA's backend at optimisation level 0: faster to compile, slower to run. For tiny
     networks on a CPU (cpu-small, tests), where compiling is most of a run."""
+    steps_per_call: int = 1
+    """Steps one jitted call runs (a ``lax.scan`` of the step), so that the host dispatches a call every
+    this many steps; ``log_every`` and ``checkpoint_every`` are multiples of it. The same steps, and the
+    same losses to rounding, whatever its value."""
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -108,6 +112,9 @@ class PolicyTrainConfig:
             raise ValueError(f"steps and batch_size must be positive, got {self.steps}, {self.batch_size}")
         if self.clock < 0:
             raise ValueError(f"clock is a horizon in steps (0: none), got {self.clock}")
+        if self.steps_per_call < 1 or self.log_every % self.steps_per_call or self.checkpoint_every % self.steps_per_call:
+            raise ValueError(f"steps_per_call must be positive and divide log_every and checkpoint_every, got {self.steps_per_call} "
+                             f"for {self.log_every} and {self.checkpoint_every}")
 
     @property
     def family(self) -> str:
@@ -259,7 +266,7 @@ def _static(config: PolicyTrainConfig) -> PolicyTrainConfig:
     differing only in them (other seeds, logging, checkpoints, the optimizer's numbers: an argument of
     the step) share one compile. Whether the gradient is clipped stays: it is the program's."""
     numbers = optimizer_config(config).program()  # which optimizer fields are data: OptimizerConfig's rule
-    return dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), log_every=1, checkpoint_every=1, keep_checkpoints=1,
+    return dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), log_every=1, checkpoint_every=1, keep_checkpoints=1, steps_per_call=1,
                                from_stage1=True, steps=numbers.schedule.total_steps, warmup_steps=numbers.schedule.warmup_steps,
                                peak_lr=numbers.schedule.peak_lr, end_lr_ratio=numbers.schedule.end_lr_ratio, b1=numbers.b1, b2=numbers.b2,
                                eps=numbers.eps, weight_decay=numbers.weight_decay, grad_clip=numbers.grad_clip_norm)
@@ -383,6 +390,11 @@ def _step_all(config: PolicyTrainConfig, state: dict, data: PolicyData, numbers:
     return jax.vmap(functools.partial(_one_step, config), in_axes=(0, None, None))(state, data, numbers)
 
 
+def _steps_all(config: PolicyTrainConfig, state: dict, data: PolicyData, numbers: jax.Array, count: int) -> tuple[dict, dict]:
+    """``count`` steps of ``_step_all`` in one program: metrics (count, S)."""
+    return jax.lax.scan(lambda s, _: _step_all(config, s, data, numbers), state, None, length=count)
+
+
 def _val_loss_all(config: PolicyTrainConfig, trees: dict, data: PolicyData) -> jax.Array:
     """(S,) every seed's mean loss over ``val_batches`` fixed batches of ``data`` (the validation episodes)."""
     model = make_model(config, _touch_dim(data))
@@ -397,6 +409,7 @@ def _val_loss_all(config: PolicyTrainConfig, trees: dict, data: PolicyData) -> j
 _opt_init = _jit(_opt_init_all, static_argnums=0)
 _val_loss = _jit(_val_loss_all, static_argnums=0)
 _train_step = _jit(_step_all, static_argnums=0, donate_argnums=1)
+_train_steps = _jit(_steps_all, static_argnums=(0, 4), donate_argnums=1)
 
 
 def train_step(config: PolicyTrainConfig, state: dict, data: PolicyData, numbers) -> tuple[dict, dict]:
@@ -404,6 +417,11 @@ def train_step(config: PolicyTrainConfig, state: dict, data: PolicyData, numbers
     and the optimizer's numbers (``optimizer_numbers`` of the run's config) are shared. ``config`` is
     static: pass ``_static(config)`` so that runs share compiles."""
     return _train_step[config.compile_fast](config, state, data, numbers)
+
+
+def train_steps(config: PolicyTrainConfig, state: dict, data: PolicyData, numbers, count: int) -> tuple[dict, dict]:
+    """``count`` of :func:`train_step` as one jitted call: (state, metrics (count, S)); ``count`` is static."""
+    return _train_steps[config.compile_fast](config, state, data, numbers, count)
 
 
 # ------------------------------------------------------------------------------ run folders
@@ -540,8 +558,10 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         static, numbers = _static(config), jax.device_put(optimizer_numbers(config), jax.devices()[0])
 
         def write(window):
-            """Check and write one logging window: (its first step, its last, its metrics, the validation losses)."""
-            start_step, end_step, metrics, val = jax.device_get(window)
+            """Check and write one logging window: (its first step, its last, its calls' metrics, the validation
+            losses); a call of several steps gave its metrics with a leading step axis."""
+            start_step, end_step, calls, val = jax.device_get(window)
+            metrics = [m for n, c in calls for m in ([c] if n == 1 else [{k: v[j] for k, v in c.items()} for j in range(n)])]
             check_finite(metrics, start_step, config.seeds)
             for i, writer in enumerate(writers):
                 last[i] = {k: float(np.mean([v[k][i] for v in metrics])) for k in metrics[0]}
@@ -551,19 +571,27 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
 
         # A window is read back one window late, so that reading it never waits on the steps the device
         # is still running; a checkpoint first writes every window up to its step.
+        # A call never runs past a logging or checkpoint step; a shorter stretch (the run's or this call's end)
+        # runs one step a call.
         pending, first, in_flight = [], start + 1, None
-        for step in range(start + 1, config.steps + 1):
-            if stop_after is not None and step - start > stop_after:
-                break
-            state, metrics = train_step(static, state, data, numbers)
-            pending.append(metrics)
+        end = config.steps if stop_after is None else min(config.steps, start + stop_after)
+        step, k = start, config.steps_per_call
+        while step < end:
+            count = min(k - step % k, end - step)
+            if count == k and k > 1:
+                state, metrics = train_steps(static, state, data, numbers, k)
+            else:
+                count = 1
+                state, metrics = train_step(static, state, data, numbers)
+            pending.append((count, metrics))
+            step += count
             save = step % config.checkpoint_every == 0 or step == config.steps
             if save or step % config.log_every == 0:
                 val = None
                 if val_data is not None:  # the weights inference uses: DP's EMA, 3D-TLA's LoRA in the tree
                     val = _val_loss[config.compile_fast](static, state["ema"] if config.ema else state["params"], val_data)
                 window = (first, step, pending, val)
-                jax.tree.map(lambda x: x.copy_to_host_async(), (pending, val))
+                jax.tree.map(lambda x: x.copy_to_host_async(), ([m for _, m in pending], val))
                 if in_flight is not None:
                     write(in_flight)
                 in_flight, pending, first = window, [], step + 1
@@ -614,6 +642,6 @@ def load_policy(directory: str | Path, method: str | None = None) -> tuple[Any, 
 
 __all__ = [
     "TLA_FROZEN", "PolicyTrainConfig", "preset", "optimizer_config", "run_dir", "make_model", "instruction_tokens", "episode_instructions", "stack",
-    "seed_slice", "merged", "inference_params", "trainable_count", "loss_fn", "train_step", "optimizer_numbers", "check_finite", "TrainResult",
+    "seed_slice", "merged", "inference_params", "trainable_count", "loss_fn", "train_step", "train_steps", "optimizer_numbers", "check_finite", "TrainResult",
     "train_seeds", "load_policy",
 ]
