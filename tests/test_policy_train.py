@@ -47,7 +47,7 @@ def config(method: str, **changes) -> ptrain.PolicyTrainConfig:
     return ptrain.preset(method, size="cpu-small", **{**base, **changes})
 
 
-def fake_demos(root: Path, lengths=(12, 9, 7, 5), horizon: int = 12, seeds=None) -> Path:
+def fake_demos(root: Path, lengths=(12, 9, 7, 5), horizon: int = 12, seeds=None, task: str = "insert_tube") -> Path:
     """A demonstration folder as ``envs.demos.collect`` writes it; the grip never moves."""
     rng = np.random.default_rng(0)
     (root / "chunk_00000").mkdir(parents=True)
@@ -66,7 +66,7 @@ def fake_demos(root: Path, lengths=(12, 9, 7, 5), horizon: int = 12, seeds=None)
         a = np.asarray(arrays[name]).astype(dtype)
         np.save(root / "chunk_00000" / f"{name}.npy", a)
         fields[name] = {"shape": list(a.shape[1:]), "dtype": str(a.dtype)}
-    manifest = {"schema": demo_files.SCHEMA, "task": "insert_tube", "instruction": "insert the tube", "control_hz": 30.0,
+    manifest = {"schema": demo_files.SCHEMA, "task": task, "instruction": "insert the tube", "control_hz": 30.0,
                 "horizon": horizon, "profile": "dmtac", "fields": fields, "chunks": 1,
                 "seeds": list(range(e)) if seeds is None else list(seeds),
                 "success": [True] * e, "unstable": [False] * e, "length": list(lengths)}
@@ -162,6 +162,17 @@ def test_another_schedule_or_adamw_numbers_reuse_the_compiled_step(dp, demos, fe
     compiled = step._cache_size()
     assert train("dp", demos, features, tmp_path / "sweep", **sweep).step == 6
     assert step._cache_size() == compiled  # (the static config's schedule is zero: every loss that falls here read the run's)
+
+
+def test_another_task_of_another_horizon_reuses_the_compiled_step(dp, features, tmp_path):
+    """Training data is padded to the longest scene's horizon and the task is not the program's: another
+    task's demonstrations, 10 steps long rather than 12, train through the step already compiled."""
+    other = pdata.load_task_demos(fake_demos(tmp_path / "wipe_board", lengths=(10, 8, 6, 4), horizon=10, task="wipe_board"))
+    step = ptrain._train_step[config("dp").compile_fast]
+    compiled = step._cache_size()
+    result = ptrain.train_seeds(config("dp", task="wipe_board", steps=4), other, features[:, :10], tmp_path / "out", tokenizer=Tokenizer())
+    assert result.step == 4 and step._cache_size() == compiled
+    assert ptrain.run_dir(tmp_path / "out", config("dp", task="wipe_board"), 0).parent.parent.name == "wipe_board"
 
 
 def test_dp_acts_with_its_ema_weights(dp):

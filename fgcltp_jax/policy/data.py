@@ -22,6 +22,7 @@ per-method windows and chunks as index arithmetic that runs inside the jitted st
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fgcltp_jax.envs import demos as demo_files
+from fgcltp_jax.envs import TASKS, demos as demo_files
 from fgcltp_jax.policy.normalize import Normalizer, fit
 
 TRAIN_SEEDS = range(0, 150)
@@ -97,6 +98,13 @@ def pad_steps(x: np.ndarray, horizon: int) -> np.ndarray:
     stay within an episode's active steps)."""
     x = np.asarray(x)
     return np.pad(x, [(0, 0), (0, horizon - x.shape[1])] + [(0, 0)] * (x.ndim - 2))
+
+
+@functools.cache
+def longest_horizon() -> int:
+    """The longest scene horizon (``envs.TASKS``): training data is padded to it (``policy_data(steps=...)``),
+    so that one method's arms of every task have data of one shape and train through one compiled step."""
+    return max(TASKS[name]().horizon for name in TASKS)
 
 
 def merge_demos(parts: Sequence[TaskDemos], markers: bool = True) -> TaskDemos:
@@ -203,7 +211,8 @@ def stored_depth(image_u8: jax.Array) -> jax.Array:
 class PolicyData:
     """A method's training episodes on the device (E episodes, horizon T), normalised."""
 
-    frames: jax.Array  # (M, 2) int32 (episode, step) of every active step
+    frames: jax.Array  # (M, 2) int32 (episode, step) of every active step, then rows never drawn
+    frame_count: jax.Array  # () int32: the rows of ``frames`` in use
     length: jax.Array  # (E,) int32
     image: jax.Array  # (E, T, H, W) uint8
     proprio: jax.Array  # (E, T, P) float32, normalised
@@ -214,20 +223,29 @@ class PolicyData:
 
 
 def policy_data(demos: TaskDemos, episodes: np.ndarray, normalizers: dict[str, Normalizer], touch: np.ndarray | None = None,
-                instruction: tuple[np.ndarray, np.ndarray] | None = None, clock: int = 0) -> PolicyData:
+                instruction: tuple[np.ndarray, np.ndarray] | None = None, clock: int = 0, steps: int | None = None) -> PolicyData:
     """``episodes`` of ``demos`` as :class:`PolicyData`; ``touch`` (E_all, T, 2, F) is sliced alike, and
     so is ``instruction`` where it is (E_all, L) (each episode's); ``clock``: proprio gains the clock
-    column (:func:`append_clock`)."""
+    column (:func:`append_clock`). ``steps``: the step axis zero-padded to this many and the frame table
+    to E x ``steps`` rows (none of them read: :func:`pad_steps`), so that demonstrations of another
+    horizon give arrays of the same shapes; None: the demonstrations' own."""
     if instruction is not None and np.ndim(instruction[0]) == 2:
         instruction = tuple(np.asarray(x)[episodes] for x in instruction)
     length = demos.length[episodes]
+    horizon = demos.action.shape[1]
+    if steps is not None and steps < horizon:
+        raise ValueError(f"steps {steps} is shorter than the demonstrations' horizon {horizon}")
+    steps = horizon if steps is None else steps
+    table = frame_table(length)
+    rows = table.shape[0] if steps == horizon else len(length) * steps
     return PolicyData(
-        frames=jnp.asarray(frame_table(length)),
+        frames=jnp.asarray(np.pad(table, [(0, rows - table.shape[0]), (0, 0)])),
+        frame_count=jnp.asarray(table.shape[0], jnp.int32),
         length=jnp.asarray(length),
-        image=jnp.asarray(np.asarray(demos.image[episodes])),
-        proprio=jnp.asarray(normalizers["proprio"].encode(demo_proprio(demos, episodes, clock))),
-        action=jnp.asarray(normalizers["action"].encode(np.asarray(demos.action[episodes], np.float32))),
-        touch=None if touch is None else jnp.asarray(np.asarray(touch, np.float32)[episodes]),
+        image=jnp.asarray(pad_steps(demos.image[episodes], steps)),
+        proprio=jnp.asarray(pad_steps(normalizers["proprio"].encode(demo_proprio(demos, episodes, clock)), steps)),
+        action=jnp.asarray(pad_steps(normalizers["action"].encode(np.asarray(demos.action[episodes], np.float32)), steps)),
+        touch=None if touch is None else jnp.asarray(pad_steps(np.asarray(touch, np.float32)[episodes], steps)),
         instruction_ids=None if instruction is None else jnp.asarray(instruction[0], jnp.int32),
         instruction_mask=None if instruction is None else jnp.asarray(instruction[1], jnp.int32),
     )
@@ -235,7 +253,7 @@ def policy_data(demos: TaskDemos, episodes: np.ndarray, normalizers: dict[str, N
 
 def sample_frames(data: PolicyData, key: jax.Array, batch: int) -> tuple[jax.Array, jax.Array]:
     """(episode (B,), step (B,)) drawn uniformly over the active steps."""
-    rows = data.frames[jax.random.randint(key, (batch,), 0, data.frames.shape[0])]
+    rows = data.frames[jax.random.randint(key, (batch,), 0, data.frame_count)]
     return rows[:, 0], rows[:, 1]
 
 
@@ -277,7 +295,7 @@ def act_batch(data: PolicyData, e: jax.Array, t: jax.Array, chunk: int) -> tuple
 
 __all__ = [
     "TRAIN_SEEDS", "VAL_SEEDS", "METHODS", "NORMALIZER_KIND", "MULTITASK", "TaskDemos", "load_task_demos", "pad_steps",
-    "merge_demos", "split_episodes",
+    "longest_horizon", "merge_demos", "split_episodes",
     "active_rows", "append_clock", "demo_proprio", "fit_normalizers", "normalizers_to_json", "normalizers_from_json", "frame_table", "chunk_index",
     "window_index", "stored_depth", "PolicyData", "policy_data", "sample_frames", "tla_batch", "dp_batch", "act_batch",
 ]

@@ -36,7 +36,7 @@ from fgcltp_jax.io_utils import atomic_path
 from fgcltp_jax.policy import act_loss, diffusion, flow, lora
 from fgcltp_jax.policy.act import ACT, ACTConfig
 from fgcltp_jax.policy.data import (
-    METHODS, NORMALIZER_KIND, PolicyData, TaskDemos, act_batch, dp_batch, fit_normalizers, normalizers_from_json,
+    METHODS, NORMALIZER_KIND, PolicyData, TaskDemos, act_batch, dp_batch, fit_normalizers, longest_horizon, normalizers_from_json,
     normalizers_to_json, policy_data, sample_frames, split_episodes, tla_batch,
 )
 from fgcltp_jax.policy.dp import DiffusionPolicy, DPConfig
@@ -263,10 +263,11 @@ def _touch_dim(data: PolicyData) -> int | None:
 
 def _static(config: PolicyTrainConfig) -> PolicyTrainConfig:
     """``config`` with the fields that do not change the compiled programs normalised, so that runs
-    differing only in them (other seeds, logging, checkpoints, the optimizer's numbers: an argument of
-    the step) share one compile. Whether the gradient is clipped stays: it is the program's."""
+    differing only in them (other seeds, the task, logging, checkpoints, the optimizer's numbers: an
+    argument of the step) share one compile. Whether the gradient is clipped stays: it is the program's."""
     numbers = optimizer_config(config).program()  # which optimizer fields are data: OptimizerConfig's rule
-    return dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), log_every=1, checkpoint_every=1, keep_checkpoints=1, steps_per_call=1,
+    return dataclasses.replace(config, task=PolicyTrainConfig.task, seeds=tuple(range(len(config.seeds))), log_every=1, checkpoint_every=1,
+                               keep_checkpoints=1, steps_per_call=1,
                                from_stage1=True, steps=numbers.schedule.total_steps, warmup_steps=numbers.schedule.warmup_steps,
                                peak_lr=numbers.schedule.peak_lr, end_lr_ratio=numbers.schedule.end_lr_ratio, b1=numbers.b1, b2=numbers.b2,
                                eps=numbers.eps, weight_decay=numbers.weight_decay, grad_clip=numbers.grad_clip_norm)
@@ -531,8 +532,10 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
             raise ValueError(f"{config.method} needs touch features (E, T, 2, F) for actions {demos.action.shape}")
         touch = features
     instruction = episode_instructions(demos, config.tla, tokenizer) if config.family == "tla" else None
-    data = policy_data(demos, train_idx, normalizers, touch, instruction, config.clock)
-    val_data = policy_data(demos, val_idx, normalizers, touch, instruction, config.clock) if len(val_idx) and config.val_batches else None
+    # Every task's data padded to one horizon: one method's arms of every task share one compiled step.
+    steps = max(demos.action.shape[1], longest_horizon())
+    data = policy_data(demos, train_idx, normalizers, touch, instruction, config.clock, steps)
+    val_data = policy_data(demos, val_idx, normalizers, touch, instruction, config.clock, steps) if len(val_idx) and config.val_batches else None
 
     trees = _init_trees(config, data, Path(out))
     one_tree = seed_slice(trees, 0)
