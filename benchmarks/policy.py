@@ -19,7 +19,7 @@ d 512) with random weights elsewhere, on synthetic demonstrations of the stored 
 ``--random-text`` keeps 3D-TLA's MiniLM-sized backbone at its random init and feeds fixed instruction
 ids: the same programs and speed, for a machine without the MiniLM weights installed.
 ``--steps-per-call K`` trains K steps a jitted call (``PolicyTrainConfig.steps_per_call``; it divides both step
-counts): against 1, the share of a step that was the host's dispatch of it.
+counts): against 1, what dispatching one call a step costs.
 """
 
 from __future__ import annotations

@@ -166,11 +166,14 @@ def test_another_schedule_or_adamw_numbers_reuse_the_compiled_step(dp, demos, fe
 
 def test_another_task_of_another_horizon_reuses_the_compiled_step(dp, features, tmp_path):
     """Training data is padded to the longest scene's horizon and the task is not the program's: another
-    task's demonstrations, 10 steps long rather than 12, train through the step already compiled."""
-    other = pdata.load_task_demos(fake_demos(tmp_path / "wipe_board", lengths=(10, 8, 6, 4), horizon=10, task="wipe_board"))
+    task's demonstrations, as long as the longest scene and with other episode lengths, train through the
+    step already compiled."""
+    horizon = pdata.longest_horizon()
+    other = pdata.load_task_demos(fake_demos(tmp_path / "wipe_board", lengths=(10, 8, 6, 4), horizon=horizon, task="wipe_board"))
     step = ptrain._train_step[config("dp").compile_fast]
     compiled = step._cache_size()
-    result = ptrain.train_seeds(config("dp", task="wipe_board", steps=4), other, features[:, :10], tmp_path / "out", tokenizer=Tokenizer())
+    touch = np.zeros((4, horizon, 2, F), np.float32)
+    result = ptrain.train_seeds(config("dp", task="wipe_board", steps=4), other, touch, tmp_path / "out", tokenizer=Tokenizer())
     assert result.step == 4 and step._cache_size() == compiled
     assert ptrain.run_dir(tmp_path / "out", config("dp", task="wipe_board"), 0).parent.parent.name == "wipe_board"
 

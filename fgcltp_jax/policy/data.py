@@ -235,9 +235,9 @@ def policy_data(demos: TaskDemos, episodes: np.ndarray, normalizers: dict[str, N
     horizon = demos.action.shape[1]
     if steps is not None and steps < horizon:
         raise ValueError(f"steps {steps} is shorter than the demonstrations' horizon {horizon}")
-    steps = horizon if steps is None else steps
     table = frame_table(length)
-    rows = table.shape[0] if steps == horizon else len(length) * steps
+    rows = table.shape[0] if steps is None else len(length) * steps
+    steps = horizon if steps is None else steps
     return PolicyData(
         frames=jnp.asarray(np.pad(table, [(0, rows - table.shape[0]), (0, 0)])),
         frame_count=jnp.asarray(table.shape[0], jnp.int32),
