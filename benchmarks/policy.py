@@ -1,7 +1,7 @@
 """Speed of the policies: training steps, the touch-feature cache, batched MJX evaluation, one 3D-TLA chunk.
 
     python -m benchmarks.policy [--quick] [--methods tla dp act] [--batch-worlds 1024] [--no-eval] [--random-text]
-                                [--steps-per-call K]
+                                [--steps-per-call K] [--flat-optimizer] [--seeds S] [--pack-state auto|on|off]
 
 Full-size networks (3D-TLA on MiniLM's size with its weights, DP's UNet1D (256, 512, 1024), ACT's
 d 512) with random weights elsewhere, on synthetic demonstrations of the stored shapes (16 x 16 depth,
@@ -19,7 +19,11 @@ d 512) with random weights elsewhere, on synthetic demonstrations of the stored 
 ``--random-text`` keeps 3D-TLA's MiniLM-sized backbone at its random init and feeds fixed instruction
 ids: the same programs and speed, for a machine without the MiniLM weights installed.
 ``--steps-per-call K`` trains K steps a jitted call (``PolicyTrainConfig.steps_per_call``; it divides both step
-counts): against 1, what dispatching one call a step costs.
+counts): against 1, what dispatching one call a step costs. ``--flat-optimizer`` runs the optimizer on one vector
+per weight-decay group (``PolicyTrainConfig.flat_optimizer``): against the default, what its per-array operations cost.
+``--seeds S`` trains S seeds as one vmapped program (as the study does); the rate is steps/s of each seed.
+``--pack-state`` passes the train state to the step packed into one vector per dtype (``PolicyTrainConfig.pack_state``;
+auto: packed unless on the CPU): off against on, what passing the state as hundreds of arrays costs a call.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from fgcltp_jax.policy import train as ptrain
 from fgcltp_jax.policy.data import NORMALIZER_KIND, TaskDemos, fit_normalizers
 from fgcltp_jax.policy.tactile import TouchEncoder, rest_lattice, touch_features
 
+PACK = {"auto": None, "on": True, "off": False}
 TARGETS = {"train_tla": 60.0, "train_dp": 120.0, "train_act": 100.0, "touch_clouds": 20_000.0,
            "eval_tla": 100.0, "eval_dp": 100.0, "eval_act": 60.0, "chunk_ms": 10.0}
 
@@ -78,9 +83,10 @@ class FixedTokenizer:
         return {"input_ids": ids, "attention_mask": np.ones_like(ids)}
 
 
-def method_config(method: str, quick: bool, random_text: bool, steps_per_call: int = 1) -> ptrain.PolicyTrainConfig:
-    config = ptrain.preset(method, size="cpu-small" if quick else "full", seeds=(0,), checkpoint_every=10**9, log_every=10**9,
-                           steps_per_call=steps_per_call)
+def method_config(method: str, quick: bool, random_text: bool, steps_per_call: int = 1,
+                  flat_optimizer: bool = False, seeds: int = 1, pack_state: bool | None = None) -> ptrain.PolicyTrainConfig:
+    config = ptrain.preset(method, size="cpu-small" if quick else "full", seeds=tuple(range(seeds)), checkpoint_every=10**9, log_every=10**9,
+                           steps_per_call=steps_per_call, flat_optimizer=flat_optimizer, pack_state=pack_state)
     if method == "tla" and not quick:
         config = dataclasses.replace(config, pretrained_text=not random_text)
     if method == "tla" and quick:  # the tiny network keeps the issue's chunking (H = 16, E = 8), as the study's
@@ -93,9 +99,10 @@ def tokenizer(random_text: bool):
 
 
 def train_steps_per_second(method: str, demos: TaskDemos, features: np.ndarray, steps: tuple[int, int], quick: bool,
-                           random_text: bool, steps_per_call: int = 1) -> float:
+                           random_text: bool, steps_per_call: int = 1, flat_optimizer: bool = False, seeds: int = 1,
+                           pack_state: bool | None = None) -> float:
     """Steps/s between ``steps[0]`` and ``steps[1]`` steps of one compiled program (``stop_after``)."""
-    config = method_config(method, quick, random_text, steps_per_call)
+    config = method_config(method, quick, random_text, steps_per_call, flat_optimizer, seeds, pack_state)
     times = []
     for n in (steps[0], *steps):  # the first call compiles
         with tempfile.TemporaryDirectory() as out:
@@ -126,10 +133,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--no-eval", action="store_true", help="skip the MJX evaluation figures")
     parser.add_argument("--random-text", action="store_true", help="3D-TLA's backbone at random init (module docstring)")
     parser.add_argument("--steps-per-call", type=int, default=1, help="train steps a jitted call (module docstring)")
+    parser.add_argument("--flat-optimizer", action="store_true", help="the optimizer on one vector per group (module docstring)")
+    parser.add_argument("--seeds", type=int, default=1, help="seeds trained as one vmapped program (module docstring)")
+    parser.add_argument("--pack-state", choices=("auto", "on", "off"), default="auto", help="the train state packed (module docstring)")
     args = parser.parse_args(argv)
-    steps = (5, 15) if args.quick else (20, 220)
+    steps = (5, 15) if args.quick else (20, 420)
     if args.steps_per_call < 1 or any(n % args.steps_per_call for n in steps):
         parser.error(f"--steps-per-call must be positive and divide the timed step counts {steps}")
+    if args.seeds < 1:
+        parser.error(f"--seeds must be positive, got {args.seeds}")
     quick = args.quick
     demos = synthetic_demos(8 if quick else 64, 40 if quick else 150)
     encoder = base_encoder(quick)
@@ -144,7 +156,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     features = np.zeros((*demos.action.shape[:2], 2, encoder.dim), np.float32)
     for method in args.methods:
-        rate = train_steps_per_second(method, demos, features, steps, quick, args.random_text, args.steps_per_call)
+        rate = train_steps_per_second(method, demos, features, steps, quick, args.random_text, args.steps_per_call,
+                                      args.flat_optimizer, args.seeds, PACK[args.pack_state])
         figures[f"train_{method}_steps_per_s"] = round(rate, 2)
         rows.append([f"train {method}, batch {method_config(method, quick, args.random_text).batch_size}", "steps/s", round(rate, 2), TARGETS[f"train_{method}"]])
 
@@ -170,7 +183,9 @@ def main(argv: list[str] | None = None) -> dict:
         rows.append([f"insert_tube eval {method}, B = {worlds}", "episodes/s", round(rate, 2), TARGETS[f"eval_{method}"]])
 
     report("policies", ["what", "unit", "figure", "target"], rows, {**figures, "quick": quick, "random_text": args.random_text,
-                                                                       "steps_per_call": args.steps_per_call})
+                                                                       "steps_per_call": args.steps_per_call,
+                                                                       "flat_optimizer": args.flat_optimizer, "seeds": args.seeds,
+                                                                       "pack_state": args.pack_state})
     return figures
 
 

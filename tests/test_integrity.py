@@ -17,7 +17,7 @@ import pytest
 from fgcltp_jax.data import store
 from fgcltp_jax.data.generate import GENERATOR_VERSION
 from fgcltp_jax.data.loader import LoaderConfig, TactileLoader
-from fgcltp_jax.train.checkpoints import Checkpointer, CorruptCheckpointError, state_checksum
+from fgcltp_jax.train.checkpoints import CheckpointMismatchError, Checkpointer, CorruptCheckpointError, state_checksum
 from fgcltp_jax.train.guards import NonFiniteLossError, check_finite
 from tests.conftest import tiny_config
 
@@ -202,6 +202,19 @@ def test_a_damaged_checkpoint_is_an_error_or_falls_back_to_the_last_good(ckpt_di
         ckpt.save(2, small_state(3), {"step": 2}, {"loss": 0.5})  # the step moved aside can be saved again
     with Checkpointer(ckpt_dir) as ckpt:
         assert same(ckpt.restore(2, small_state(0))[0], small_state(3))
+
+
+def test_a_sound_checkpoint_of_another_layout_is_refused_and_kept(ckpt_dir):
+    """A state of other arrays (another optimizer layout: here Adam's moment of 4 values, not 3) is a clear
+    error, never damage: even with the fall-back on, nothing is set aside."""
+    other = small_state(0)
+    other = other.replace(opt_state=({"mu": jnp.ones(4)},))
+    for fall_back in (False, True):
+        with Checkpointer(ckpt_dir) as ckpt, pytest.raises(CheckpointMismatchError, match=r"step 2 .*shapes only the checkpoint has: \[\(3,\)\]"):
+            ckpt.restore_latest(other, fall_back=fall_back)
+    assert not (ckpt_dir.parent / "checkpoints.corrupt").exists()
+    with Checkpointer(ckpt_dir) as ckpt:
+        assert ckpt.all_steps() == [1, 2] and same(ckpt.restore_latest(small_state(0))[1], small_state(2))
 
 
 def test_no_good_checkpoint_left_is_an_error(ckpt_dir):

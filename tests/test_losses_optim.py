@@ -250,10 +250,11 @@ def _run_steps(params, config, steps=5, zero_grads=False, seed=0):
     return p
 
 
+@pytest.mark.parametrize("flat", [False, True])
 @pytest.mark.parametrize("wd", [0.0, 0.1])
-def test_frozen_params_bit_identical(wd):
+def test_frozen_params_bit_identical(wd, flat):
     params = _model_params()
-    cfg = optim.OptimizerConfig(schedule=optim.ScheduleConfig(peak_lr=1e-2, warmup_steps=1, total_steps=100), weight_decay=wd)
+    cfg = optim.OptimizerConfig(schedule=optim.ScheduleConfig(peak_lr=1e-2, warmup_steps=1, total_steps=100), weight_decay=wd, flat=flat)
     new = _run_steps(params, cfg)
     mask = _paths(optim.trainable_mask(params, cfg))
     old, upd = _paths(params), _paths(new)
@@ -266,22 +267,56 @@ def test_frozen_params_bit_identical(wd):
     assert not np.array_equal(np.asarray(params["text"]["word_embeddings"]["numeric"]), np.asarray(new["text"]["word_embeddings"]["numeric"]))
 
 
-def test_weight_decay_only_where_masked():
+@pytest.mark.parametrize("flat", [False, True])
+def test_weight_decay_only_where_masked(flat):
     params = {"w": {"kernel": jnp.ones((3, 3))}, "w2": {"bias": jnp.ones(3)}, "text": {"layer_0": {"kernel": jnp.ones((2, 2))}}}
-    cfg = optim.OptimizerConfig(schedule=optim.ScheduleConfig(peak_lr=0.1, warmup_steps=1, total_steps=1000), weight_decay=0.5)
+    cfg = optim.OptimizerConfig(schedule=optim.ScheduleConfig(peak_lr=0.1, warmup_steps=1, total_steps=1000), weight_decay=0.5, flat=flat)
     new = _run_steps(params, cfg, steps=4, zero_grads=True)
     assert float(jnp.max(new["w"]["kernel"])) < 1.0  # decayed with zero gradient
     assert np.array_equal(np.asarray(new["w2"]["bias"]), np.ones(3))  # no decay on biases
     assert np.array_equal(np.asarray(new["text"]["layer_0"]["kernel"]), np.ones((2, 2)))  # frozen, decay can't move it
     # with decay switched off nothing moves
-    cfg0 = optim.OptimizerConfig(schedule=cfg.schedule, weight_decay=0.0)
+    cfg0 = optim.OptimizerConfig(schedule=cfg.schedule, weight_decay=0.0, flat=flat)
     new0 = _run_steps(params, cfg0, steps=4, zero_grads=True)
     assert np.array_equal(np.asarray(new0["w"]["kernel"]), np.ones((3, 3)))
     # custom rules: decay nothing but the bias
-    cfg2 = optim.OptimizerConfig(schedule=cfg.schedule, weight_decay=0.5, decay_rules=((r".*bias", "decay"),), frozen_rules=())
+    cfg2 = optim.OptimizerConfig(schedule=cfg.schedule, weight_decay=0.5, decay_rules=((r".*bias", "decay"),), frozen_rules=(), flat=flat)
     new2 = _run_steps(params, cfg2, steps=4, zero_grads=True)
     assert float(jnp.max(new2["w2"]["bias"])) < 1.0
     assert np.array_equal(np.asarray(new2["w"]["kernel"]), np.ones((3, 3)))
+
+
+@pytest.mark.parametrize("clip", [None, 0.5, 1e3])
+@pytest.mark.parametrize("traced", [False, True])
+def test_the_flat_optimizer_moves_the_params_as_the_tree_one(clip, traced):
+    """``OptimizerConfig.flat``: the same updates as optax's tree of transformations, clipped or not, with
+    the numbers as constants or traced, over frozen, decayed and undecayed leaves; its state is a few vectors."""
+    params = _model_params()
+    cfg = optim.OptimizerConfig(schedule=optim.ScheduleConfig(peak_lr=1e-2, warmup_steps=2, total_steps=20, end_lr_ratio=0.1),
+                                weight_decay=0.1, grad_clip_norm=clip)
+    numbers = jnp.asarray(cfg.numbers()) if traced else None
+    trees = {flat: optim.make_optimizer(dataclasses.replace(cfg, flat=flat), params, numbers) for flat in (False, True)}
+    states = {flat: tx.init(params) for flat, tx in trees.items()}
+    moved = {flat: params for flat in trees}
+    leaves, tdef = jax.tree_util.tree_flatten(params)
+    for i in range(6):  # gradients growing past the clipping norm
+        keys = jax.random.split(jax.random.PRNGKey(i), len(leaves))
+        grads = jax.tree_util.tree_unflatten(tdef, [(i + 1) * jax.random.normal(k, jnp.shape(x)) for k, x in zip(keys, leaves)])
+        for flat, tx in trees.items():
+            updates, states[flat] = tx.update(grads, states[flat], moved[flat])
+            moved[flat] = optax.apply_updates(moved[flat], updates)
+    a, b = _paths(moved[False]), _paths(moved[True])
+    for k in a:
+        np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=1e-5, atol=1e-7, err_msg=k)
+    assert len(jax.tree.leaves(states[True])) == 5  # count, and two moments of each weight-decay group
+    trainable = optim.count_params(params, optim.trainable_mask(params, cfg))
+    assert sum(x.size for x in states[True].mu.values()) == trainable
+
+
+def test_the_flat_optimizer_refuses_mixed_dtypes():
+    params = {"a": {"kernel": jnp.ones((2, 2))}, "b": {"kernel": jnp.ones(2, jnp.bfloat16)}}
+    with pytest.raises(ValueError, match="one dtype"):
+        optim.make_optimizer(optim.OptimizerConfig(flat=True, frozen_rules=()), params).init(params)
 
 
 def test_schedule_values():

@@ -201,6 +201,28 @@ def test_resume_gives_the_same_params(dp_alone, demos, features, tmp_path):
     assert steps == list(range(10, STEPS + 1, 10))  # the steps run twice are logged once
 
 
+def test_the_flat_optimizer_trains_as_the_tree_one_and_its_folder_refuses_the_other(dp_alone, demos, features, tmp_path):
+    """``flat_optimizer``: the run of ``dp_alone[0]`` to rounding, its grad norm logged alike; a folder it
+    checkpointed refuses a resume with the other layout, naming the flag."""
+    result = train("dp", demos, features, tmp_path, seeds=(0,), flat_optimizer=True, checkpoint_every=20)
+    a, b = flat(dp_alone[0].state["params"]), flat(result.state["params"])
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-5, err_msg=k)
+    np.testing.assert_allclose(result.metrics[0]["grad_norm"], dp_alone[0].metrics[0]["grad_norm"], rtol=1e-4)
+    assert len(jax.tree.leaves(result.state["opt_state"])) == 5
+    with pytest.raises(ValueError, match="flat_optimizer=True.*--flat-optimizer"):
+        train("dp", demos, features, tmp_path, seeds=(0,), steps=STEPS + 20, checkpoint_every=20)
+
+
+def test_a_packed_state_trains_as_the_tree(dp_alone, demos, features, tmp_path):
+    """``pack_state=True`` (the default on accelerators; the CPU passes the tree): the same run to rounding."""
+    result = train("dp", demos, features, tmp_path, seeds=(0,), pack_state=True)
+    a, b = flat(dp_alone[0].state), flat(result.state)
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6, err_msg=k)
+
+
 def test_steps_per_call_divides_the_logging_and_checkpoint_steps():
     assert config("dp", steps_per_call=5).steps_per_call == 5
     with pytest.raises(ValueError, match="steps_per_call must be positive and divide log_every"):

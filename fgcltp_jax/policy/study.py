@@ -127,6 +127,9 @@ class PolicyStudyConfig:
     steps_per_call: int = 1
     """Train steps one jitted call of every arm runs (``PolicyTrainConfig.steps_per_call``); it divides the
     arms' logging and checkpoint intervals. The same training whatever its value."""
+    flat_optimizer: bool = False
+    """Every arm's optimizer on one vector per weight-decay group (``PolicyTrainConfig.flat_optimizer``): the
+    same training to rounding; its checkpoints resume only with the same value."""
     trajectories: int = 0
     """Draw this many evaluation worlds of 3D-TLA (seed 0), the expert and the blind expert on the first task."""
     obs: Observations = Observations()
@@ -253,7 +256,7 @@ def arm_config(config: PolicyStudyConfig, task: str, arm: str, stage: int = 1) -
         changes["steps"] = config.dp_steps if method.startswith("dp") else config.act_steps
     if config.checkpoint_every is not None:
         changes["checkpoint_every"] = config.checkpoint_every
-    return ptrain.preset(method, stage, size, steps_per_call=config.steps_per_call, **changes)
+    return ptrain.preset(method, stage, size, steps_per_call=config.steps_per_call, flat_optimizer=config.flat_optimizer, **changes)
 
 
 def arm_root(config: PolicyStudyConfig, arm: str) -> Path:

@@ -46,6 +46,8 @@ from fgcltp_jax.policy.tla import TLA, TLAConfig, with_minilm
 from fgcltp_jax.train import compilation_cache, guards
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.metrics import MetricsWriter
+from fgcltp_jax.train.flat_adamw import flat_global_norm
+from fgcltp_jax.train.packing import Packing
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, count_params, make_optimizer, trainable_mask
 
 TLA_FROZEN = tuple(f"params/{rule}" for rule in tla_model.FROZEN_RULES)
@@ -100,6 +102,14 @@ class PolicyTrainConfig:
     """Steps one jitted call runs (a ``lax.scan`` of the step), so that the host dispatches a call every
     this many steps; ``log_every`` and ``checkpoint_every`` are multiples of it. The same steps, and the
     same losses to rounding, whatever its value."""
+    pack_state: bool | None = None
+    """Pass the train state to the step packed into one vector per dtype (``train.packing``): on a GPU a call's
+    host time grows with the arrays it passes, and a state is hundreds; on XLA's CPU backend packing's copies cost
+    more than they save. None: packed unless the default backend is the CPU. The same training either way."""
+    flat_optimizer: bool = False
+    """Clip and AdamW on one vector per weight-decay group (``OptimizerConfig.flat``): the same training to
+    rounding in a few operations instead of several per parameter array. Another checkpoint layout: a run
+    resumes only with the value it was started with."""
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -170,7 +180,8 @@ def optimizer_config(config: PolicyTrainConfig) -> OptimizerConfig:
     schedule = ScheduleConfig(peak_lr=config.peak_lr, warmup_steps=warmup, total_steps=config.steps,
                               end_lr_ratio=config.end_lr_ratio)
     return OptimizerConfig(schedule=schedule, weight_decay=config.weight_decay, b1=config.b1, b2=config.b2, eps=config.eps,
-                           grad_clip_norm=config.grad_clip, frozen_rules=TLA_FROZEN if config.family == "tla" else ())
+                           grad_clip_norm=config.grad_clip, frozen_rules=TLA_FROZEN if config.family == "tla" else (),
+                           flat=config.flat_optimizer)
 
 
 def run_dir(out: str | Path, config: PolicyTrainConfig, seed: int) -> Path:
@@ -379,7 +390,9 @@ def _one_step(config: PolicyTrainConfig, state: dict, data: PolicyData, numbers:
     new = {"step": state["step"] + 1, "params": params, "opt_state": opt_state, "key": key}
     if "ema" in state:
         new["ema"] = diffusion.ema_update(state["ema"], params, state["step"])
-    return new, {**metrics, "grad_norm": optax.tree.norm(grads)}
+    # Frozen leaves' gradients are zeros: the norm over the trainable ones is the same.
+    norm = flat_global_norm(grads, trainable) if opt_config.flat else optax.tree.norm(grads)
+    return new, {**metrics, "grad_norm": norm}
 
 
 def _opt_init_all(config: PolicyTrainConfig, trees: dict):
@@ -407,22 +420,41 @@ def _val_loss_all(config: PolicyTrainConfig, trees: dict, data: PolicyData) -> j
     return jax.vmap(one)(trees)
 
 
+def _packed_step_all(config: PolicyTrainConfig, packing: Packing, packed: dict, data: PolicyData,
+                     numbers: jax.Array) -> tuple[dict, dict]:
+    state, metrics = _step_all(config, packing.unpack(packed), data, numbers)
+    return packing.pack(state), metrics
+
+
+def _packed_steps_all(config: PolicyTrainConfig, packing: Packing, packed: dict, data: PolicyData, numbers: jax.Array,
+                      count: int) -> tuple[dict, dict]:
+    state, metrics = _steps_all(config, packing.unpack(packed), data, numbers, count)
+    return packing.pack(state), metrics
+
+
+def _packed_val_loss(config: PolicyTrainConfig, packing: Packing, packed: dict, data: PolicyData) -> jax.Array:
+    state = packing.unpack(packed)
+    return _val_loss_all(config, state["ema"] if config.ema else state["params"], data)
+
+
 _opt_init = _jit(_opt_init_all, static_argnums=0)
-_val_loss = _jit(_val_loss_all, static_argnums=0)
-_train_step = _jit(_step_all, static_argnums=0, donate_argnums=1)
-_train_steps = _jit(_steps_all, static_argnums=(0, 4), donate_argnums=1)
+_val_loss = _jit(_packed_val_loss, static_argnums=(0, 1))
+_train_step = _jit(_packed_step_all, static_argnums=(0, 1), donate_argnums=2)
+_train_steps = _jit(_packed_steps_all, static_argnums=(0, 1, 5), donate_argnums=2)
 
 
-def train_step(config: PolicyTrainConfig, state: dict, data: PolicyData, numbers) -> tuple[dict, dict]:
-    """Every seed's step at once, jitted: ``state`` (S, ...), donated -> (state, metrics (S,)); the data
-    and the optimizer's numbers (``optimizer_numbers`` of the run's config) are shared. ``config`` is
-    static: pass ``_static(config)`` so that runs share compiles."""
-    return _train_step[config.compile_fast](config, state, data, numbers)
+def train_step(config: PolicyTrainConfig, packing: Packing, packed: dict, data: PolicyData, numbers) -> tuple[dict, dict]:
+    """Every seed's step at once, jitted: the state (S, ...) packed by ``packing`` (``train.packing``: a few
+    arrays to pass instead of hundreds), donated -> (packed state, metrics (S,)); the data and the optimizer's
+    numbers (``optimizer_numbers`` of the run's config) are shared. ``config`` is static: pass
+    ``_static(config)`` so that runs share compiles."""
+    return _train_step[config.compile_fast](config, packing, packed, data, numbers)
 
 
-def train_steps(config: PolicyTrainConfig, state: dict, data: PolicyData, numbers, count: int) -> tuple[dict, dict]:
-    """``count`` of :func:`train_step` as one jitted call: (state, metrics (count, S)); ``count`` is static."""
-    return _train_steps[config.compile_fast](config, state, data, numbers, count)
+def train_steps(config: PolicyTrainConfig, packing: Packing, packed: dict, data: PolicyData, numbers,
+                count: int) -> tuple[dict, dict]:
+    """``count`` of :func:`train_step` as one jitted call: (packed state, metrics (count, S)); ``count`` is static."""
+    return _train_steps[config.compile_fast](config, packing, packed, data, numbers, count)
 
 
 # ------------------------------------------------------------------------------ run folders
@@ -440,6 +472,10 @@ def _check_record(record: dict, config: PolicyTrainConfig, where: Path) -> None:
     if clock != config.clock:
         raise ValueError(f"{where} was trained with clock {clock}, this config has clock {config.clock} (0: none): "
                          "train it into another folder")
+    flat = record.get("config", {}).get("flat_optimizer", False)
+    if flat != config.flat_optimizer:
+        raise ValueError(f"{where} was trained with flat_optimizer={flat}, this config has {config.flat_optimizer}: the optimizer "
+                         f"states differ in layout; resume with {'--flat-optimizer' if flat else '--no-flat-optimizer'} or train into another folder")
 
 
 def _prepare(directory: Path, config: PolicyTrainConfig, normalizers: dict[str, Normalizer], start: int) -> MetricsWriter:
@@ -506,7 +542,7 @@ def check_finite(values: list[dict], first_step: int, seeds: tuple[int, ...]) ->
 class TrainResult:
     params: list[dict]  # per seed, the inference params (EMA for DP, LoRA merged for 3D-TLA)
     metrics: list[dict]  # per seed, the last logged metrics
-    state: dict  # the stacked train state (S, ...)
+    state: dict  # the stacked train state (S, ...), on the host
     normalizers: dict[str, Normalizer]
     trainable: int  # scalars trained per seed
     step: int
@@ -554,8 +590,12 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
     last = [{} for _ in config.seeds]
     try:
         state, start = _resume(checkpointers, state, config)
-        # Committed to one device whether fresh or restored (orbax commits), so both hit one compile.
-        state = jax.device_put(state, jax.devices()[0])
+        # Packed on the host (no compile) and committed to one device, whether fresh or restored (orbax commits).
+        host = jax.device_get(state)
+        pack = jax.default_backend() != "cpu" if config.pack_state is None else config.pack_state
+        packing = Packing.of(host, lead=1, packed=pack)
+        packed = jax.device_put(packing.pack(host, np), jax.devices()[0])
+        del host, state
         writers = [_prepare(d, config, normalizers, start) for d in dirs]
         last = [_last_logged(d) for d in dirs]
         static, numbers = _static(config), jax.device_put(optimizer_numbers(config), jax.devices()[0])
@@ -582,17 +622,17 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         while step < end:
             count = min(k - step % k, end - step)
             if count == k and k > 1:
-                state, metrics = train_steps(static, state, data, numbers, k)
+                packed, metrics = train_steps(static, packing, packed, data, numbers, k)
             else:
                 count = 1
-                state, metrics = train_step(static, state, data, numbers)
+                packed, metrics = train_step(static, packing, packed, data, numbers)
             pending.append((count, metrics))
             step += count
             save = step % config.checkpoint_every == 0 or step == config.steps
             if save or step % config.log_every == 0:
                 val = None
                 if val_data is not None:  # the weights inference uses: DP's EMA, 3D-TLA's LoRA in the tree
-                    val = _val_loss[config.compile_fast](static, state["ema"] if config.ema else state["params"], val_data)
+                    val = _val_loss[config.compile_fast](static, packing, packed, val_data)
                 window = (first, step, pending, val)
                 jax.tree.map(lambda x: x.copy_to_host_async(), ([m for _, m in pending], val))
                 if in_flight is not None:
@@ -603,7 +643,7 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
                 in_flight = None
                 record = {"method": config.method, "stage": config.stage, "step": step, "config": _record(config),
                           "normalizers": json.loads(normalizers_to_json(normalizers))}
-                host = jax.device_get(state)
+                host = packing.unpack(jax.device_get(packed), np)
                 for i, c in enumerate(checkpointers):
                     c.save(step, _to_saved(seed_slice(host, i)), {**record, "seed": config.seeds[i]}, {"loss": last[i]["loss"]})
         if in_flight is not None:  # a call stopped early (``stop_after``) still writes what it logged
@@ -613,11 +653,11 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
             c.close()
         for w in writers:
             w.close()
-    host = jax.device_get(state)
+    host = packing.unpack(jax.device_get(packed), np)
     per_seed = [seed_slice(host, i) for i in range(len(config.seeds))]
     return TrainResult(
-        params=[inference_params(config, s) for s in per_seed], metrics=last, state=state, normalizers=normalizers,
-        trainable=trainable, step=int(state["step"][0]),
+        params=[inference_params(config, s) for s in per_seed], metrics=last, state=host, normalizers=normalizers,
+        trainable=trainable, step=int(host["step"][0]),
     )
 
 

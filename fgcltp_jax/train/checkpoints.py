@@ -17,6 +17,7 @@ the newest good one. A checkpoint saved before checksums were kept (its record h
 
 from __future__ import annotations
 
+import collections
 import gc
 import hashlib
 import json
@@ -47,6 +48,15 @@ class CorruptCheckpointError(RuntimeError):
         self.step, self.path, self.problem = step, Path(path), problem
         where = f"checkpoint step {step}" if step is not None else "checkpoints"
         super().__init__(f"{where} ({self.path}): {problem}")
+
+
+class CheckpointMismatchError(ValueError):
+    """A sound checkpoint of another state's layout (another network, or another optimizer layout) than the
+    state it is restored into: never damaged, so never set aside."""
+
+
+def _shapes(tree: Any) -> list[tuple[int, ...]]:
+    return sorted(tuple(int(d) for d in (x.shape if hasattr(x, "shape") else np.shape(x))) for x in jax.tree.leaves(tree))
 
 
 def _key_name(key) -> str:
@@ -163,6 +173,8 @@ class Checkpointer:
         Without ``abstract_state`` the state comes back as saved: nested dicts of arrays (``state["params"]``),
         with no optimizer or model to build."""
         folder = self.directory / str(step)
+        if abstract_state is not None:
+            self._check_layout(step, abstract_state)
         # One item at a time, so that an error names the part that is damaged.
         items = {"record": ocp.args.JsonRestore(), "state": ocp.args.StandardRestore(abstract_state)}
         restored, problem = {}, None
@@ -196,6 +208,28 @@ class Checkpointer:
         if leaf is not None:
             raise CorruptCheckpointError(step, folder, f"non-finite values in {leaf}")
         return state, record
+
+    def _check_layout(self, step: int, abstract_state: Any) -> None:
+        """Refuse a checkpoint whose arrays' shapes (sorted: orbax keeps its own key order) are not the
+        target's, before orbax reports it as unreadable, which would read as damage."""
+        handler = ocp.StandardCheckpointHandler()  # the manager knows no handler before its first save or restore
+        try:
+            saved = handler.metadata(self.directory / str(step) / "state")
+            saved = getattr(saved, "tree", saved)
+        except Exception:  # noqa: BLE001 - unreadable metadata: restore below reports it as damage
+            return
+        finally:
+            handler.close()
+        if saved is None:
+            return
+        have, want = _shapes(saved), _shapes(abstract_state)
+        if have != want:
+            extra = sorted((collections.Counter(have) - collections.Counter(want)).elements())[:3]
+            raise CheckpointMismatchError(
+                f"checkpoint step {step} ({self.directory / str(step)}) holds a state of {len(have)} arrays, the run restoring it "
+                f"has {len(want)}{f' (shapes only the checkpoint has: {extra})' if extra else ''}: it was saved by another "
+                "configuration (another network, or another optimizer layout, OptimizerConfig.flat); resume with that "
+                "configuration or train into another folder")
 
     def restore_latest(self, abstract_state: Any, *, fall_back: bool = False) -> tuple[int, Any, dict] | None:
         """(step, state, record) of the newest checkpoint, verified; None when there is none.

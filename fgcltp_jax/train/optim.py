@@ -33,6 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from fgcltp_jax.train.flat_adamw import flat_adamw
+
 TRAIN = "train"
 FROZEN = "frozen"
 DECAY = "decay"
@@ -129,6 +131,9 @@ class OptimizerConfig:
     grad_clip_norm: float | None = 1.0
     frozen_rules: tuple[Any, ...] = DEFAULT_FROZEN_RULES
     decay_rules: tuple[tuple[str, str], ...] = DEFAULT_DECAY_RULES
+    flat: bool = False
+    """Run the optimizer on one vector per weight-decay group (``flat_adamw``): the same updates to rounding in
+    a few operations instead of several per parameter array; another state layout (``FlatAdamWState``)."""
 
     def numbers(self) -> np.ndarray:
         """Every number of the optimizer as data, float32: the schedule's (``ScheduleConfig.numbers``),
@@ -204,6 +209,9 @@ def make_optimizer(config: OptimizerConfig, params, numbers=None) -> optax.Gradi
     else:
         learning_rate = lambda count: warmup_cosine(count, numbers[:4])  # noqa: E731
         weight_decay, b1, b2, eps, clip = (numbers[i] for i in range(4, 9))
+    if config.flat:
+        return flat_adamw(learning_rate, trainable_mask(params, config), decay_mask(params, config), b1=b1, b2=b2, eps=eps,
+                          weight_decay=weight_decay, clip_norm=None if config.grad_clip_norm is None else clip)
     labels = optimizer_labels(params, config)
 
     # Called by optax on the trainable sub-tree (frozen leaves replaced by empty MaskedNodes), so
