@@ -1,7 +1,7 @@
 """Train-step speed of FG-CLTP pretraining: samples/s and model FLOPs utilisation.
 
     python -m benchmarks.pretrain [--quick] [--preset tiny|base] [--batch N] [--bf16] [--breakdown]
-        [--gelu erf|tanh] [--attention xla|cudnn] [--seeds N] [--variant NAME] [--profile]
+        [--gelu erf|tanh] [--attention xla|cudnn] [--seeds N] [--variant NAME] [--profile] [--pack-state auto|on|off]
 
 Synthetic batches of the real shapes (529-point clouds, 128 x 128 images, 64-token captions); the
 text tower has MiniLM's real size with random weights. FLOPs per step are the step's matrix-multiply
@@ -14,7 +14,9 @@ hold no numeric token freezes the numeric rows and skips the text tower's backwa
 and backward, the frozen text tower forward), with their matrix-multiply FLOPs: where a step's time
 goes. ``--profile`` traces a few steps and sums the GPU kernels by kind (``benchmarks.kernels``):
 matrix products, the rest (XLA's fused elementwise and reduction kernels), and the device's idle
-time between kernels.
+time between kernels. ``--pack-state`` passes the train state to the step packed into one vector per dtype
+(``PretrainConfig.pack_state``; auto: packed unless on the CPU): off against on, what passing the state as about
+a thousand arrays costs a call.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from fgcltp_jax.data.targets import NUM_TARGETS
 from fgcltp_jax.train import loop, sharding
 from fgcltp_jax.models.fgcltp import ModelConfig
 
+PACK = {"auto": None, "on": True, "off": False}
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 
 
@@ -87,7 +90,8 @@ def measure(config: loop.PretrainConfig, quick: bool) -> dict:
     batch = every[0] if config.seeds == 1 else {k: np.stack([b[k] for b in every]) for k in every[0]}
     model, state = loop.build(config, every[0])
     state = jax.device_put(state, sharding.state_sharding(mesh))
-    step = loop.make_train_step(model, config, mesh)
+    step = loop.make_train_step(model, config, mesh, loop.state_packing(config, state))
+    state = step.pack(state)
     device_batch = sharding.shard_batch(batch, mesh)
     clock = time.perf_counter()
     compiled = step.compiled(state, device_batch)
@@ -102,7 +106,8 @@ def measure(config: loop.PretrainConfig, quick: bool) -> dict:
         return metrics["loss"]
 
     seconds = time_call(run, device_batch, repeats=2 if quick else 10, min_seconds=1.0 if quick else 5.0)
-    return {"model": model, "run": run, "batch": batch, "device_batch": device_batch, "state": holder, "seconds": seconds,
+    return {"model": model, "run": run, "params": lambda: step.unpack(holder["state"]).params,  # params at call time
+            "batch": batch, "device_batch": device_batch, "state": holder, "seconds": seconds,
             "compile_s": compile_s, "flops": flops,
             "xla_flops": float(cost.get("flops", 0.0)) if cost else 0.0, "samples": config.batch_size * config.seeds}
 
@@ -119,6 +124,7 @@ def main(argv=None) -> None:
     parser.add_argument("--attention", default="xla", help="the towers' attention kernel: xla or cudnn (GPU, with --bf16)")
     parser.add_argument("--profile", action="store_true", help="also sum a few traced steps' GPU kernels by kind")
     parser.add_argument("--variant", default="fgcltp", help="the variant whose step is timed (models.fgcltp.VARIANTS)")
+    parser.add_argument("--pack-state", choices=tuple(PACK), default="auto", help="the train state packed (module docstring)")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
     preset = args.preset or ("tiny" if on_cpu else "base")
@@ -128,6 +134,7 @@ def main(argv=None) -> None:
                           attention=args.attention, variant=args.variant),
         batch_size=batch_size,
         pretrained_text=False,
+        pack_state=PACK[args.pack_state],
     )
     one = measure(config, args.quick)
     seconds, flops, xla_flops, compile_s = one["seconds"], one["flops"], one["xla_flops"], one["compile_s"]
@@ -138,7 +145,7 @@ def main(argv=None) -> None:
     mfu = achieved / peak if peak else None
     figures = {}
     if args.breakdown:
-        for name, t, f in tower_breakdown(one["model"], one["state"]["state"].params, jax.device_put(one["batch"]), args.quick):
+        for name, t, f in tower_breakdown(one["model"], one["params"](), jax.device_put(one["batch"]), args.quick):
             share = t / seconds
             mfu_part = f / t / peak if peak else None
             print(f"{name}: {t * 1e3:.1f} ms ({share:.0%} of a step), {f / 1e12:.3f} TFLOP, {f / t / 1e12:.2f} TFLOP/s" + ("" if mfu_part is None else f", MFU {100 * mfu_part:.1f} %"), flush=True)
@@ -151,7 +158,7 @@ def main(argv=None) -> None:
         if summary.get("device_plane"):
             figures.update({"profile_busy_ms": round(summary["busy_ms"], 2), "profile_wall_ms": round(summary["wall_ms"], 2),
                             "profile_kernels": round(summary["kernels"]), **{f"profile_{k}_ms": round(v, 2) for k, v in summary["by_kind_ms"].items()}})
-    params = sum(x.size for x in jax.tree.leaves(one["state"]["state"].params))
+    params = sum(x.size for x in jax.tree.leaves(one["params"]()))
     dtype = "bf16" if args.bf16 else "f32"
 
     def row(seeds, m):
@@ -174,7 +181,7 @@ def main(argv=None) -> None:
         "pretrain",
         ["preset", "seeds", "batch", "dtype", "params", "compile s", "ms/step", "samples/s", "TFLOP/s", "MFU"],
         rows,
-        {"preset": preset, "variant": args.variant, "batch": batch_size, "bf16": args.bf16, "gelu": args.gelu, "attention": args.attention, "params": int(params), "flops_per_step": flops, "xla_flops_per_step": xla_flops,
+        {"preset": preset, "variant": args.variant, "batch": batch_size, "bf16": args.bf16, "gelu": args.gelu, "attention": args.attention, "pack_state": args.pack_state, "params": int(params), "flops_per_step": flops, "xla_flops_per_step": xla_flops,
          "samples_per_s": round(rate, 2), "compile_s": round(compile_s, 1), "tflops": round(achieved / 1e12, 4), "mfu": None if mfu is None else round(mfu, 4), **figures},
     )
 

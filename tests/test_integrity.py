@@ -279,6 +279,7 @@ def test_a_nan_run_stops_unsaved_then_resumes_past_a_damaged_checkpoint(pretrain
                 batch = {**batch, "points": batch["points"] * jnp.nan}
             return step_fn(state, batch)
 
+        run.pack, run.unpack = step_fn.pack, step_fn.unpack  # the state as the step takes it
         return run
 
     # No log point before step 100: step 5 is caught by the check after the next step's dispatch.

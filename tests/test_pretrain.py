@@ -71,6 +71,18 @@ def test_resume_gives_the_same_parameters(dataset, tmp_path):
         np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
 
+@pytest.mark.slow  # the default run checks packing with three seeds (test_pretrain_seeds) and in compile-ahead
+def test_one_seed_packed_trains_as_the_tree(dataset, tmp_path):
+    """``pack_state=True`` with one seed (no seed axis): the same parameters as the tree-state run."""
+    tree = train(tiny_config(dataset, tmp_path / "tree", max_steps=4, pack_state=False))
+    packed = train(tiny_config(dataset, tmp_path / "packed", max_steps=4, pack_state=True))
+    assert packed["step"] == tree["step"] == 4
+    a, b = flat(tree["params"]), flat(packed["params"])
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6, err_msg=k)
+
+
 @pytest.mark.parametrize("variant", [pytest.param("image2d", marks=pytest.mark.slow), "fgcltp_notoken"])  # cltp: compile_ahead's run; image2d: test_paper
 def test_every_variant_trains(dataset, tmp_path, variant):
     config = tiny_config(dataset, tmp_path / variant, max_steps=2, model=dataclasses.replace(tiny_config(dataset, tmp_path).model, variant=variant))
@@ -343,9 +355,10 @@ def test_compiled_programs_are_dropped_only_when_the_process_maps_too_many_regio
     assert regions is None or 0 < regions[0] < regions[1]
 
 
-def test_compile_ahead_leaves_the_run_a_cache_read(dataset, tmp_path):
+@pytest.mark.parametrize("pack_state", [False, True])
+def test_compile_ahead_leaves_the_run_a_cache_read(dataset, tmp_path, pack_state):
     """``compile_ahead`` writes the init and the train step to the persistent cache exactly as ``train``
-    compiles them: the run that follows writes no new step or init program."""
+    compiles them, the state as a tree or packed: the run that follows writes no new step or init program."""
     from jax.experimental.compilation_cache import compilation_cache as jax_cache
 
     from fgcltp_jax.train import compilation_cache
@@ -354,8 +367,10 @@ def test_compile_ahead_leaves_the_run_a_cache_read(dataset, tmp_path):
     cache = tmp_path / "cache"
     compilation_cache.enable(cache)
     jax_cache.reset_cache()
+    jax.clear_caches()  # programs an earlier test compiled in this process would not be written to this cache
     programs = lambda: sorted(p.name for p in cache.glob("jit_*-cache") if p.name.startswith(("jit_step-", "jit_init-")))  # noqa: E731
-    config = tiny_config(dataset, tmp_path / "run", max_steps=2, model=dataclasses.replace(tiny_config(dataset, tmp_path).model, variant="cltp"))
+    config = tiny_config(dataset, tmp_path / "run", max_steps=2, model=dataclasses.replace(tiny_config(dataset, tmp_path).model, variant="cltp"),
+                         pack_state=pack_state)
     assert compile_ahead(config) > 0
     ahead = programs()
     assert [name.split("-")[0] for name in ahead] == ["jit_init", "jit_step"]

@@ -98,6 +98,21 @@ def test_a_killed_run_resumes_every_seed_exactly(pretrain_data, tmp_path, three)
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+def test_a_packed_state_trains_saves_and_resumes_as_the_tree(pretrain_data, tmp_path, three):
+    """``pack_state=True`` (the default off the CPU): the 3-seed run stopped after a checkpoint, resumed, ends
+    where the tree-state run did; its checkpoints hold the tree, as a tree-state run reads them."""
+    _, together, _ = three
+    config = config_of(pretrain_data, tmp_path / "run", max_steps=STEPS, seed=4, seeds=3, checkpoint_every=2, pack_state=True)
+    train(config, stop_after=3)  # a checkpoint at step 2, saved from the packed state
+    resumed = train(config)
+    assert resumed["step"] == STEPS
+    for a, b in zip(leaves(resumed["params"]), leaves(together["params"])):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    _, params, _ = restore(tmp_path / "run" / "seed5")
+    for a, b in zip(leaves(params), leaves(take(together["params"], 1))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
 def test_bad_seed_counts_and_mixed_folders_are_refused(pretrain_data, tmp_path, three):
     config, _, _ = three
     with pytest.raises(ValueError, match="seeds must be a positive int"):

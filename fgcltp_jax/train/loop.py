@@ -42,6 +42,7 @@ from fgcltp_jax.train.metrics import MetricsWriter
 from fgcltp_jax.train.seeds import SeedCheckpoints, claim, per_seed, seed_values, seed_workdirs, stack
 from fgcltp_jax.models.fgcltp import FGCLTP, ModelConfig
 from fgcltp_jax.train.optim import OptimizerConfig, make_optimizer, numeric_rows_frozen, trainable_mask
+from fgcltp_jax.train.packing import Packing
 
 MODEL_INPUTS = ("points", "image", "input_ids", "attention_mask", "caption_id", "targets", "target_valid")
 
@@ -61,6 +62,10 @@ class PretrainConfig:
     seeds: int = 1
     """Seeds trained together as one vmapped program: seed, seed + 1, ..., each its own init, data order
     and augmentation, each a run of its own in WORKDIR/seed<s> (1: WORKDIR is the run)."""
+    pack_state: bool | None = None
+    """Pass the train state to the step packed into one vector per dtype (``train.packing``): a GPU call's host
+    time grows with the arrays it passes, and the state is about a thousand. None: packed unless the default
+    backend is the CPU, where packing's copies cost more than they save. The same training either way."""
     lambda_tactile_text: float = 1.0
     lambda_tactile_image: float = 1.0
     lambda_text_image: float = 1.0
@@ -155,8 +160,9 @@ class TrainStep:
     program as an argument, so runs that differ only in them (a learning-rate or weight-decay sweep,
     another length) share one compiled program."""
 
-    def __init__(self, program, numbers: jax.Array):
+    def __init__(self, program, numbers: jax.Array, packing: Packing | None = None, mesh=None):
         self.program, self.numbers = program, numbers  # program: jitted, or compiled by ``compiled``
+        self.packing, self.mesh = packing, mesh
 
     def __call__(self, state, batch):
         return self.program(state, batch, self.numbers)
@@ -166,7 +172,36 @@ class TrainStep:
 
     def compiled(self, state, batch) -> TrainStep:
         """The step compiled now for the shapes of ``state`` and ``batch``: calls then compile nothing."""
-        return TrainStep(self.lower(state, batch).compile(), self.numbers)
+        return TrainStep(self.lower(state, batch).compile(), self.numbers, self.packing, self.mesh)
+
+    @property
+    def packed(self) -> bool:
+        return self.packing is not None and self.packing.packed
+
+    def pack(self, state):
+        """The state as the step takes it: packed (``PretrainConfig.pack_state``) or as it is."""
+        return _conversions(self.packing, self.mesh)[0](state) if self.packed else state
+
+    def unpack(self, state):
+        """The train state (a ``TrainState``) from what the step takes and returns (a save, the result)."""
+        return _conversions(self.packing, self.mesh)[1](state) if self.packed else state
+
+
+@functools.lru_cache(maxsize=8)
+def _conversions(packing: Packing, mesh):
+    where = sharding.state_sharding(mesh)
+    # Not donated: XLA cannot write the packed vectors into the tree's buffers; the tree goes when it is dropped.
+    return (jax.jit(packing.pack, out_shardings=where), jax.jit(packing.unpack, out_shardings=where))
+
+
+def pack_state(config: PretrainConfig) -> bool:
+    """Whether ``config``'s step takes its state packed (``PretrainConfig.pack_state``)."""
+    return jax.default_backend() != "cpu" if config.pack_state is None else config.pack_state
+
+
+def state_packing(config: PretrainConfig, state) -> Packing:
+    """The packing of ``state`` (arrays or their shapes; a leading seed axis with several seeds)."""
+    return Packing.of(state, lead=1 if config.seeds > 1 else 0, packed=pack_state(config))
 
 
 def program_config(config: PretrainConfig) -> PretrainConfig:
@@ -180,18 +215,20 @@ def program_config(config: PretrainConfig) -> PretrainConfig:
         resume_from_last_good=False, progress=False, optimizer=config.optimizer.program())
 
 
-def make_train_step(model: FGCLTP, config: PretrainConfig, mesh) -> TrainStep:
+def make_train_step(model: FGCLTP, config: PretrainConfig, mesh, packing: Packing | None = None) -> TrainStep:
     """The jitted step: state donated, batch split over the mesh, everything else replicated; with
     several seeds, vmapped over the leading seed axis of state, batch and metrics. The optimizer is
     ``config.optimizer``'s (``make_optimizer``), its numbers an argument of the program. Runs in one
     process with one ``program_config`` (a sweep's, a resumed run's) share the jitted function, so the
-    step is traced and compiled (or read from the persistent cache) once."""
+    step is traced and compiled (or read from the persistent cache) once. ``packing``: the state as the step
+    takes and returns it (``state_packing``; None: the tree)."""
     everywhere = sharding.replicated(mesh)
-    return TrainStep(_step_program(model, program_config(config), mesh), jax.device_put(config.optimizer.numbers(), everywhere))
+    return TrainStep(_step_program(model, program_config(config), mesh, packing), jax.device_put(config.optimizer.numbers(), everywhere),
+                     packing, mesh)
 
 
 @functools.lru_cache(maxsize=8)
-def _step_program(model: FGCLTP, config: PretrainConfig, mesh):
+def _step_program(model: FGCLTP, config: PretrainConfig, mesh, packing: Packing | None = None):
     def step(state: TrainState, batch, numbers):
         grads, metrics = trainable_grads(state.params, batch, model, config)
         optimizer = make_optimizer(config.optimizer, state.params, numbers)
@@ -205,6 +242,15 @@ def _step_program(model: FGCLTP, config: PretrainConfig, mesh):
     data = sharding.data_sharding(mesh)
     everywhere = sharding.replicated(mesh)
     fn = jax.vmap(step, in_axes=(0, 0, None)) if config.seeds > 1 else step
+    if packing is not None and packing.packed:
+        tree_step = fn
+
+        def step(packed, batch, numbers):  # named as the tree's: the cache's file names say jit_step either way
+            state, metrics = tree_step(packing.unpack(packed), batch, numbers)
+            return packing.pack(state), metrics
+
+        fn = step
+
     return jax.jit(fn, in_shardings=(state_sharding, data, everywhere), out_shardings=(state_sharding, state_sharding), donate_argnums=0)
 
 
@@ -337,12 +383,13 @@ def _check(metrics, step: int, runs: list[PretrainConfig]) -> None:
     check_finite(metrics, step, seeds=[run.seed for run in runs] if len(runs) > 1 else None)
 
 
-def _save_on_interrupt(checkpoints: SeedCheckpoints, state: TrainState, runs: list[PretrainConfig], start: int, last: list[dict], step_metrics) -> None:
+def _save_on_interrupt(checkpoints: SeedCheckpoints, state_of, runs: list[PretrainConfig], start: int, last: list[dict], step_metrics) -> None:
     """Ctrl-C keeps the work done so far: a checkpoint at the current step, so the next run resumes
     there. A second Ctrl-C can land inside a step (the first only sets ``DeferredInterrupt``'s flag);
     the state passed in was then donated to that step and is gone, and the run resumes from the last
-    regular checkpoint."""
+    regular checkpoint. ``state_of()``: the TrainState (unpacked from the step's)."""
     try:
+        state = state_of()
         step = _step_of(state)
         if step > start and checkpoints.latest_step() != step:
             if step_metrics is not None:  # never a checkpoint of a non-finite step
@@ -439,10 +486,13 @@ def compile_ahead(config: PretrainConfig) -> float:
         if _total_steps(config, len(loader)) == 0:  # the untrained control takes no step
             return time.perf_counter() - clock
         where = sharding.state_sharding(mesh)
+        packing = state_packing(config, shapes)
+        if packing.packed:
+            shapes = jax.eval_shape(packing.pack, shapes)
         state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=where, weak_type=x.weak_type), shapes)
         stacked = first_batch(seeds=seeds) if config.seeds > 1 else first
         batch = sharding.shard_batch(_model_batch(stacked), mesh)
-        make_train_step(built["model"], config, mesh).lower(state, batch).compile()
+        make_train_step(built["model"], config, mesh, packing).lower(state, batch).compile()
     finally:
         loader.close()
     return time.perf_counter() - clock
@@ -497,7 +547,8 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     start = _step_of(state)
     state = jax.device_put(state, sharding.state_sharding(mesh))
     mark("restore_s")
-    step_fn = make_train_step(model, config, mesh)
+    step_fn = make_train_step(model, config, mesh, state_packing(config, state))
+    state = step_fn.pack(state)  # from here on, what the step takes: step_fn.unpack gives the TrainState
     writers = [MetricsWriter(run.workdir) for run in runs]
     last: list[dict] = []
     bar = tqdm(total=total_steps, initial=start, unit="step", disable=not config.progress, dynamic_ncols=True)
@@ -509,7 +560,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     try:
         step = start
         if total_steps == 0 and restored is None:  # nothing to train: the initial state is the run
-            _save(checkpoints, 0, state, runs, None)
+            _save(checkpoints, 0, step_fn.unpack(state), runs, None)
         for epoch in itertools.count(start // steps_per_epoch):
             if step >= total_steps or (stop_after is not None and step - start >= stop_after):
                 break
@@ -552,12 +603,12 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                     clock, seen = time.perf_counter(), 0
                 if step % config.checkpoint_every == 0 or step == total_steps:
                     _check(metrics, step, runs)
-                    _save(checkpoints, step, state, runs, np.asarray(jax.device_get(metrics["loss"]), np.float64).reshape(-1).tolist())
+                    _save(checkpoints, step, step_fn.unpack(state), runs, np.asarray(jax.device_get(metrics["loss"]), np.float64).reshape(-1).tolist())
                 bar.update(1)
             if hasattr(batches, "close"):
                 batches.close()
     except KeyboardInterrupt:
-        _save_on_interrupt(checkpoints, state, runs, start, last, in_flight)
+        _save_on_interrupt(checkpoints, lambda: step_fn.unpack(state), runs, start, last, in_flight)
         raise
     finally:
         stop.restore()
@@ -571,6 +622,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
         checkpoints.close()
         for writer in writers:
             writer.close()
+    state = step_fn.unpack(state)
     final = _step_of(state)
     if not stacked:
         return {**(last[0] if last else {}), "step": final, "params": state.params}
