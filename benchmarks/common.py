@@ -10,6 +10,9 @@ import time
 import jax
 
 
+# ``--pack-state`` of the train-step benchmarks: a config's ``pack_state`` (auto: ``train.packing.pack_by_default``).
+PACK_STATE = {"auto": None, "on": True, "off": False}
+
 def device_description() -> str:
     dev = jax.devices()[0]
     kind = getattr(dev, "device_kind", dev.platform)

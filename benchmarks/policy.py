@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import report, time_call
+from benchmarks.common import PACK_STATE, report, time_call
 from fgcltp_jax.envs import evaluate, make
 from fgcltp_jax.eval.study import PAPER_PRESETS
 from fgcltp_jax.models.fgcltp import FGCLTP
@@ -47,7 +47,6 @@ from fgcltp_jax.policy import train as ptrain
 from fgcltp_jax.policy.data import NORMALIZER_KIND, TaskDemos, fit_normalizers
 from fgcltp_jax.policy.tactile import TouchEncoder, rest_lattice, touch_features
 
-PACK = {"auto": None, "on": True, "off": False}
 TARGETS = {"train_tla": 60.0, "train_dp": 120.0, "train_act": 100.0, "touch_clouds": 20_000.0,
            "eval_tla": 100.0, "eval_dp": 100.0, "eval_act": 60.0, "chunk_ms": 10.0}
 
@@ -135,7 +134,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--steps-per-call", type=int, default=1, help="train steps a jitted call (module docstring)")
     parser.add_argument("--flat-optimizer", action="store_true", help="the optimizer on one vector per group (module docstring)")
     parser.add_argument("--seeds", type=int, default=1, help="seeds trained as one vmapped program (module docstring)")
-    parser.add_argument("--pack-state", choices=("auto", "on", "off"), default="auto", help="the train state packed (module docstring)")
+    parser.add_argument("--pack-state", choices=tuple(PACK_STATE), default="auto", help="the train state packed (module docstring)")
     args = parser.parse_args(argv)
     steps = (5, 15) if args.quick else (20, 420)
     if args.steps_per_call < 1 or any(n % args.steps_per_call for n in steps):
@@ -157,7 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
     features = np.zeros((*demos.action.shape[:2], 2, encoder.dim), np.float32)
     for method in args.methods:
         rate = train_steps_per_second(method, demos, features, steps, quick, args.random_text, args.steps_per_call,
-                                      args.flat_optimizer, args.seeds, PACK[args.pack_state])
+                                      args.flat_optimizer, args.seeds, PACK_STATE[args.pack_state])
         figures[f"train_{method}_steps_per_s"] = round(rate, 2)
         rows.append([f"train {method}, batch {method_config(method, quick, args.random_text).batch_size}", "steps/s", round(rate, 2), TARGETS[f"train_{method}"]])
 

@@ -29,13 +29,12 @@ import jax
 import numpy as np
 
 from benchmarks import kernels
-from benchmarks.common import report, time_call
+from benchmarks.common import PACK_STATE, report, time_call
 from benchmarks.flops import matmul_flops
 from fgcltp_jax.data.targets import NUM_TARGETS
 from fgcltp_jax.train import loop, sharding
 from fgcltp_jax.models.fgcltp import ModelConfig
 
-PACK = {"auto": None, "on": True, "off": False}
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 
 
@@ -124,7 +123,7 @@ def main(argv=None) -> None:
     parser.add_argument("--attention", default="xla", help="the towers' attention kernel: xla or cudnn (GPU, with --bf16)")
     parser.add_argument("--profile", action="store_true", help="also sum a few traced steps' GPU kernels by kind")
     parser.add_argument("--variant", default="fgcltp", help="the variant whose step is timed (models.fgcltp.VARIANTS)")
-    parser.add_argument("--pack-state", choices=tuple(PACK), default="auto", help="the train state packed (module docstring)")
+    parser.add_argument("--pack-state", choices=tuple(PACK_STATE), default="auto", help="the train state packed (module docstring)")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
     preset = args.preset or ("tiny" if on_cpu else "base")
@@ -134,7 +133,7 @@ def main(argv=None) -> None:
                           attention=args.attention, variant=args.variant),
         batch_size=batch_size,
         pretrained_text=False,
-        pack_state=PACK[args.pack_state],
+        pack_state=PACK_STATE[args.pack_state],
     )
     one = measure(config, args.quick)
     seconds, flops, xla_flops, compile_s = one["seconds"], one["flops"], one["xla_flops"], one["compile_s"]

@@ -47,7 +47,7 @@ from fgcltp_jax.train import compilation_cache, guards
 from fgcltp_jax.train.checkpoints import Checkpointer
 from fgcltp_jax.train.metrics import MetricsWriter
 from fgcltp_jax.train.flat_adamw import flat_global_norm
-from fgcltp_jax.train.packing import Packing
+from fgcltp_jax.train.packing import Packing, pack_by_default
 from fgcltp_jax.train.optim import OptimizerConfig, ScheduleConfig, count_params, make_optimizer, trainable_mask
 
 TLA_FROZEN = tuple(f"params/{rule}" for rule in tla_model.FROZEN_RULES)
@@ -592,8 +592,7 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         state, start = _resume(checkpointers, state, config)
         # Packed on the host (no compile) and committed to one device, whether fresh or restored (orbax commits).
         host = jax.device_get(state)
-        pack = jax.default_backend() != "cpu" if config.pack_state is None else config.pack_state
-        packing = Packing.of(host, lead=1, packed=pack)
+        packing = Packing.of(host, lead=1, packed=pack_by_default(config.pack_state))
         packed = jax.device_put(packing.pack(host, np), jax.devices()[0])
         del host, state
         writers = [_prepare(d, config, normalizers, start) for d in dirs]

@@ -42,7 +42,7 @@ from fgcltp_jax.train.metrics import MetricsWriter
 from fgcltp_jax.train.seeds import SeedCheckpoints, claim, per_seed, seed_values, seed_workdirs, stack
 from fgcltp_jax.models.fgcltp import FGCLTP, ModelConfig
 from fgcltp_jax.train.optim import OptimizerConfig, make_optimizer, numeric_rows_frozen, trainable_mask
-from fgcltp_jax.train.packing import Packing
+from fgcltp_jax.train.packing import Packing, pack_by_default
 
 MODEL_INPUTS = ("points", "image", "input_ids", "attention_mask", "caption_id", "targets", "target_valid")
 
@@ -194,25 +194,21 @@ def _conversions(packing: Packing, mesh):
     return (jax.jit(packing.pack, out_shardings=where), jax.jit(packing.unpack, out_shardings=where))
 
 
-def pack_state(config: PretrainConfig) -> bool:
-    """Whether ``config``'s step takes its state packed (``PretrainConfig.pack_state``)."""
-    return jax.default_backend() != "cpu" if config.pack_state is None else config.pack_state
-
-
 def state_packing(config: PretrainConfig, state) -> Packing:
-    """The packing of ``state`` (arrays or their shapes; a leading seed axis with several seeds)."""
-    return Packing.of(state, lead=1 if config.seeds > 1 else 0, packed=pack_state(config))
+    """The packing of ``state`` (arrays or their shapes; a leading seed axis with several seeds), packed as
+    ``config.pack_state`` says."""
+    return Packing.of(state, lead=1 if config.seeds > 1 else 0, packed=pack_by_default(config.pack_state))
 
 
 def program_config(config: PretrainConfig) -> PretrainConfig:
     """``config`` with the fields its train step's program does not read normalised (the data and work
     folders, the length, the seed, the loader, logging, checkpoints, the optimizer's numbers, whether the
-    text tower starts from MiniLM): runs that differ only in them run one traced step. That a normalised
+    text tower starts from MiniLM, ``pack_state``: the step's packing is its own argument): runs that differ only in them run one traced step. That a normalised
     field leaves the step's program as it is, is tested (test_pretrain)."""
     return dataclasses.replace(
         config, data="", workdir="", epochs=1, max_steps=None, seed=0, pretrained_text=False, paraphrases=False,
         augment=AugmentConfig(), loader_workers=0, log_every=1, checkpoint_every=1, keep_checkpoints=1,
-        resume_from_last_good=False, progress=False, optimizer=config.optimizer.program())
+        resume_from_last_good=False, progress=False, optimizer=config.optimizer.program(), pack_state=None)
 
 
 def make_train_step(model: FGCLTP, config: PretrainConfig, mesh, packing: Packing | None = None) -> TrainStep:

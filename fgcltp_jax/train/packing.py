@@ -18,6 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def pack_by_default(choice: bool | None) -> bool:
+    """A config's ``pack_state``: True or False as given; None packs unless the default backend is the CPU,
+    where packing's copies cost more than the arrays save (docs/results.md)."""
+    return jax.default_backend() != "cpu" if choice is None else choice
+
+
 @dataclasses.dataclass(frozen=True)
 class Packing:
     """Where each leaf of a tree of this structure lies in the packed vectors. ``lead`` leading axes are
