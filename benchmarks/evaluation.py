@@ -2,6 +2,7 @@
 over each split, then each evaluator on each seed's row.
 
     python -m benchmarks.evaluation [--quick] [--preset gpu-full] [--variant fgcltp] [--seeds 5] [--out DIR] [--evals ...]
+        [--random-text]
 
 The datasets are the preset's three (``OUT/data``, generated first when missing and not timed; ``--quick``:
 the ``cpu-small`` towers on 512 source and 256 target frames). The towers are each seed's untrained init
@@ -31,9 +32,12 @@ from fgcltp_jax.train.seeds import stack
 TARGET_S = 60.0
 
 
-def paper_config(preset: str, quick: bool, seeds: int, out: Path, evals: tuple[str, ...] | None) -> study.PaperConfig:
+def paper_config(preset: str, quick: bool, seeds: int, out: Path, evals: tuple[str, ...] | None,
+                 random_text: bool = False) -> study.PaperConfig:
     config = study.PAPER_PRESETS[preset]
     changes = {"out": out, "seeds": seeds, "evals": evals or config.evals}
+    if random_text:
+        changes["pretrain"] = dataclasses.replace(config.pretrain, pretrained_text=False)
     if quick:
         changes.update(source_samples=512, target_samples=256)
     return dataclasses.replace(config, **changes)
@@ -60,12 +64,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--out", type=Path, default=None, help="where the datasets are (or go); default: a temporary folder")
     parser.add_argument("--evals", nargs="+", default=None, help="default: the preset's")
+    parser.add_argument("--random-text", action="store_true",
+                        help="the text tower at its random init (MiniLM's weights not needed; the tokenizer is): the cost is the same")
     args = parser.parse_args(argv)
     if args.seeds < 1:
         parser.error(f"--seeds must be positive, got {args.seeds}")
     preset = args.preset or ("cpu-small" if args.quick else "gpu-full")
     with tempfile.TemporaryDirectory() as tmp:
-        config = paper_config(preset, args.quick, args.seeds, args.out or Path(tmp), tuple(args.evals) if args.evals else None)
+        config = paper_config(preset, args.quick, args.seeds, args.out or Path(tmp), tuple(args.evals) if args.evals else None,
+                              args.random_text)
         data = study.datasets(config)
         # The evaluation's files go to a folder of their own, never into a study's eval/.
         config = dataclasses.replace(config, out=Path(tmp) / "evaluation")
@@ -84,7 +91,7 @@ def main(argv: list[str] | None = None) -> dict:
         figures[f"{part}_s"], figures[f"{part}_first_s"] = round(sum(seconds), 2), round(seconds[0], 2)
     rows.append(["whole evaluation", args.seeds, f"{whole:.1f}"])
     samples = {"source_samples": config.source_samples, "target_samples": config.target_samples}
-    figures = {"preset": preset, "variant": args.variant, "seeds": args.seeds, **samples, **figures,
+    figures = {"preset": preset, "variant": args.variant, "seeds": args.seeds, "random_text": args.random_text, **samples, **figures,
                "whole_s": round(whole, 2), "target_whole_s": TARGET_S}
     report("evaluation", ["part", "seeds", "seconds"], rows, figures)
     return figures

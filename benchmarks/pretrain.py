@@ -1,7 +1,7 @@
 """Train-step speed of FG-CLTP pretraining: samples/s and model FLOPs utilisation.
 
     python -m benchmarks.pretrain [--quick] [--preset tiny|base] [--batch N] [--bf16] [--breakdown]
-        [--gelu erf|tanh] [--attention xla|cudnn] [--seeds N] [--variant NAME] [--profile] [--pack-state auto|on|off]
+        [--gelu erf|tanh] [--attention xla|cudnn|auto] [--seeds N] [--variant NAME] [--profile] [--pack-state auto|on|off]
 
 Synthetic batches of the real shapes (529-point clouds, 128 x 128 images, 64-token captions); the
 text tower has MiniLM's real size with random weights. FLOPs per step are the step's matrix-multiply
@@ -15,8 +15,9 @@ and backward, the frozen text tower forward), with their matrix-multiply FLOPs: 
 goes. ``--profile`` traces a few steps and sums the GPU kernels by kind (``benchmarks.kernels``):
 matrix products, the rest (XLA's fused elementwise and reduction kernels), and the device's idle
 time between kernels. ``--pack-state`` passes the train state to the step packed into one vector per dtype
-(``PretrainConfig.pack_state``; auto: packed unless on the CPU): off against on, what passing the state as about
-a thousand arrays costs a call.
+(``PretrainConfig.pack_state``; off by default, as a run trains; auto: packed unless on the CPU): off against on,
+what passing the state as about a thousand arrays costs a call. Steps are timed awaited one by one (ms/step, samples/s, MFU) and queued, as a
+run dispatches them (``queued samples/s``): there the host's part of a call overlaps the device's last step.
 """
 
 from __future__ import annotations
@@ -105,10 +106,23 @@ def measure(config: loop.PretrainConfig, quick: bool) -> dict:
         return metrics["loss"]
 
     seconds = time_call(run, device_batch, repeats=2 if quick else 10, min_seconds=1.0 if quick else 5.0)
+    queued = time_queued(run, device_batch, calls=3 if quick else 50)
     return {"model": model, "run": run, "params": lambda: step.unpack(holder["state"]).params,  # params at call time
             "batch": batch, "device_batch": device_batch, "state": holder, "seconds": seconds,
             "compile_s": compile_s, "flops": flops,
-            "xla_flops": float(cost.get("flops", 0.0)) if cost else 0.0, "samples": config.batch_size * config.seeds}
+            "xla_flops": float(cost.get("flops", 0.0)) if cost else 0.0, "samples": config.batch_size * config.seeds, "queued_seconds": queued}
+
+
+def time_queued(run, batch, calls: int) -> float:
+    """Seconds a step when the calls are not awaited one by one, as a training run dispatches them: the
+    host prepares the next call while the device runs the last, so what passing the state costs the host
+    is hidden where the device's step takes longer."""
+    jax.block_until_ready(run(batch))
+    start = time.perf_counter()
+    for _ in range(calls):
+        loss = run(batch)
+    jax.block_until_ready(loss)
+    return (time.perf_counter() - start) / calls
 
 
 def main(argv=None) -> None:
@@ -120,10 +134,11 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", type=int, default=1, help="also time this many seeds as one vmapped step, against one seed")
     parser.add_argument("--breakdown", action="store_true", help="also time each tower alone")
     parser.add_argument("--gelu", default="erf", help="the towers' GELU: erf or tanh")
-    parser.add_argument("--attention", default="xla", help="the towers' attention kernel: xla or cudnn (GPU, with --bf16)")
+    parser.add_argument("--attention", default="xla", help="the towers' attention kernel: xla, cudnn (GPU, with --bf16) or auto (cudnn where it runs)")
     parser.add_argument("--profile", action="store_true", help="also sum a few traced steps' GPU kernels by kind")
     parser.add_argument("--variant", default="fgcltp", help="the variant whose step is timed (models.fgcltp.VARIANTS)")
-    parser.add_argument("--pack-state", choices=tuple(PACK_STATE), default="auto", help="the train state packed (module docstring)")
+    parser.add_argument("--pack-state", choices=tuple(PACK_STATE), default="off",
+                        help="the train state packed (module docstring); default off, as a run trains")
     args = parser.parse_args(argv)
     on_cpu = jax.default_backend() == "cpu"
     preset = args.preset or ("tiny" if on_cpu else "base")
@@ -137,7 +152,8 @@ def main(argv=None) -> None:
     )
     one = measure(config, args.quick)
     seconds, flops, xla_flops, compile_s = one["seconds"], one["flops"], one["xla_flops"], one["compile_s"]
-    print(f"one seed: {batch_size / seconds:.1f} samples/s, compiled in {compile_s:.1f} s", flush=True)
+    print(f"one seed: {batch_size / seconds:.1f} samples/s awaiting each step, {batch_size / one['queued_seconds']:.1f} queued; "
+          f"compiled in {compile_s:.1f} s", flush=True)
     rate = batch_size / seconds
     achieved = flops / seconds
     peak = peak_flops()
@@ -164,9 +180,10 @@ def main(argv=None) -> None:
         t, f = m["seconds"], m["flops"]
         mfu_of = f / t / peak if peak else None
         return [preset, seeds, batch_size, dtype, f"{params / 1e6:.1f}M", f"{m['compile_s']:.1f}", f"{t * 1e3:.1f}", f"{m['samples'] / t:.1f}",
-                f"{f / t / 1e12:.3f}", "n/a" if mfu_of is None else f"{100 * mfu_of:.1f} %"]
+                f"{m['samples'] / m['queued_seconds']:.1f}", f"{f / t / 1e12:.3f}", "n/a" if mfu_of is None else f"{100 * mfu_of:.1f} %"]
 
     rows = [row(1, one)]
+    queued_rate = batch_size / one["queued_seconds"]
     if args.seeds > 1:
         del one  # its state and compiled step, before the larger program's
         many = measure(dataclasses.replace(config, seeds=args.seeds), args.quick)
@@ -174,14 +191,15 @@ def main(argv=None) -> None:
         per_sample = (many["seconds"] / many["samples"]) / (seconds / batch_size)
         print(f"{args.seeds} seeds as one program: a sample costs {per_sample:.2f} x one seed's (target <= 1.1)", flush=True)
         figures.update({"seeds": args.seeds, "seeds_samples_per_s": round(many["samples"] / many["seconds"], 2),
+                        "seeds_queued_samples_per_s": round(many["samples"] / many["queued_seconds"], 2),
                         "seeds_compile_s": round(many["compile_s"], 2), "seeds_per_sample_cost": round(per_sample, 4),
                         "seeds_mfu": None if not peak else round(many["flops"] / many["seconds"] / peak, 4)})
     report(
         "pretrain",
-        ["preset", "seeds", "batch", "dtype", "params", "compile s", "ms/step", "samples/s", "TFLOP/s", "MFU"],
+        ["preset", "seeds", "batch", "dtype", "params", "compile s", "ms/step", "samples/s", "queued samples/s", "TFLOP/s", "MFU"],
         rows,
         {"preset": preset, "variant": args.variant, "batch": batch_size, "bf16": args.bf16, "gelu": args.gelu, "attention": args.attention, "pack_state": args.pack_state, "params": int(params), "flops_per_step": flops, "xla_flops_per_step": xla_flops,
-         "samples_per_s": round(rate, 2), "compile_s": round(compile_s, 1), "tflops": round(achieved / 1e12, 4), "mfu": None if mfu is None else round(mfu, 4), **figures},
+         "samples_per_s": round(rate, 2), "queued_samples_per_s": round(queued_rate, 2), "compile_s": round(compile_s, 1), "tflops": round(achieved / 1e12, 4), "mfu": None if mfu is None else round(mfu, 4), **figures},
     )
 
 

@@ -286,6 +286,31 @@ def test_padded_attention_equals_unpadded_with_gradients():
         np.testing.assert_allclose(np.asarray(ours), np.asarray(plain), atol=1e-5)
 
 
+def test_auto_attention_takes_cudnn_only_where_it_runs():
+    """``attention="auto"`` (the gpu-full preset's): cuDNN's kernel on a GPU for half-precision inputs, XLA's
+    elsewhere; on this CPU an auto-attention model is the XLA model, parameters and outputs alike."""
+    from fgcltp_jax.models.transformer import TransformerBlock, attention_kernel
+    from fgcltp_jax.train.presets import PRETRAIN_PRESETS
+
+    assert attention_kernel("auto", jnp.bfloat16, "gpu") == "cudnn"
+    assert attention_kernel("auto", jnp.float16, "gpu") == "cudnn"
+    assert attention_kernel("auto", jnp.float32, "gpu") == "xla"
+    assert attention_kernel("auto", jnp.bfloat16, "cpu") == "xla"
+    assert attention_kernel("auto", jnp.bfloat16, "tpu") == "xla"
+    assert attention_kernel("cudnn", jnp.float32, "cpu") == "cudnn"  # named forms are kept (ModelConfig checks bf16)
+    with pytest.raises(ValueError, match="attention"):
+        attention_kernel("flash", jnp.bfloat16)
+    assert PRETRAIN_PRESETS["gpu-full"].model.attention == "auto"
+    ModelConfig(attention="auto")  # no bf16 needed: it falls back to XLA's
+
+    x = jnp.asarray(np.random.default_rng(3).normal(size=(2, 65, 32)), jnp.bfloat16)
+    blocks = {form: TransformerBlock(32, 4, dtype=jnp.bfloat16, attention=form) for form in ("xla", "auto")}
+    params = blocks["xla"].init(jax.random.key(0), x)
+    assert jax.tree.structure(params) == jax.tree.structure(blocks["auto"].init(jax.random.key(0), x))
+    np.testing.assert_array_equal(np.asarray(blocks["auto"].apply(params, x), np.float32),
+                                  np.asarray(blocks["xla"].apply(params, x), np.float32))
+
+
 def test_block_qkv_layout_and_gelu_forms():
     from fgcltp_jax.models.transformer import TransformerBlock
 

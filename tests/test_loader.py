@@ -475,3 +475,32 @@ def test_a_loader_without_captions_builds_the_same_arrays(dataset, tokenizer):
     assert "input_ids" in with_text and not {"input_ids", "attention_mask", "caption_id"} & set(bare)
     for key in bare:
         np.testing.assert_array_equal(bare[key], with_text[key], err_msg=key)
+
+
+def test_a_loader_of_one_input_builds_it_alone_and_the_same(dataset, tokenizer):
+    """``inputs``: a point encoder's loader builds no images, an image encoder's no clouds; what they do
+    build, the labels and the targets equal the two-input loader's, with augmentation on (one draw per sample)."""
+    config = LoaderConfig(batch_size=8, shuffle=False, split="all", prefetch=0, captions=False,
+                          augment=AugmentConfig(rotation_deg=15.0, marker_dropout=0.05))
+    both = next(iter(TactileLoader(dataset, config)))
+    for inputs, absent in ((("points",), "image"), (("image",), "points"), ((), None)):
+        one = TactileLoader(dataset, dataclasses.replace(config, inputs=inputs))
+        batch = next(iter(one))
+        assert absent not in batch and set(batch) == set(both) - ({"points", "image"} - set(inputs))
+        for key in batch:
+            np.testing.assert_array_equal(batch[key], both[key], err_msg=f"{inputs}: {key}")
+    for bad in (("points", "points"), ("depth",), "points"):
+        with pytest.raises(ValueError, match="inputs"):
+            LoaderConfig(inputs=bad)
+
+
+def test_an_eval_loader_builds_its_encoders_input_alone(dataset, tokenizer):
+    from fgcltp_jax.eval.features import eval_loader
+    from tests.conftest import tiny_config
+
+    point_run = tiny_config(str(dataset.root), "unused")
+    image_run = dataclasses.replace(point_run, model=dataclasses.replace(point_run.model, variant="image2d"))
+    points = next(iter(eval_loader(point_run, str(dataset.root), "test", batch_size=4).epoch(0)))
+    images = next(iter(eval_loader(image_run, str(dataset.root), "test", batch_size=4).epoch(0)))
+    assert "points" in points and "image" not in points
+    assert "image" in images and "points" not in images

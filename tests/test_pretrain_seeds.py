@@ -99,7 +99,7 @@ def test_a_killed_run_resumes_every_seed_exactly(pretrain_data, tmp_path, three)
 
 
 def test_a_packed_state_trains_saves_and_resumes_as_the_tree(pretrain_data, tmp_path, three):
-    """``pack_state=True`` (the default off the CPU): the 3-seed run stopped after a checkpoint, resumed, ends
+    """``pack_state=True`` (an option; the tree is the default): the 3-seed run stopped after a checkpoint, resumed, ends
     where the tree-state run did; its checkpoints hold the tree, as a tree-state run reads them."""
     _, together, _ = three
     config = config_of(pretrain_data, tmp_path / "run", max_steps=STEPS, seed=4, seeds=3, checkpoint_every=2, pack_state=True)

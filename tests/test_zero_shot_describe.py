@@ -88,6 +88,19 @@ def test_describe_touch_is_a_sentence(run):
         assert toks and all(numeric_tokens.value(t) for t in toks)
         assert any(t.startswith("<depth_") for t in toks) and any(t.startswith("<area_") for t in toks)
         assert slots["shape"] in labels.SHAPE_CLASSES and slots["position"] in labels.REGION_CLASSES
+    # The batched choice (one product a slot for all touches) takes, touch by touch, a best candidate of
+    # each slot (ties up to rounding aside), and its scores are the chosen candidates' cosines.
+    from fgcltp_jax.eval.zero_shot import normalize
+
+    raw = np.asarray(embed_touches(model, params, batch), np.float32)
+    embeddings = normalize(raw)
+    bank = describe_mod._bank(model, params, loader.tokenizer, model.config.caption_style)
+    for e, (_, slots) in zip(embeddings, out):
+        for slot, (values, candidates) in bank.items():
+            cosines = candidates @ e
+            assert slots["scores"][slot] == pytest.approx(cosines.max(), abs=1e-6)
+            assert cosines[values.index(slots[slot])] == pytest.approx(cosines.max(), abs=1e-6)
+    assert [s for _, s in out] == describe_mod.decode_slots(model, params, loader.tokenizer, raw)  # the same slots, unrendered
     # One embedding; cached candidate bank; the words style too.
     text, slots = describe_touch(model, params, loader.tokenizer, np.ones(model.config.embed_dim))
     assert text.endswith(".")

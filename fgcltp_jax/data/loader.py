@@ -8,7 +8,8 @@ key                 shape          dtype    meaning
 =================== ============== ======== =======================================================
 ``points``          (B, 529, C)    float32  unified cloud (``augment.clouds``), C = 3, or 6 with
                                             ``displacement_channels`` (xyz, then displacement / 10 mm)
-``image``           (B, H, W, 3)   float32  tactile image in [0, 1]
+``image``           (B, H, W, 3)   float32  tactile image in [0, 1]; ``points`` and ``image`` only where
+                                            ``inputs`` names them (both by default)
 ``input_ids``       (B, L)         int32    tokenised caption ([CLS] ... [SEP] [PAD]...)
 ``attention_mask``  (B, L)         int32    1 on real tokens
 ``caption_id``      (B,)           int64    blake2b-8 hash of the caption text (duplicate-text mask); these three only with ``captions``
@@ -96,6 +97,8 @@ one touch share it: readouts drawn on a share of the labels draw whole touches).
 BATCH_LABELS: tuple[str, ...] = STORED_LABELS + ("index", "targets", "target_valid")
 """Every label key of a batch: the stored ones, the global sample index and the regression targets."""
 _READ_FIELDS = ("markers", "image") + STORED_LABELS
+INPUTS = ("points", "image")
+"""The model inputs a loader can build: ``points`` from the stored markers, ``image`` from the stored image."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,6 +129,10 @@ class LoaderConfig:
     """Processes that build the host half of each batch (reads, captions, tokens: Python-bound, one
     thread cannot feed a GPU): 0 builds them in-process, -1 uses all cores but two. The array half
     (clouds and images) runs on the default device in this process. The batches are the same either way."""
+    inputs: tuple[str, ...] = INPUTS
+    """The model inputs built (``INPUTS``): an encoder's features need only its own, and a split's images
+    are most of what a point encoder's loader would otherwise read, convert and move between processes;
+    the labels and targets come either way."""
 
     def __post_init__(self):
         b = self.batch_size
@@ -143,6 +150,10 @@ class LoaderConfig:
             raise ValueError(f"prefetch must be >= 0, got {self.prefetch!r}")
         if self.workers < -1:
             raise ValueError(f"workers must be >= 0, or -1 for all cores but two; got {self.workers!r}")
+        inputs = tuple(self.inputs) if isinstance(self.inputs, (tuple, list)) else None
+        if inputs is None or any(i not in INPUTS for i in inputs) or len(set(inputs)) != len(inputs):
+            raise ValueError(f"inputs must be distinct names from {INPUTS}, got {self.inputs!r}")
+        object.__setattr__(self, "inputs", inputs)
         if not isinstance(self.augment, AugmentConfig):
             raise ValueError(f"augment must be an AugmentConfig, got {type(self.augment).__name__}")
         if self.drop_last is None:
@@ -232,7 +243,8 @@ class TactileLoader:
         if self._rebase and "sensor_unit" not in names:
             raise ValueError(f"{ds.root}: the dataset records {self.rest_frames.shape[0]} sensor unit(s) with their own rest frames "
                              "but no 'sensor_unit' field saying which took each frame")
-        self._read_fields = _READ_FIELDS + (("sensor_unit",) if self._rebase else ())
+        wanted = {"markers": "points" in config.inputs, "image": "image" in config.inputs}
+        self._read_fields = tuple(f for f in _READ_FIELDS if wanted.get(f, True)) + (("sensor_unit",) if self._rebase and wanted["markers"] else ())
 
         # Shard offsets and the split field, one shard at a time (only the small split and unit columns are read).
         counts, splits = [], []
@@ -468,8 +480,13 @@ class TactileLoader:
             batch[key] = np.ascontiguousarray(raw[key])
         batch["index"] = idx.astype(np.int64)
         batch["rotation_deg"] = np.rad2deg(angle).astype(np.float32)
-        markers = markers_on_lattice(raw["markers"], raw["sensor_unit"], self.rest_frames, self.lattice.rest) if self._rebase else raw["markers"]
-        batch.update(_markers=markers, _keep=keep, _angle=angle.astype(np.float32), _image=raw["image"])
+        batch["_angle"] = angle.astype(np.float32)
+        if "points" in cfg.inputs:
+            markers = raw["markers"]
+            batch["_markers"] = markers_on_lattice(markers, raw["sensor_unit"], self.rest_frames, self.lattice.rest) if self._rebase else markers
+            batch["_keep"] = keep
+        if "image" in cfg.inputs:
+            batch["_image"] = raw["image"]
         return batch
 
     def _finish_batch(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -478,10 +495,13 @@ class TactileLoader:
         accelerator and was most of a batch's cost on CPU cores (docs/results.md)."""
         cfg = self.config
         batch = dict(batch)
-        markers, keep, angle, image_u8 = (batch.pop(k) for k in ("_markers", "_keep", "_angle", "_image"))
-        points = augment.clouds(self.lattice, markers, keep, angle, cfg.displacement_channels)
-        image = augment.images(image_u8, angle, cfg.augment, self.image_size, self.face)
-        return {"points": points, "image": image, **batch}
+        angle = batch.pop("_angle")
+        built = {}
+        if "points" in cfg.inputs:
+            built["points"] = augment.clouds(self.lattice, batch.pop("_markers"), batch.pop("_keep"), angle, cfg.displacement_channels)
+        if "image" in cfg.inputs:
+            built["image"] = augment.images(batch.pop("_image"), angle, cfg.augment, self.image_size, self.face)
+        return {**built, **batch}
 
 
 def _host_batch_builder(root: str, config: LoaderConfig, tokenizer):

@@ -34,7 +34,8 @@ embeddings are computed once per (model, params, style) in jitted batches of 128
 ``position`` (region name), ``axis`` / ``slide`` (degrees or None), ``twist`` ("clockwise" /
 "counter-clockwise" / None), ``shape`` (a ``labels.SHAPE_CLASSES`` name), ``texture`` (name or None),
 and ``scores`` (each slot's cosine). ``describe_many(model, params, tokenizer, embeddings, style=None)``
-decodes (B, D) embeddings and always returns a list.
+decodes (B, D) embeddings and always returns a list; ``decode_slots`` (same arguments) returns the slots
+alone, one product a slot for the whole batch and no sentence rendered.
 """
 
 from __future__ import annotations
@@ -137,35 +138,55 @@ def _bank(model, params, tokenizer, style: str) -> dict:
     return bank
 
 
+def choose(embeddings: np.ndarray, bank: dict, style: str) -> list[dict]:
+    """The decoded slots (``slots`` of the module notes, ``scores`` included) of L2-normalised touch
+    embeddings (B, D): each slot's nearest candidate, one product a slot for the whole batch."""
+    picks = {}
+    for slot, (vals, emb) in bank.items():
+        sim = embeddings @ emb.T  # (B, candidates)
+        best = np.argmax(sim, axis=1)
+        picks[slot] = (vals, best, sim[np.arange(len(best)), best])
+    out = []
+    for b in range(len(embeddings)):
+        slots = dict(BASE)
+        slots.update({slot: vals[best[b]] for slot, (vals, best, _) in picks.items()})
+        if style == "words":
+            r = labels.REGION_CLASSES.index(slots["position"])
+            slots["pos_x"], slots["pos_y"] = (0.15, 0.5, 0.85)[r % 3], (0.15, 0.5, 0.85)[r // 3]
+        else:
+            slots["position"] = labels.REGION_CLASSES[int(labels.region_index(slots["pos_x"], slots["pos_y"]))]
+        slots["scores"] = {slot: float(score[b]) for slot, (_, _, score) in picks.items()}
+        out.append(slots)
+    return out
+
+
 def decode(embedding: np.ndarray, bank: dict, style: str) -> tuple[str, dict]:
     """(sentence, slots) of one L2-normalised touch embedding (D,)."""
-    slots = dict(BASE)
-    scores = {}
-    for slot, (vals, emb) in bank.items():
-        sim = emb @ embedding
-        i = int(np.argmax(sim))
-        slots[slot] = vals[i]
-        scores[slot] = float(sim[i])
-    if style == "words":
-        r = labels.REGION_CLASSES.index(slots["position"])
-        slots["pos_x"], slots["pos_y"] = (0.15, 0.5, 0.85)[r % 3], (0.15, 0.5, 0.85)[r // 3]
-    else:
-        slots["position"] = labels.REGION_CLASSES[int(labels.region_index(slots["pos_x"], slots["pos_y"]))]
-    text = sentence(slots, style)
-    slots["scores"] = scores
-    return text, slots
+    (slots,) = choose(np.asarray(embedding)[None], bank, style)
+    return sentence(slots, style), slots
 
 
-def describe_many(model, params, tokenizer, embeddings, style: str | None = None) -> list[tuple[str, dict]]:
-    """``(sentence, slots)`` of each of ``embeddings`` (B, D) (normalised here), always a list."""
-    style = style or model.config.caption_style
+def _checked(model, embeddings) -> np.ndarray:
     emb = normalize(np.asarray(embeddings, np.float32))
     if emb.ndim != 2 or emb.shape[1] != model.config.embed_dim:
         raise ValueError(f"touch embedding must be (D,) or (B, D) with D = {model.config.embed_dim}, got {np.shape(embeddings)}")
     if not np.all(np.isfinite(emb)):
         raise ValueError("touch embedding has non-finite values")
-    bank = _bank(model, params, tokenizer, style)
-    return [decode(e, bank, style) for e in emb]
+    return emb
+
+
+def decode_slots(model, params, tokenizer, embeddings, style: str | None = None) -> list[dict]:
+    """The decoded ``slots`` of each of ``embeddings`` (B, D), without rendering sentences: what scoring a
+    whole split needs (``eval.describe_scores``), where the sentences would cost most of the time."""
+    style = style or model.config.caption_style
+    emb = _checked(model, embeddings)
+    return choose(emb, _bank(model, params, tokenizer, style), style)
+
+
+def describe_many(model, params, tokenizer, embeddings, style: str | None = None) -> list[tuple[str, dict]]:
+    """``(sentence, slots)`` of each of ``embeddings`` (B, D) (normalised here), always a list."""
+    style = style or model.config.caption_style
+    return [(sentence(slots, style), slots) for slots in decode_slots(model, params, tokenizer, embeddings, style)]
 
 
 def describe_touch(model, params, tokenizer, touch, style: str | None = None):
@@ -175,4 +196,4 @@ def describe_touch(model, params, tokenizer, touch, style: str | None = None):
     return out[0] if len(out) == 1 else out
 
 
-__all__ = ["describe_touch", "describe_many", "candidates", "slot_values", "decode", "record", "sentence", "BASE"]
+__all__ = ["describe_touch", "describe_many", "decode_slots", "choose", "candidates", "slot_values", "decode", "record", "sentence", "BASE"]

@@ -22,7 +22,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from fgcltp_jax.data import labels, targets
-from fgcltp_jax.eval.describe import describe_many, record
+from fgcltp_jax.eval.describe import decode_slots, record
 from fgcltp_jax.eval.zero_shot import touch_embeddings
 from fgcltp_jax.eval.zero_shot_regression import UNITS, distance
 
@@ -46,7 +46,7 @@ def score_descriptions(model, params, split: Mapping, tokenizer, image_size: Seq
     if not contact.any():
         return {"count": 0}
     embeddings = touch_embeddings(model, params, split)[contact]
-    decoded = [slots for _, slots in describe_many(model, params, tokenizer, embeddings, style)]
+    decoded = decode_slots(model, params, tokenizer, embeddings, style)
     true = {k: np.asarray(split[k])[contact] for k in _TRUE_FIELDS}
     true["position"] = targets.position_fraction(true["position_px"], image_size)
     got = _decoded_fields(decoded)

@@ -32,15 +32,16 @@ from fgcltp_jax.train.runs import PretrainConfig
 
 
 def eval_loader(config: PretrainConfig, data: str, split: str, batch_size: int = 64, tokenizer=None, **changes) -> TactileLoader:
-    """A deterministic, unshuffled, unaugmented loader of ``split`` with the run's caption style and
-    no captions (features need none; ``captions=True`` in ``changes`` brings them back, with a
-    ``tokenizer``). It builds batches in the run's ``loader_workers`` processes (the same batches,
-    sooner)."""
+    """A deterministic, unshuffled, unaugmented loader of ``split`` with the run's caption style, no
+    captions (features need none; ``captions=True`` in ``changes`` brings them back, with a
+    ``tokenizer``) and only the encoder's own input (``input_name``: the clouds, or the images of a model
+    without a point tower; ``inputs`` in ``changes`` for others). It builds batches in the run's
+    ``loader_workers`` processes (the same batches, sooner)."""
     loader_config = LoaderConfig(
         batch_size=batch_size, split=split, seed=config.seed, shuffle=False, drop_last=False,
         caption_style=config.model.caption_style, paraphrases=False, captions=False,
         displacement_channels=config.model.displacement_channels, augment=AugmentConfig(),
-        workers=config.loader_workers,
+        workers=config.loader_workers, inputs=(input_name(config.model),),
     )
     return TactileLoader(data, dataclasses.replace(loader_config, **changes), tokenizer=tokenizer)
 

@@ -253,10 +253,12 @@ def evaluate(config: PaperConfig, variant: str, features: dict[str, FeatureCache
                 began = time.perf_counter()
                 inputs = cache.inputs(registry.Needs.union(e.needs for e in chosen), seed=config.seed)
                 timing, out = {"inputs": round(time.perf_counter() - began, 1)}, {}
+                print(f"  inputs: {timing['inputs']} s", flush=True)  # each part as it ends: a long evaluation shows where it is
                 for e in chosen:
                     began = time.perf_counter()
                     out[e.name] = e.run(inputs)
                     timing[e.name] = round(time.perf_counter() - began, 1)
+                    print(f"  {e.name}: {timing[e.name]} s", flush=True)
                 return {**out, "timing": timing}
 
             results["variants"][name] = stage_of(_path(config, name), [e.name for e in evaluators], run_some)

@@ -102,8 +102,9 @@ class ModelConfig:
     gelu: str = "erf"
     """The point and image towers' GELU: ``erf`` (exact, as PointBERT and ViT) or ``tanh``."""
     attention: str = "xla"
-    """The point and image towers' attention kernel: ``xla`` (any device) or ``cudnn`` (cuDNN's fused
-    kernel: GPU and ``bf16`` only)."""
+    """The point and image towers' attention kernel: ``xla`` (any device), ``cudnn`` (cuDNN's fused
+    kernel: GPU and ``bf16`` only) or ``auto`` (cuDNN's on a GPU with ``bf16``, else XLA's; the same
+    parameters, so a run trained with it restores on any device)."""
     num_targets: int = 8
     """Outputs of the regression head (angles as sin, cos pairs): the training loop checks it against
     ``data.targets``."""

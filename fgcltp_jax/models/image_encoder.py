@@ -47,7 +47,7 @@ class ImageEncoderConfig:
     gelu: str = "erf"
     """``erf`` (exact, ViT) or ``tanh`` (its tanh approximation)."""
     attention: str = "xla"
-    """``xla`` or ``cudnn`` (GPU, bfloat16): :func:`~fgcltp_jax.models.transformer.attention`."""
+    """``xla``, ``cudnn`` (GPU, bfloat16) or ``auto``: :func:`~fgcltp_jax.models.transformer.attention`."""
 
     def __post_init__(self):
         check_gelu(self.gelu)

@@ -68,7 +68,7 @@ class PointEncoderConfig:
     gelu: str = "erf"
     """``erf`` (exact, PointBERT) or ``tanh`` (its tanh approximation)."""
     attention: str = "xla"
-    """``xla`` or ``cudnn`` (GPU, bfloat16): :func:`~fgcltp_jax.models.transformer.attention`."""
+    """``xla``, ``cudnn`` (GPU, bfloat16) or ``auto``: :func:`~fgcltp_jax.models.transformer.attention`."""
 
     def __post_init__(self):
         check_gelu(self.gelu)

@@ -15,7 +15,10 @@ Two choices made for speed, neither changing the function's family:
   cuBLAS epilogues implement.
 
 ``attention``: ``"xla"`` is the einsum form above (XLA fuses it; any device, any dtype); ``"cudnn"``
-is cuDNN's fused kernel (``jax.nn.dot_product_attention``, GPU, bfloat16 only). cuDNN has no backward
+is cuDNN's fused kernel (``jax.nn.dot_product_attention``, GPU, bfloat16 only); ``"auto"`` takes cuDNN's
+where it runs (a GPU backend, half-precision inputs) and XLA's elsewhere, so a config that names it
+trains fast on a GPU and still runs, and restores, on a CPU: the kernel is chosen as the program is
+traced, and the parameters are the same for all three. cuDNN has no backward
 pass for odd sequence lengths (64 groups or patches plus CLS = 65 tokens), so the sequence is padded
 to a multiple of 8 and the padded keys are masked by length: every real query sees exactly the keys
 it had, and the padded query rows are dropped.
@@ -35,7 +38,7 @@ import jax
 import jax.numpy as jnp
 
 GELU_FORMS = ("erf", "tanh")
-ATTENTION_FORMS = ("xla", "cudnn")
+ATTENTION_FORMS = ("xla", "cudnn", "auto")
 PAD_MULTIPLE = 8  # cuDNN trains even lengths only; 8 also keeps its tiles aligned
 
 
@@ -57,11 +60,20 @@ def check_attention(form: str) -> None:
         raise ValueError(f"unknown attention form {form!r}; choose from {ATTENTION_FORMS}")
 
 
+def attention_kernel(form: str, dtype, backend: str | None = None) -> str:
+    """The kernel ``form`` runs as: ``"auto"`` is ``"cudnn"`` on a GPU backend (default: the default
+    backend) for half-precision inputs, ``"xla"`` otherwise; the other forms are themselves."""
+    check_attention(form)
+    if form != "auto":
+        return form
+    backend = backend or jax.default_backend()
+    return "cudnn" if backend == "gpu" and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)) else "xla"
+
+
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, form: str = "xla") -> jax.Array:
     """Unmasked softmax attention of (..., L, heads, head) queries, keys and values; logits in float32
-    (``"xla"``) or cuDNN's fused kernel (``"cudnn"``, see the module's docstring)."""
-    check_attention(form)
-    if form == "cudnn":
+    (``"xla"``), cuDNN's fused kernel (``"cudnn"``) or whichever runs here (``"auto"``; module docstring)."""
+    if attention_kernel(form, q.dtype) == "cudnn":
         return padded_attention(q, k, v, implementation="cudnn")
     scale = q.shape[-1] ** -0.5
     logits = jnp.einsum("...qhd,...khd->...hqk", q, k).astype(jnp.float32) * scale

@@ -62,10 +62,12 @@ class PretrainConfig:
     seeds: int = 1
     """Seeds trained together as one vmapped program: seed, seed + 1, ..., each its own init, data order
     and augmentation, each a run of its own in WORKDIR/seed<s> (1: WORKDIR is the run)."""
-    pack_state: bool | None = None
+    pack_state: bool | None = False
     """Pass the train state to the step packed into one vector per dtype (``train.packing``): a GPU call's host
-    time grows with the arrays it passes, and the state is about a thousand. None: packed unless the default
-    backend is the CPU, where packing's copies cost more than they save. The same training either way."""
+    time grows with the arrays it passes, and the state is about a thousand. Off by default: the loop keeps
+    the next step queued, so that host time overlaps the device's step, and then the packed step's copies
+    made a base step slower on an H100 (docs/results.md). None: packed unless the default backend is the
+    CPU (``train.packing.pack_by_default``, the policies' rule). The same training either way."""
     lambda_tactile_text: float = 1.0
     lambda_tactile_image: float = 1.0
     lambda_text_image: float = 1.0

@@ -28,7 +28,8 @@ PRETRAIN_PRESETS = {
     "gpu-full": PretrainConfig(
         data="outputs/contact3d",
         workdir="outputs/pretrain/gpu-full/fgcltp",
-        model=ModelConfig(point_preset="base", image_preset="base", embed_dim=512, bf16=True),
+        # cuDNN's fused attention where it runs (a GPU): the faster step, measured (docs/results.md).
+        model=ModelConfig(point_preset="base", image_preset="base", embed_dim=512, bf16=True, attention="auto"),
         optimizer=OptimizerConfig(schedule=ScheduleConfig(peak_lr=5e-4, warmup_steps=500)),
         batch_size=256,
         epochs=10,
