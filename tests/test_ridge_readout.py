@@ -64,3 +64,19 @@ def test_ridge_fits_each_target_on_its_valid_samples():
     none = valid.copy()
     none[:, 5] = False
     assert regression.fit_ridge({**train, "target_valid": none}).bias[5] == pytest.approx(0.5)
+
+
+def test_targets_that_share_their_valid_samples_fit_as_each_alone():
+    """Targets valid on the same samples share one decomposition of their features: each column's fit
+    equals its fit when it is the only valid target."""
+    train = planted(200, seed=5, noise=0.05)
+    valid = train["target_valid"].copy()
+    valid[::3, 2:4] = False  # a pair with its own samples
+    valid[1::4, 6:] = False  # another pair
+    together = regression.fit_ridge({**train, "target_valid": valid})
+    for k in range(NUM_TARGETS):
+        alone = valid.copy()
+        alone[:, [j for j in range(NUM_TARGETS) if j != k]] = False
+        single = regression.fit_ridge({**train, "target_valid": alone})
+        np.testing.assert_allclose(together.weights[:, k], single.weights[:, k], rtol=1e-10, atol=1e-12)
+        assert together.bias[k] == pytest.approx(single.bias[k], rel=1e-10) and together.alphas[k] == single.alphas[k]

@@ -14,8 +14,9 @@ API
   beside the MLP, whose shape is the training regression head's (so for the variants trained with the
   regression loss it partly re-fits that head). Per target, a ridge regression on the standardised
   features over that target's valid samples, with an intercept, its penalty chosen from ``alphas``
-  (times the sample count) by generalised cross-validation, predictions clipped to [0, 1]. ``Ridge``
-  predicts as ``Regressor`` does, so ``evaluate_regression`` scores either.
+  (times the sample count) by generalised cross-validation, predictions clipped to [0, 1]; targets valid
+  on the same samples share one eigendecomposition of those samples' features. ``Ridge`` predicts as
+  ``Regressor`` does, so ``evaluate_regression`` scores either.
 * :func:`circular_error` ``(pred_deg, true_deg, period) -> normalised error in [0, 1]``.
 
 Targets come from the dict's ``targets`` / ``target_valid`` (as ``eval.features.extract`` stores
@@ -180,28 +181,34 @@ class Ridge:
         return np.clip(((x - self.mean) / self.std) @ self.weights + self.bias, 0.0, 1.0).astype(np.float32)
 
 
-def _ridge_column(x: np.ndarray, t: np.ndarray, alphas: Sequence[float]) -> tuple[np.ndarray, float, float]:
-    """``(weights (D,), bias, alpha)`` of a ridge fit of centred ``t`` on ``x``, alpha by GCV: with
-    ``x^T x = V diag(s^2) V^T``, the residual and the trace of the hat matrix have closed forms."""
+def _ridge_columns(x: np.ndarray, t: np.ndarray, alphas: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(weights (D, K), biases (K,), alphas (K,))`` of ridge fits of each centred column of ``t`` (N, K) on
+    ``x``, alpha by GCV: with ``x^T x = V diag(s^2) V^T``, the residual and the trace of the hat matrix have
+    closed forms. The decomposition is the columns' common part, done once for all of them."""
     n = x.shape[0]
-    x_mean, t_mean = x.mean(axis=0), float(t.mean())
-    xc, tc = x - x_mean, t - t_mean
+    x_mean = x.mean(axis=0)
+    xc = x - x_mean
     s2, v = np.linalg.eigh(xc.T @ xc)
     s2 = np.maximum(s2, 0.0)
-    z = v.T @ (xc.T @ tc)  # = S U^T t
-    total = float(tc @ tc)
-    explained = np.where(s2 > 1e-9 * max(s2.max(), 1e-30), z ** 2 / np.maximum(s2, 1e-30), 0.0)  # (U^T t)^2
-    best = None
-    for a in alphas:
-        lam = a * n
-        shrink = s2 / (s2 + lam)
-        residual = total - float(np.sum(explained * (1 - (1 - shrink) ** 2)))
-        gcv = n * max(residual, 0.0) / max(n - float(shrink.sum()), 1e-9) ** 2
-        if best is None or gcv < best[0]:
-            best = (gcv, a)
-    lam = best[1] * n
-    w = v @ (z / (s2 + lam))
-    return w, t_mean - float(x_mean @ w), best[1]
+    kept = s2 > 1e-9 * max(s2.max(), 1e-30)
+    weights, biases, chosen = np.zeros((x.shape[1], t.shape[1])), np.zeros(t.shape[1]), np.zeros(t.shape[1])
+    for k in range(t.shape[1]):
+        t_mean = float(t[:, k].mean())
+        tc = t[:, k] - t_mean
+        z = v.T @ (xc.T @ tc)  # = S U^T t
+        total = float(tc @ tc)
+        explained = np.where(kept, z ** 2 / np.maximum(s2, 1e-30), 0.0)  # (U^T t)^2
+        best = None
+        for a in alphas:
+            lam = a * n
+            shrink = s2 / (s2 + lam)
+            residual = total - float(np.sum(explained * (1 - (1 - shrink) ** 2)))
+            gcv = n * max(residual, 0.0) / max(n - float(shrink.sum()), 1e-9) ** 2
+            if best is None or gcv < best[0]:
+                best = (gcv, a)
+        w = v @ (z / (s2 + best[1] * n))
+        weights[:, k], biases[k], chosen[k] = w, t_mean - float(x_mean @ w), best[1]
+    return weights, biases, chosen
 
 
 def fit_ridge(train: Mapping[str, np.ndarray], *, alphas: Sequence[float] = RIDGE_ALPHAS,
@@ -218,10 +225,15 @@ def fit_ridge(train: Mapping[str, np.ndarray], *, alphas: Sequence[float] = RIDG
     xs = (x - mean) / std
     weights = np.zeros((x.shape[1], NUM_TARGETS))
     bias, chosen = np.full(NUM_TARGETS, 0.5), np.full(NUM_TARGETS, np.nan)
+    # Targets valid on the same samples (a position's two coordinates, an angle's sine and cosine) share one
+    # decomposition of their samples' features: the same fits, the largest product done once a group.
+    masks: dict[bytes, list[int]] = {}
     for k in range(NUM_TARGETS):
-        ok = v[:, k]
-        if ok.sum() >= 2:
-            weights[:, k], bias[k], chosen[k] = _ridge_column(xs[ok], t[ok, k].astype(np.float64), alphas)
+        if v[:, k].sum() >= 2:
+            masks.setdefault(np.packbits(v[:, k]).tobytes(), []).append(k)
+    for columns in masks.values():
+        ok = v[:, columns[0]]
+        weights[:, columns], bias[columns], chosen[columns] = _ridge_columns(xs[ok], t[ok][:, columns].astype(np.float64), alphas)
     return Ridge(weights=weights.astype(np.float32), bias=bias.astype(np.float32), mean=mean.astype(np.float32),
                  std=std.astype(np.float32), alphas=chosen)
 
