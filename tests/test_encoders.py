@@ -286,7 +286,7 @@ def test_padded_attention_equals_unpadded_with_gradients():
         np.testing.assert_allclose(np.asarray(ours), np.asarray(plain), atol=1e-5)
 
 
-def test_auto_attention_takes_cudnn_only_where_it_runs():
+def test_auto_attention_takes_cudnn_only_where_it_runs(monkeypatch):
     """``attention="auto"`` (the gpu-full preset's): cuDNN's kernel on a GPU for half-precision inputs, XLA's
     elsewhere; on this CPU an auto-attention model is the XLA model, parameters and outputs alike."""
     from fgcltp_jax.models.transformer import TransformerBlock, attention_kernel
@@ -298,6 +298,15 @@ def test_auto_attention_takes_cudnn_only_where_it_runs():
     assert attention_kernel("auto", jnp.bfloat16, "cpu") == "xla"
     assert attention_kernel("auto", jnp.bfloat16, "tpu") == "xla"
     assert attention_kernel("cudnn", jnp.float32, "cpu") == "cudnn"  # named forms are kept (ModelConfig checks bf16)
+    # With no backend named, where the traced program goes decides: a GPU machine's default backend, unless a
+    # CPU device is in effect (its initialisation on the host CPU).
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert attention_kernel("auto", jnp.bfloat16) == "cudnn"
+    with jax.default_device(jax.devices("cpu")[0]):
+        assert attention_kernel("auto", jnp.bfloat16) == "xla"
+    with jax.default_device("cpu"):
+        assert attention_kernel("auto", jnp.bfloat16) == "xla"
+    monkeypatch.undo()
     with pytest.raises(ValueError, match="attention"):
         attention_kernel("flash", jnp.bfloat16)
     assert PRETRAIN_PRESETS["gpu-full"].model.attention == "auto"

@@ -61,12 +61,16 @@ def check_attention(form: str) -> None:
 
 
 def attention_kernel(form: str, dtype, backend: str | None = None) -> str:
-    """The kernel ``form`` runs as: ``"auto"`` is ``"cudnn"`` on a GPU backend (default: the default
-    backend) for half-precision inputs, ``"xla"`` otherwise; the other forms are themselves."""
+    """The kernel ``form`` runs as: ``"auto"`` is ``"cudnn"`` on a GPU backend for half-precision inputs,
+    ``"xla"`` otherwise; the other forms are themselves. ``backend`` defaults to where the traced program
+    goes: the ``jax.default_device`` in effect (a GPU run's initialisation on the host CPU, say), else
+    the default backend."""
     check_attention(form)
     if form != "auto":
         return form
-    backend = backend or jax.default_backend()
+    if backend is None:
+        device = jax.config.jax_default_device
+        backend = device if isinstance(device, str) else device.platform if device is not None else jax.default_backend()
     return "cudnn" if backend == "gpu" and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)) else "xla"
 
 
