@@ -182,10 +182,13 @@ def test_describe_cli(run):
 
 
 def test_features_from_worker_processes_equal_in_process(run):
-    """Eval loaders build batches in the run's loader workers: the same features and labels, in order,
-    the last partial batch included (96 samples in batches of 20)."""
+    """An eval loader's batches built in worker processes: the same features and labels, in order, the last
+    partial batch included (96 samples in batches of 20). Without captions it builds in-process by default."""
     config, model, params, _ = run
-    got = [extract(model, params, eval_loader(dataclasses.replace(config, loader_workers=w), config.data, "all", batch_size=20)) for w in (0, 2)]
+    assert eval_loader(dataclasses.replace(config, loader_workers=2), config.data, "all").config.workers == 0
+    assert eval_loader(dataclasses.replace(config, loader_workers=2), config.data, "all", captions=True,
+                       tokenizer=TextTokenizer.from_pretrained()).config.workers == 2
+    got = [extract(model, params, eval_loader(config, config.data, "all", batch_size=20, workers=w)) for w in (0, 2)]
     assert got[0].keys() == got[1].keys() and len(got[0]["features"]) == 96
     for key in got[0]:
         np.testing.assert_array_equal(got[0][key], got[1][key], err_msg=key)

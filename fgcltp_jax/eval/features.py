@@ -35,13 +35,16 @@ def eval_loader(config: PretrainConfig, data: str, split: str, batch_size: int =
     """A deterministic, unshuffled, unaugmented loader of ``split`` with the run's caption style, no
     captions (features need none; ``captions=True`` in ``changes`` brings them back, with a
     ``tokenizer``) and only the encoder's own input (``input_name``: the clouds, or the images of a model
-    without a point tower; ``inputs`` in ``changes`` for others). It builds batches in the run's
-    ``loader_workers`` processes (the same batches, sooner)."""
+    without a point tower; ``inputs`` in ``changes`` for others). Batches with captions are built in the
+    run's ``loader_workers`` processes (the same batches, sooner); without them a batch's host half is a
+    few milliseconds, less than starting the processes costs, so it is built in this process (``workers``
+    in ``changes`` overrides either)."""
+    captions = bool(changes.get("captions", False))
     loader_config = LoaderConfig(
         batch_size=batch_size, split=split, seed=config.seed, shuffle=False, drop_last=False,
         caption_style=config.model.caption_style, paraphrases=False, captions=False,
         displacement_channels=config.model.displacement_channels, augment=AugmentConfig(),
-        workers=config.loader_workers, inputs=(input_name(config.model),),
+        workers=config.loader_workers if captions else 0, inputs=(input_name(config.model),),
     )
     return TactileLoader(data, dataclasses.replace(loader_config, **changes), tokenizer=tokenizer)
 
