@@ -3,6 +3,7 @@
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -97,3 +98,17 @@ def test_texture_resolvability_follows_the_sensor():
     assert not labels.texture_resolvable(GS2, Texture("unknown"))
     fine = GS2.replace(grid=(128, 128), cell_size=GS2.cell_size / 2, image_size=(256, 256))
     assert labels.texture_resolvable(fine, m3_thread)
+
+
+def test_region_index_is_numpy_on_host_values_and_jax_under_jit():
+    """Host values (decoded slots, a whole split at once) take numpy, never a device call a value;
+    the label pass's traced values take jax; both give the same regions."""
+    u = np.array([0.0, 0.2, 0.34, 0.5, 0.99, 1.0, -0.1, 1.3])
+    v = np.array([0.0, 0.9, 0.5, 0.7, 0.1, 1.0, 0.5, 0.4])
+    host = labels.region_index(u, v)
+    assert isinstance(host, np.ndarray) and host.dtype == np.int32
+    np.testing.assert_array_equal(host, [0, 6, 4, 7, 2, 8, 3, 5])
+    traced = jax.jit(labels.region_index)(jnp.asarray(u, jnp.float32), jnp.asarray(v, jnp.float32))
+    assert isinstance(traced, jax.Array)
+    np.testing.assert_array_equal(np.asarray(traced), host)
+    assert labels.region_index(0.5, 0.5) == 4 and isinstance(labels.region_index(0.5, 0.5), np.integer)

@@ -71,7 +71,7 @@ def test_resume_gives_the_same_parameters(dataset, tmp_path):
         np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
 
-@pytest.mark.slow  # the default run checks packing with three seeds (test_pretrain_seeds) and in compile-ahead
+@pytest.mark.slow  # packing is an option (a run's default is the tree); the default run checks it with the policies (test_policy_train)
 def test_one_seed_packed_trains_as_the_tree(dataset, tmp_path):
     """``pack_state=True`` with one seed (no seed axis): the same parameters as the tree-state run."""
     tree = train(tiny_config(dataset, tmp_path / "tree", max_steps=4, pack_state=False))
@@ -355,7 +355,8 @@ def test_compiled_programs_are_dropped_only_when_the_process_maps_too_many_regio
     assert regions is None or 0 < regions[0] < regions[1]
 
 
-@pytest.mark.parametrize("pack_state", [False, True])
+# packed, as an option (a run's default is the tree): slow
+@pytest.mark.parametrize("pack_state", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_compile_ahead_leaves_the_run_a_cache_read(dataset, tmp_path, pack_state):
     """``compile_ahead`` writes the init and the train step to the persistent cache exactly as ``train``
     compiles them, the state as a tree or packed: the run that follows writes no new step or init program."""

@@ -98,6 +98,7 @@ def test_a_killed_run_resumes_every_seed_exactly(pretrain_data, tmp_path, three)
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # packing is an option (the tree is the default); the default run checks it with the policies (test_policy_train)
 def test_a_packed_state_trains_saves_and_resumes_as_the_tree(pretrain_data, tmp_path, three):
     """``pack_state=True`` (an option; the tree is the default): the 3-seed run stopped after a checkpoint, resumed, ends
     where the tree-state run did; its checkpoints hold the tree, as a tree-state run reads them."""

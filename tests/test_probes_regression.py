@@ -227,3 +227,52 @@ def test_per_touch_sums_rebuild_every_metric_and_pair_by_touch(data):
         regression.regression_metrics(a, t, v, touch=touch[:5])
     with pytest.raises(ValueError, match="unknown metric"):
         regression.touch_statistic("mape")
+
+
+def test_probes_fitted_together_are_the_probes_fitted_alone(data):
+    """``fit_linear_probes`` fits every task in one program, each on its own valid rows with its own
+    standardisation folded into its weights: each probe is the one ``fit_linear_probe`` fits on those rows."""
+    train, test = data
+    per_task = labels_lib.classes(train)
+    tasks = ["depth", "slide", "twist"]  # different valid rows and class counts (4, 8, 2)
+    together = probes.fit_linear_probes(train["features"], [(per_task[t][0], per_task[t][1], len(per_task[t][2])) for t in tasks], seed=5)
+    for task, probe in zip(tasks, together):
+        y, valid, names = per_task[task]
+        alone = probes.fit_linear_probe(train["features"][valid], y[valid], len(names), seed=5)
+        assert probe.w.shape == alone.w.shape and probe.num_train == alone.num_train == valid.sum()
+        np.testing.assert_allclose(probe.mean, alone.mean, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(probe.std, alone.std, rtol=1e-4)
+        np.testing.assert_allclose(probe.w, alone.w, rtol=0.02, atol=2e-3)  # 300 adam steps from float-level differences
+        assert (probe.predict(test["features"]) == alone.predict(test["features"])).mean() > 0.99
+    with pytest.raises(ValueError, match="task 1 has no valid sample"):
+        probes.fit_linear_probes(train["features"], [(per_task["depth"][0], per_task["depth"][1], 4),
+                                                     (per_task["depth"][0], np.zeros(len(train["features"]), bool), 4)])
+    with pytest.raises(ValueError, match=r"classes must lie in \[0, 2\)"):
+        probes.fit_linear_probes(train["features"], [(per_task["depth"][0], per_task["depth"][1], 2)])
+
+
+def test_draws_fitted_together_are_the_draws_fitted_alone(data):
+    """``fit_probes_many`` and ``fit_regressors`` fit several draws of a split (different rows, and a task
+    with fewer than two classes in one draw) by one program: each draw as ``fit_probes`` / ``fit_regressor``."""
+    train, test = data
+    rng = np.random.default_rng(7)
+    draws = [{k: v[rows] for k, v in train.items()} for rows in (rng.choice(len(train["depth"]), 300, replace=False),
+                                                                  rng.choice(len(train["depth"]), 700, replace=False))]
+    draws[0]["twist_sign"] = np.where(draws[0]["twist_valid"], 1, 0)  # one class present: skipped in that draw alone
+    together = probes.fit_probes_many(draws, tasks=["depth", "twist"])
+    for draw, fitted in zip(draws, together):
+        alone = probes.fit_probes(draw, tasks=["depth", "twist"])
+        assert list(fitted) == list(alone) == ["depth", "twist"]
+        for task in fitted:
+            assert type(fitted[task]) is type(alone[task]), task
+            if isinstance(alone[task], probes.LinearProbe):
+                np.testing.assert_allclose(fitted[task].w, alone[task].w, rtol=0.02, atol=2e-3)
+                assert (fitted[task].predict(test["features"]) == alone[task].predict(test["features"])).mean() > 0.99
+    assert isinstance(together[0]["twist"], probes.Skipped) and isinstance(together[1]["twist"], probes.LinearProbe)
+    mlps = regression.fit_regressors(draws, seeds=[3, 4], steps=60)
+    for draw, seed, mlp in zip(draws, (3, 4), mlps):
+        alone = regression.fit_regressor(draw, steps=60, seed=seed)
+        np.testing.assert_array_equal(mlp.mean, alone.mean)
+        np.testing.assert_allclose(mlp.predict(test["features"]), alone.predict(test["features"]), atol=1e-4)
+    with pytest.raises(ValueError, match="2 training sets and 1 seeds"):
+        regression.fit_regressors(draws, seeds=[3])

@@ -389,11 +389,14 @@ def compute(profile: SensorProfile, marker_displacement: jax.Array, contact_mask
     )
 
 
-def region_index(u, v) -> jax.Array:
-    """The 3 x 3 ``position_region`` of normalised image coordinates (u right, v down, in [0, 1])."""
-    col = jnp.clip(jnp.floor(jnp.asarray(u) * REGION_GRID), 0, REGION_GRID - 1)
-    row = jnp.clip(jnp.floor(jnp.asarray(v) * REGION_GRID), 0, REGION_GRID - 1)
-    return (row * REGION_GRID + col).astype(jnp.int32)
+def region_index(u, v):
+    """The 3 x 3 ``position_region`` of normalised image coordinates (u right, v down, in [0, 1]), int32:
+    a jax array for jax inputs (the label pass), numpy for host values (decoded slots), where a jax call a
+    value would cost a device dispatch each."""
+    xp = jnp if isinstance(u, jax.Array) or isinstance(v, jax.Array) else np
+    col = xp.clip(xp.floor(xp.asarray(u) * REGION_GRID), 0, REGION_GRID - 1)
+    row = xp.clip(xp.floor(xp.asarray(v) * REGION_GRID), 0, REGION_GRID - 1)
+    return (row * REGION_GRID + col).astype(xp.int32)
 
 
 def bin_index(value, cuts) -> np.ndarray:

@@ -146,6 +146,9 @@ def choose(embeddings: np.ndarray, bank: dict, style: str) -> list[dict]:
         sim = embeddings @ emb.T  # (B, candidates)
         best = np.argmax(sim, axis=1)
         picks[slot] = (vals, best, sim[np.arange(len(best)), best])
+    if style != "words":  # every touch's region at once (one numpy call, not one a touch)
+        (xs, x_best, _), (ys, y_best, _) = picks["pos_x"], picks["pos_y"]
+        regions = labels.region_index(np.asarray(xs, np.float64)[x_best], np.asarray(ys, np.float64)[y_best])
     out = []
     for b in range(len(embeddings)):
         slots = dict(BASE)
@@ -154,7 +157,7 @@ def choose(embeddings: np.ndarray, bank: dict, style: str) -> list[dict]:
             r = labels.REGION_CLASSES.index(slots["position"])
             slots["pos_x"], slots["pos_y"] = (0.15, 0.5, 0.85)[r % 3], (0.15, 0.5, 0.85)[r // 3]
         else:
-            slots["position"] = labels.REGION_CLASSES[int(labels.region_index(slots["pos_x"], slots["pos_y"]))]
+            slots["position"] = labels.REGION_CLASSES[int(regions[b])]
         slots["scores"] = {slot: float(score[b]) for slot, (_, _, score) in picks.items()}
         out.append(slots)
     return out

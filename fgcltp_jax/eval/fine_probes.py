@@ -11,7 +11,7 @@ slide      24 sectors of 15 degrees centred on 0, 15, ...              slide val
 axis       12 sectors of 15 degrees centred on 0, 15, ... (of 180)     axis valid
 =========  ==========================================================  =========================
 
-Each probe is ``probes.fit_linear_probe`` on the training split's valid frames. Besides its accuracy
+Each probe is ``probes.fit_linear_probe`` on the training split's valid frames (the five fitted together). Besides its accuracy
 (and the majority class's), the predicted class's centre is read as a value and its error against the
 true value reported in the slot's physical unit (``zero_shot_regression.distance``: mm, percentage
 points or % of the face, degrees), so a near miss counts less than a far one.
@@ -94,14 +94,19 @@ def fine_probes(train: Mapping[str, np.ndarray], test: Mapping[str, np.ndarray],
     bins = binning(train)
     fit_on, score_on = fine_classes(train, bins), fine_classes(test, bins)
     out: dict = {}
+    fitted = []
     for task in FINE_TASKS:
+        y, valid, _ = fit_on[task]
+        if np.unique(y[valid]).size < 2 or not score_on[task][1].any():
+            out[task] = {"skipped": "fewer than two classes in the training frames or no valid test frame"}
+            continue
+        out[task] = None  # the task order kept
+        fitted.append(task)
+    specs = [(fit_on[task][0], fit_on[task][1], len(bins[task]["centres"])) for task in fitted]
+    for task, probe in zip(fitted, probes_lib.fit_linear_probes(train["features"], specs, seed=seed)):
         y, valid, _ = fit_on[task]
         yt, vt, truth = score_on[task]
         centres = bins[task]["centres"]
-        if np.unique(y[valid]).size < 2 or not vt.any():
-            out[task] = {"skipped": "fewer than two classes in the training frames or no valid test frame"}
-            continue
-        probe = probes_lib.fit_linear_probe(train["features"][valid], y[valid], len(centres), seed=seed)
         pred = probe.predict(test["features"][vt])
         majority = np.bincount(y[valid], minlength=len(centres)).argmax()
         out[task] = {

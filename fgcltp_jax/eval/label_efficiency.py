@@ -4,7 +4,8 @@ when frozen-feature probes on all labels saturate.
 For each share (1 % and 10 % by default) and each of ``draws`` draws, whole touches are sampled from the
 training split (every frame of a drawn touch, none of the others: frames of one touch are near
 copies, so sampling frames would leak), the linear probes and both regression readouts (the MLP and
-the ridge) are fitted on those frames alone and scored on the whole test split. A draw is seeded by
+the ridge) are fitted on those frames alone and scored on the whole test split (a share's draws fitted
+together, by one program for the probes and one for the MLPs). A draw is seeded by
 ``(seed, share, draw)``, so every variant is read on the same touches: the draws pair across
 variants. Results keep each draw's figures and their mean and standard deviation.
 """
@@ -59,13 +60,15 @@ def label_efficiency(train: Mapping[str, np.ndarray], test: Mapping[str, np.ndar
     out: dict = {}
     for share in shares:
         rows = []
-        for draw in range(draws):
-            rng = np.random.default_rng([seed, round(share * 1e6), draw])
-            mask = sample_touches(train["touch"], share, rng)
-            part = _subset(train, mask)
-            probes = probes_lib.evaluate_probes(probes_lib.fit_probes(part, tasks=tasks), test)
+        masks = [sample_touches(train["touch"], share, np.random.default_rng([seed, round(share * 1e6), draw])) for draw in range(draws)]
+        parts = [_subset(train, mask) for mask in masks]
+        # a share's draws fitted together: one probe program and one MLP program for all of them
+        fitted = probes_lib.fit_probes_many(parts, tasks=tasks)
+        mlps = regression_lib.fit_regressors(parts, seeds=[seed + draw for draw in range(draws)])
+        for mask, part, probe_fits, mlp_fit in zip(masks, parts, fitted, mlps):
+            probes = probes_lib.evaluate_probes(probe_fits, test)
             scored = [t for t in quantities if probes.get(t, {}).get("accuracy") is not None]
-            mlp = regression_lib.evaluate_regression(regression_lib.fit_regressor(part, seed=seed + draw), test)["macro"]
+            mlp = regression_lib.evaluate_regression(mlp_fit, test)["macro"]
             ridge = regression_lib.evaluate_regression(regression_lib.fit_ridge(part), test)["macro"]
             rows.append({
                 "frames": int(mask.sum()), "touches": int(np.unique(np.asarray(train["touch"])[mask]).size),

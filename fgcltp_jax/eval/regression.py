@@ -9,13 +9,15 @@ API
 ---
 * :func:`fit_regressor` ``(train, *, steps=1000, lr=3e-3, hidden=256, batch_size=None,
   weight_decay=0.0, seed=0, image_size=None) -> Regressor``; ``Regressor.predict(x) -> (N, K)``.
+  :func:`fit_regressors` ``(trains, *, seeds, ...)``: several full-batch fits (draws of a split) by one program.
 * :func:`evaluate_regression` ``(reg, test, *, image_size=None) -> dict``.
 * :func:`fit_ridge` ``(train, *, alphas=RIDGE_ALPHAS, image_size=None) -> Ridge``: the linear readout
   beside the MLP, whose shape is the training regression head's (so for the variants trained with the
   regression loss it partly re-fits that head). Per target, a ridge regression on the standardised
   features over that target's valid samples, with an intercept, its penalty chosen from ``alphas``
   (times the sample count) by generalised cross-validation, predictions clipped to [0, 1]; targets valid
-  on the same samples share one eigendecomposition of those samples' features. ``Ridge`` predicts as
+  on the same samples share one eigendecomposition of those samples' features, and every set of samples'
+  moments is summed from one pass over the features (float64). ``Ridge`` predicts as
   ``Regressor`` does, so ``evaluate_regression`` scores either.
 * :func:`circular_error` ``(pred_deg, true_deg, period) -> normalised error in [0, 1]``.
 
@@ -109,15 +111,29 @@ def targets_of(sample: Mapping[str, np.ndarray], image_size: Sequence[int] | Non
     return targets_lib.targets_from_labels(sample, image_size)
 
 
+@jax.jit
+def _standardise(x, mean, std):
+    return (x - mean) / std
+
+
 @functools.lru_cache(maxsize=16)
 def _train_fn(head: MLPHead, steps: int, lr: float, weight_decay: float, batch_size: int | None):
+    return jax.jit(_train_loop(head, steps, lr, weight_decay, batch_size))
+
+
+@functools.lru_cache(maxsize=16)
+def _train_many_fn(head: MLPHead, steps: int, lr: float, weight_decay: float):
+    """The full-batch fit vmapped over stacked fits (their features, targets, masks, inits and keys)."""
+    return jax.jit(jax.vmap(_train_loop(head, steps, lr, weight_decay, None)))
+
+
+def _train_loop(head: MLPHead, steps: int, lr: float, weight_decay: float, batch_size: int | None):
     opt = optax.adamw(lr, weight_decay=weight_decay) if weight_decay > 0 else optax.adam(lr)
 
     def loss_fn(params, x, t, v):
         p = head.apply({"params": params}, x)
         return jnp.sum(v * (p - t) ** 2) / jnp.maximum(jnp.sum(v), 1.0)
 
-    @jax.jit
     def train(params, x, t, v, key):
         n = x.shape[0]
 
@@ -154,12 +170,49 @@ def fit_regressor(train: Mapping[str, np.ndarray], *, steps: int = 1000, lr: flo
     params = head.init(init_key, jnp.zeros((1, x.shape[1]), jnp.float32))["params"]
     bs = None if batch_size is None or batch_size >= x.shape[0] else int(batch_size)
     fn = _train_fn(head, int(steps), float(lr), float(weight_decay), bs)
-    xs, t, v = (x - mean) / std, np.asarray(t, np.float32), np.asarray(v, np.float32)
+    n = len(x)
+    xs, t, v = jnp.asarray(x), np.asarray(t, np.float32), np.asarray(v, np.float32)
     if bs is None:  # full batch: rows padded to a power of two with no valid target, so one compile serves a size class
-        pad = padded_size(len(xs)) - len(xs)
-        xs, t, v = (np.concatenate([a, np.zeros((pad, a.shape[1]), np.float32)]) for a in (xs, t, v))
-    params, _ = fn(params, jnp.asarray(xs), jnp.asarray(t), jnp.asarray(v), train_key)
+        pad = padded_size(n) - n
+        xs = jnp.concatenate([xs, jnp.zeros((pad, x.shape[1]), jnp.float32)])  # on the device
+        t, v = (np.concatenate([a, np.zeros((pad, a.shape[1]), np.float32)]) for a in (t, v))
+    # standardised on the device (the matrix crosses as it is), by a program of its own: inside the loop's, XLA
+    # would fuse it into every step's product
+    xs = _standardise(xs, jnp.asarray(mean), jnp.asarray(std))
+    params, _ = fn(params, xs, jnp.asarray(t), jnp.asarray(v), train_key)
     return Regressor(head=head, params=jax.device_get(params), mean=mean, std=std)
+
+
+def fit_regressors(trains: Sequence[Mapping[str, np.ndarray]], *, seeds: Sequence[int], steps: int = 1000, lr: float = 3e-3,
+                   hidden: int = 256, weight_decay: float = 0.0, image_size: Sequence[int] | None = None) -> list[Regressor]:
+    """``fit_regressor`` (full batch) of each of ``trains`` with its seed, all fitted by one program vmapped
+    over the fits (rows padded to the largest's size class, with no valid target): the readouts of several
+    draws of a split in one call rather than one call a draw."""
+    if len(seeds) != len(trains):
+        raise ValueError(f"fit_regressors: {len(trains)} training sets and {len(seeds)} seeds")
+    if not trains:
+        return []
+    head = MLPHead(hidden=hidden)
+    xs, ts, vs, stats, inits, keys = [], [], [], [], [], []
+    rows = padded_size(max(len(train["features"]) for train in trains))
+    for train, seed in zip(trains, seeds):
+        x = np.asarray(train["features"], np.float32)
+        t, v = targets_of(train, image_size)
+        if x.ndim != 2 or t.shape != (x.shape[0], NUM_TARGETS):
+            raise ValueError(f"fit_regressors: features (N, D) and targets (N, {NUM_TARGETS}), got {x.shape}, {t.shape}")
+        mean, std = x.mean(axis=0).astype(np.float32), np.maximum(x.std(axis=0), _STD_FLOOR).astype(np.float32)
+        pad = rows - len(x)
+        xs.append(_standardise(jnp.concatenate([jnp.asarray(x), jnp.zeros((pad, x.shape[1]), jnp.float32)]), jnp.asarray(mean), jnp.asarray(std)))
+        ts.append(np.concatenate([t, np.zeros((pad, NUM_TARGETS), np.float32)]))
+        vs.append(np.concatenate([np.asarray(v, np.float32), np.zeros((pad, NUM_TARGETS), np.float32)]))
+        init_key, train_key = jax.random.split(jax.random.PRNGKey(seed))
+        inits.append(head.init(init_key, jnp.zeros((1, x.shape[1]), jnp.float32))["params"])
+        keys.append(train_key)
+        stats.append((mean, std))
+    params, _ = _train_many_fn(head, int(steps), float(lr), float(weight_decay))(
+        jax.tree.map(lambda *a: jnp.stack(a), *inits), jnp.stack(xs), jnp.asarray(np.stack(ts)), jnp.asarray(np.stack(vs)), jnp.stack(keys))
+    params = jax.device_get(params)
+    return [Regressor(head=head, params=jax.tree.map(lambda a, i=i: a[i], params), mean=mean, std=std) for i, (mean, std) in enumerate(stats)]
 
 
 RIDGE_ALPHAS = tuple(float(a) for a in np.logspace(-6, 2, 17))
@@ -181,22 +234,18 @@ class Ridge:
         return np.clip(((x - self.mean) / self.std) @ self.weights + self.bias, 0.0, 1.0).astype(np.float32)
 
 
-def _ridge_columns(x: np.ndarray, t: np.ndarray, alphas: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(weights (D, K), biases (K,), alphas (K,))`` of ridge fits of each centred column of ``t`` (N, K) on
-    ``x``, alpha by GCV: with ``x^T x = V diag(s^2) V^T``, the residual and the trace of the hat matrix have
+def _ridge_columns(xx: np.ndarray, xt: np.ndarray, tt: np.ndarray, n: int, alphas: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """``(weights (D, K), alphas (K,))`` of ridge fits of centred targets on centred features, from their
+    moments: ``xx = xc^T xc`` (D, D), ``xt = xc^T tc`` (D, K), ``tt = tc^T tc`` (K,) over ``n`` samples;
+    alpha by GCV: with ``xc^T xc = V diag(s^2) V^T`` the residual and the trace of the hat matrix have
     closed forms. The decomposition is the columns' common part, done once for all of them."""
-    n = x.shape[0]
-    x_mean = x.mean(axis=0)
-    xc = x - x_mean
-    s2, v = np.linalg.eigh(xc.T @ xc)
+    s2, v = np.linalg.eigh(xx)
     s2 = np.maximum(s2, 0.0)
     kept = s2 > 1e-9 * max(s2.max(), 1e-30)
-    weights, biases, chosen = np.zeros((x.shape[1], t.shape[1])), np.zeros(t.shape[1]), np.zeros(t.shape[1])
-    for k in range(t.shape[1]):
-        t_mean = float(t[:, k].mean())
-        tc = t[:, k] - t_mean
-        z = v.T @ (xc.T @ tc)  # = S U^T t
-        total = float(tc @ tc)
+    weights, chosen = np.zeros(xt.shape), np.zeros(xt.shape[1])
+    for k in range(xt.shape[1]):
+        z = v.T @ xt[:, k]  # = S U^T t
+        total = float(tt[k])
         explained = np.where(kept, z ** 2 / np.maximum(s2, 1e-30), 0.0)  # (U^T t)^2
         best = None
         for a in alphas:
@@ -206,34 +255,53 @@ def _ridge_columns(x: np.ndarray, t: np.ndarray, alphas: Sequence[float]) -> tup
             gcv = n * max(residual, 0.0) / max(n - float(shrink.sum()), 1e-9) ** 2
             if best is None or gcv < best[0]:
                 best = (gcv, a)
-        w = v @ (z / (s2 + best[1] * n))
-        weights[:, k], biases[k], chosen[k] = w, t_mean - float(x_mean @ w), best[1]
-    return weights, biases, chosen
+        weights[:, k], chosen[k] = v @ (z / (s2 + best[1] * n)), best[1]
+    return weights, chosen
 
 
 def fit_ridge(train: Mapping[str, np.ndarray], *, alphas: Sequence[float] = RIDGE_ALPHAS,
               image_size: Sequence[int] | None = None) -> Ridge:
     """The ridge readout of ``train["features"]`` (module notes); a target with no valid sample predicts 0.5."""
-    x = np.asarray(train["features"], np.float64)
+    x = np.asarray(train["features"], np.float32)
     t, v = targets_of(train, image_size)
     if x.ndim != 2 or t.shape != (x.shape[0], NUM_TARGETS):
         raise ValueError(f"fit_ridge: features (N, D) and targets (N, {NUM_TARGETS}), got {x.shape}, {t.shape}")
     if not alphas or min(alphas) <= 0:
         raise ValueError(f"fit_ridge: alphas must be positive, got {tuple(alphas)}")
-    mean = x.mean(axis=0)
-    std = np.maximum(x.std(axis=0), _STD_FLOOR)
-    xs = (x - mean) / std
-    weights = np.zeros((x.shape[1], NUM_TARGETS))
+    n, d = x.shape
+    weights = np.zeros((d, NUM_TARGETS))
     bias, chosen = np.full(NUM_TARGETS, 0.5), np.full(NUM_TARGETS, np.nan)
-    # Targets valid on the same samples (a position's two coordinates, an angle's sine and cosine) share one
-    # decomposition of their samples' features: the same fits, the largest product done once a group.
+    # Targets valid on the same samples (a position's two coordinates, an angle's sine and cosine) form a group
+    # fitted on one decomposition. Every moment a group needs is a sum over the rows of one validity pattern (which
+    # groups a row is valid for), so each pattern's rows are read once, in float64: one Gram matrix for all groups.
     masks: dict[bytes, list[int]] = {}
     for k in range(NUM_TARGETS):
         if v[:, k].sum() >= 2:
             masks.setdefault(np.packbits(v[:, k]).tobytes(), []).append(k)
-    for columns in masks.values():
-        ok = v[:, columns[0]]
-        weights[:, columns], bias[columns], chosen[columns] = _ridge_columns(xs[ok], t[ok][:, columns].astype(np.float64), alphas)
+    groups = list(masks.values())
+    valid_for = np.stack([v[:, g[0]] for g in groups], axis=1) if groups else np.ones((n, 1), bool)
+    patterns, of_row = np.unique(valid_for, axis=0, return_inverse=True)
+    t64 = t.astype(np.float64) * v  # invalid entries never enter a sum
+    moments = []
+    for p in range(len(patterns)):
+        rows = np.flatnonzero(of_row.reshape(-1) == p)
+        xp, tp = x[rows].astype(np.float64), t64[rows]
+        moments.append((len(rows), xp.sum(axis=0), xp.T @ xp, xp.T @ tp, tp.sum(axis=0), (tp * tp).sum(axis=0)))
+    count, total, gram = n, sum(m[1] for m in moments), sum(m[2] for m in moments)
+    mean = total / count
+    std = np.maximum(np.sqrt(np.maximum(np.diag(gram) / count - mean ** 2, 0.0)), _STD_FLOOR)
+    for j, columns in enumerate(groups):
+        chosen_rows = [m for p, m in enumerate(moments) if patterns[p, j]]
+        m = sum(c[0] for c in chosen_rows)
+        sx, xx = sum(c[1] for c in chosen_rows), sum(c[2] for c in chosen_rows)
+        xt = sum(c[3] for c in chosen_rows)[:, columns]
+        st, st2 = sum(c[4] for c in chosen_rows)[columns], sum(c[5] for c in chosen_rows)[columns]
+        # centred on the group's means, in the units of the features standardised over all samples
+        cov = (xx - np.outer(sx, sx) / m) / np.outer(std, std)
+        cross = (xt - np.outer(sx, st) / m) / std[:, None]
+        w, chosen[columns] = _ridge_columns(cov, cross, st2 - st ** 2 / m, m, alphas)
+        weights[:, columns] = w
+        bias[columns] = st / m - ((sx / m - mean) / std) @ w
     return Ridge(weights=weights.astype(np.float32), bias=bias.astype(np.float32), mean=mean.astype(np.float32),
                  std=std.astype(np.float32), alphas=chosen)
 
