@@ -1,7 +1,8 @@
 """Train-step speed of FG-CLTP pretraining: samples/s and model FLOPs utilisation.
 
     python -m benchmarks.pretrain [--quick] [--preset tiny|base] [--batch N] [--bf16] [--breakdown]
-        [--gelu erf|tanh] [--attention xla|cudnn|auto] [--seeds N] [--variant NAME] [--profile] [--pack-state auto|on|off]
+        [--gelu erf|tanh] [--attention xla|cudnn|auto] [--seeds N [--seeds-at-once K]] [--variant NAME] [--profile]
+        [--pack-state auto|on|off]
 
 Synthetic batches of the real shapes (529-point clouds, 128 x 128 images, 64-token captions); the
 text tower has MiniLM's real size with random weights. FLOPs per step are the step's matrix-multiply
@@ -16,7 +17,8 @@ goes. ``--profile`` traces a few steps and sums the GPU kernels by kind (``bench
 matrix products, the rest (XLA's fused elementwise and reduction kernels), and the device's idle
 time between kernels. ``--pack-state`` passes the train state to the step packed into one vector per dtype
 (``PretrainConfig.pack_state``; off by default, as a run trains; auto: packed unless on the CPU): off against on,
-what passing the state as about a thousand arrays costs a call. Steps are timed awaited one by one (ms/step, samples/s, MFU) and queued, as a
+what passing the state as about a thousand arrays costs a call. ``--seeds-at-once K`` times the ``--seeds`` step with
+K seeds' steps at once and the others in turns (``PretrainConfig.seeds_at_once``: the memory of K seeds' steps). Steps are timed awaited one by one (ms/step, samples/s, MFU) and queued, as a
 run dispatches them (``queued samples/s``): there the host's part of a call overlaps the device's last step.
 """
 
@@ -132,6 +134,8 @@ def main(argv=None) -> None:
     parser.add_argument("--batch", type=int, default=None, help="samples a step (a seed)")
     parser.add_argument("--bf16", action="store_true")
     parser.add_argument("--seeds", type=int, default=1, help="also time this many seeds as one vmapped step, against one seed")
+    parser.add_argument("--seeds-at-once", type=int, default=None,
+                        help="with --seeds, run that many seeds' steps at once and the others in turns, in one program (PretrainConfig.seeds_at_once)")
     parser.add_argument("--breakdown", action="store_true", help="also time each tower alone")
     parser.add_argument("--gelu", default="erf", help="the towers' GELU: erf or tanh")
     parser.add_argument("--attention", default="xla", help="the towers' attention kernel: xla, cudnn (GPU, with --bf16) or auto (cudnn where it runs)")
@@ -186,11 +190,11 @@ def main(argv=None) -> None:
     queued_rate = batch_size / one["queued_seconds"]
     if args.seeds > 1:
         del one  # its state and compiled step, before the larger program's
-        many = measure(dataclasses.replace(config, seeds=args.seeds), args.quick)
+        many = measure(dataclasses.replace(config, seeds=args.seeds, seeds_at_once=args.seeds_at_once), args.quick)
         rows.append(row(args.seeds, many))
         per_sample = (many["seconds"] / many["samples"]) / (seconds / batch_size)
         print(f"{args.seeds} seeds as one program: a sample costs {per_sample:.2f} x one seed's (target <= 1.1)", flush=True)
-        figures.update({"seeds": args.seeds, "seeds_samples_per_s": round(many["samples"] / many["seconds"], 2),
+        figures.update({"seeds": args.seeds, "seeds_at_once": args.seeds_at_once, "seeds_samples_per_s": round(many["samples"] / many["seconds"], 2),
                         "seeds_queued_samples_per_s": round(many["samples"] / many["queued_seconds"], 2),
                         "seeds_compile_s": round(many["compile_s"], 2), "seeds_per_sample_cost": round(per_sample, 4),
                         "seeds_mfu": None if not peak else round(many["flops"] / many["seconds"] / peak, 4)})

@@ -400,7 +400,7 @@ def test_fields_the_step_does_not_read_leave_its_program_and_runs_share_one_trac
     other = dataclasses.replace(
         config, data=str(tmp_path / "elsewhere"), workdir=str(tmp_path / "b"), epochs=3, max_steps=7, seed=5, pretrained_text=True,
         paraphrases=True, augment=AugmentConfig(marker_dropout=0.1, rotation_deg=30.0), loader_workers=2, log_every=3, checkpoint_every=9, keep_checkpoints=2,
-        resume_from_last_good=True, progress=True, pack_state=True,
+        resume_from_last_good=True, progress=True, pack_state=True, seeds_at_once=4,  # one seed: all its seeds at once
         optimizer=dataclasses.replace(config.optimizer, schedule=schedule, weight_decay=0.3, b1=0.8, b2=0.9, eps=1e-3, grad_clip_norm=4.0))
     assert loop.program_config(other) == loop.program_config(config)
     batch = next(iter(loop.loader_for(config).epoch(0)))

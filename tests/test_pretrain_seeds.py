@@ -114,6 +114,27 @@ def test_a_packed_state_trains_saves_and_resumes_as_the_tree(pretrain_data, tmp_
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+def test_seeds_in_turns_train_as_the_seeds_at_once(pretrain_data, tmp_path, three, monkeypatch):
+    """``seeds_at_once=2`` of 3 seeds (two vmapped, then the third, in one program: the memory of two seeds'
+    steps): every seed ends where the 3-seed vmapped run did, each seed's recorded config a run of its own."""
+    _, together, _ = three
+    batch_sizes = []
+    lax_map = jax.lax.map
+    monkeypatch.setattr(jax.lax, "map", lambda f, xs, **kw: batch_sizes.append(kw.get("batch_size")) or lax_map(f, xs, **kw))
+    config = config_of(pretrain_data, tmp_path / "run", max_steps=STEPS, seed=4, seeds=3, seeds_at_once=2)
+    turns = train(config)
+    assert batch_sizes == [2]  # the step program traced once, its seeds in turns of two
+    assert turns["step"] == STEPS and turns["seeds"] == [4, 5, 6]
+    np.testing.assert_allclose(turns["loss"], together["loss"], rtol=1e-4)
+    for a, b in zip(leaves(turns["params"]), leaves(together["params"])):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=5e-4)
+    _, _, recorded = restore(tmp_path / "run" / "seed6")
+    assert recorded.seeds == 1 and recorded.seeds_at_once is None
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="seeds_at_once must be a positive int"):
+            PretrainConfig(seeds=3, seeds_at_once=bad)
+
+
 def test_bad_seed_counts_and_mixed_folders_are_refused(pretrain_data, tmp_path, three):
     config, _, _ = three
     with pytest.raises(ValueError, match="seeds must be a positive int"):

@@ -62,6 +62,11 @@ class PretrainConfig:
     seeds: int = 1
     """Seeds trained together as one vmapped program: seed, seed + 1, ..., each its own init, data order
     and augmentation, each a run of its own in WORKDIR/seed<s> (1: WORKDIR is the run)."""
+    seeds_at_once: int | None = None
+    """With several seeds, how many the step program runs at once (vmapped); the others take their turn in the
+    same program, that many at a time (``jax.lax.map`` with ``batch_size``): one compile still, the memory of
+    that many seeds' steps (5 base seeds of batch 256 do not fit one 80 GB H100; docs/results.md). None: all
+    at once. One device only (seeds split over devices already run side by side)."""
     pack_state: bool | None = False
     """Pass the train state to the step packed into one vector per dtype (``train.packing``): a GPU call's host
     time grows with the arrays it passes, and the state is about a thousand. Off by default: the loop keeps
@@ -95,6 +100,9 @@ class PretrainConfig:
 
     def __post_init__(self):
         seed_values(self.seed, self.seeds)  # a clear error for --seeds 0
+        if self.seeds_at_once is not None and (isinstance(self.seeds_at_once, bool) or not isinstance(self.seeds_at_once, int)
+                                               or self.seeds_at_once < 1):
+            raise ValueError(f"seeds_at_once must be a positive int or None, got {self.seeds_at_once!r}")
 
 
 class TrainState(struct.PyTreeNode):
@@ -205,12 +213,14 @@ def state_packing(config: PretrainConfig, state) -> Packing:
 def program_config(config: PretrainConfig) -> PretrainConfig:
     """``config`` with the fields its train step's program does not read normalised (the data and work
     folders, the length, the seed, the loader, logging, checkpoints, the optimizer's numbers, whether the
-    text tower starts from MiniLM, ``pack_state``: the step's packing is its own argument): runs that differ only in them run one traced step. That a normalised
+    text tower starts from MiniLM, ``pack_state``: the step's packing is its own argument, ``seeds_at_once`` where it leaves all the seeds at
+    once): runs that differ only in them run one traced step. That a normalised
     field leaves the step's program as it is, is tested (test_pretrain)."""
     return dataclasses.replace(
         config, data="", workdir="", epochs=1, max_steps=None, seed=0, pretrained_text=False, paraphrases=False,
         augment=AugmentConfig(), loader_workers=0, log_every=1, checkpoint_every=1, keep_checkpoints=1,
-        resume_from_last_good=False, progress=False, optimizer=config.optimizer.program(), pack_state=None)
+        resume_from_last_good=False, progress=False, optimizer=config.optimizer.program(), pack_state=None,
+        seeds_at_once=config.seeds_at_once if config.seeds_at_once is not None and config.seeds_at_once < config.seeds else None)
 
 
 def make_train_step(model: FGCLTP, config: PretrainConfig, mesh, packing: Packing | None = None) -> TrainStep:
@@ -240,6 +250,16 @@ def _step_program(model: FGCLTP, config: PretrainConfig, mesh, packing: Packing 
     data = sharding.data_sharding(mesh)
     everywhere = sharding.replicated(mesh)
     fn = jax.vmap(step, in_axes=(0, 0, None)) if config.seeds > 1 else step
+    if config.seeds > 1 and config.seeds_at_once is not None and config.seeds_at_once < config.seeds:
+        if mesh.shape.get(sharding.SEED, 1) > 1:
+            raise ValueError(f"seeds_at_once={config.seeds_at_once} runs one device's seeds in turns, but the {config.seeds} seeds are "
+                             f"split over {mesh.shape[sharding.SEED]} devices: leave it None there")
+        seed_step = step
+
+        def step(state, batch, numbers):  # named as the others: the cache's file names say jit_step
+            return jax.lax.map(lambda one: seed_step(*one, numbers), (state, batch), batch_size=config.seeds_at_once)
+
+        fn = step
     if packing is not None and packing.packed:
         tree_step = fn
 
@@ -363,7 +383,7 @@ def seed_configs(config: PretrainConfig) -> list[PretrainConfig]:
     if config.seeds == 1:
         return [config]
     seeds = seed_values(config.seed, config.seeds)
-    return [dataclasses.replace(config, seed=s, seeds=1, workdir=str(w)) for s, w in zip(seeds, seed_workdirs(config.workdir, seeds))]
+    return [dataclasses.replace(config, seed=s, seeds=1, seeds_at_once=None, workdir=str(w)) for s, w in zip(seeds, seed_workdirs(config.workdir, seeds))]
 
 
 def _step_of(state: TrainState) -> int:
