@@ -8,8 +8,8 @@ The datasets are the preset's three (``OUT/data``, generated first when missing 
 the ``cpu-small`` towers on 512 source and 256 target frames). The towers are each seed's untrained init
 (``train.loop.build``, the text tower from MiniLM as a run starts): an evaluation's cost does not depend on
 the weights, and restoring them is left out. Figures, from the study's own evaluation and its timing: seconds for
-the inputs (the first seed's: every seed's features from one pass over each split), for each evaluator over all
-seeds (its first seed apart: that one compiles), and for the whole evaluation. ``--passes N`` evaluates N
+the inputs (every seed's features from one pass over each split), for each evaluator (run once over all seeds'
+rows, ``Evaluator.run_many``), and for the whole evaluation. ``--passes N`` evaluates N
 times in one process, each pass as a study's next variant (new parameter arrays of the same values): the
 clouds replayed from the first pass (``features.EvalBatches``) and its compiled programs reused, so pass 2
 on is a study's steady cost a variant. Target (``gpu-full``, 5 seeds, one H100): the whole evaluation in
@@ -100,14 +100,15 @@ def main(argv: list[str] | None = None) -> dict:
             began = time.perf_counter()
             study.evaluate(config_k, args.variant, dict(zip(study.rows(config_k, args.variant), group.caches())), results)
             passes.append((time.perf_counter() - began, [result["timing"] for result in results["variants"].values()]))
-    # Each row's stage as the study times it: its inputs (the first row's: every seed's features), then each evaluator.
+    # Each part as the study times it, summed over the rows: the inputs (the first row's: every seed's features),
+    # then each evaluator (run once over every row; each row holds its share).
     rows, figures = [], {}
     for k, (whole, timings) in enumerate(passes):
         prefix, label = ("", "") if k == 0 else (f"pass{k + 1}_", f"pass {k + 1}: ")
         for part in timings[0]:
-            seconds = [t[part] for t in timings]
-            rows.append([label + part, len(seconds), f"{sum(seconds):.1f} (first {seconds[0]:.1f})"])
-            figures[f"{prefix}{part}_s"], figures[f"{prefix}{part}_first_s"] = round(sum(seconds), 2), round(seconds[0], 2)
+            seconds = sum(t[part] for t in timings)
+            rows.append([label + part, len(timings), f"{seconds:.1f}"])
+            figures[f"{prefix}{part}_s"] = round(seconds, 2)
         rows.append([label + "whole evaluation", args.seeds, f"{whole:.1f}"])
         figures[f"{prefix}whole_s"] = round(whole, 2)
     samples = {"source_samples": config.source_samples, "target_samples": config.target_samples}

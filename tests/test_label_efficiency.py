@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from fgcltp_jax.eval.label_efficiency import label_efficiency, sample_touches
-from tests.test_probes_regression import _labels, _linear_features
+from fgcltp_jax.eval.label_efficiency import label_efficiency, label_efficiency_many, sample_touches
+from tests.test_probes_regression import _figures, _labels, _linear_features
 
 
 def test_touches_are_drawn_whole_and_reproducibly():
@@ -36,6 +36,13 @@ def test_label_efficiency_pairs_draws_and_more_labels_read_better():
     other = {**train, "features": train["features"][:, ::-1].copy()}
     again = label_efficiency(other, test, **kwargs)
     assert [d["frames"] for d in again["0.03"]["draws"]] == [d["frames"] for d in result["0.03"]["draws"]]
+    # two seeds' rows fitted together (one probe and one MLP program a share): each as it is alone
+    many = {k: v for k, v in kwargs.items() if k != "seed"}
+    for together, alone in zip(label_efficiency_many([train, other], [test, test], seeds=[7, 7], **many), (result, again), strict=True):
+        a, b = _figures(together), _figures(alone)
+        assert set(a) == set(b) and max(abs(a[k] - b[k]) for k in a) < 0.03
+    with pytest.raises(ValueError, match="2 training splits, 1 test splits and 2 seeds"):
+        label_efficiency_many([train, other], [test], seeds=[7, 7], **many)
     # the registered evaluator's table reads the means
     from fgcltp_jax import eval as registry
 

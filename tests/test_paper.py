@@ -331,3 +331,52 @@ def test_the_extra_evaluators_run_on_a_finished_study(paper, tmp_path, monkeypat
     assert fgcltp["describe"]["style"] == "tokens" and image2d["describe"]["style"] == "words"
     for stem in ("fine_probes", "describe"):
         assert (config.out / "report" / f"{stem}.md").exists(), stem
+
+
+def test_a_variants_seed_rows_are_evaluated_together_and_resume_at_the_first_missing_evaluator(tmp_path, monkeypatch):
+    """Each evaluator runs once over all of a variant's seed rows (``run_many``) and is written into every
+    row's stage before the next starts: an evaluation stopped in its second evaluator keeps the first's
+    results, and the rerun runs only the second."""
+    config = dataclasses.replace(study.PAPER_PRESETS["cpu-small"], out=tmp_path, seeds=2)
+    calls = []
+
+    class Counting(registry.Evaluator):
+        needs = registry.Needs(features=(("gelstereo2", "test"),))
+        fail = False
+
+        def run(self, inputs):
+            return self.run_many([inputs])[0]
+
+        def run_many(self, inputs):
+            calls.append((self.name, [one.features["gelstereo2", "test"]["row"] for one in inputs]))
+            if self.fail:
+                raise KeyboardInterrupt  # the run stopped here
+            return [{"row": one.features["gelstereo2", "test"]["row"], "by": self.name} for one in inputs]
+
+    first, second = Counting(), Counting()
+    first.name, second.name, second.fail = "first", "second", True
+
+    class Cache:
+        def __init__(self, row):
+            self.row = row
+
+        def inputs(self, needs, seed=0):
+            return registry.Inputs(features={key: {"row": self.row} for key in needs.features}, seed=seed)
+
+    rows = study.rows(config, "fgcltp")
+    monkeypatch.setattr(study, "stages", lambda config, variant: [(row, (first, second)) for row in rows])
+    features = {row: Cache(row) for row in rows}
+    with pytest.raises(KeyboardInterrupt):
+        study.evaluate(config, "fgcltp", features, {"variants": {}})
+    for row in rows:
+        stored = json.loads((tmp_path / "eval" / f"{row.replace(' ', '.')}.json").read_text())
+        assert stored["first"] == {"row": row, "by": "first"} and "second" not in stored and set(stored["timing"]) == {"inputs", "first"}
+    second.fail = False
+    results = {"variants": {}}
+    study.evaluate(config, "fgcltp", features, results)
+    assert calls == [("first", rows), ("second", rows), ("second", rows)]  # the first not run again
+    for row in rows:
+        assert results["variants"][row]["second"] == {"row": row, "by": "second"} and results["variants"][row]["first"]["row"] == row
+        assert set(results["variants"][row]["timing"]) == {"inputs", "first", "second"}
+    study.evaluate(config, "fgcltp", features, {"variants": {}})
+    assert len(calls) == 3  # all done: nothing runs

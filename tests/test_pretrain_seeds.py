@@ -114,6 +114,7 @@ def test_a_packed_state_trains_saves_and_resumes_as_the_tree(pretrain_data, tmp_
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # a third 3-seed compile, of an option for one GPU's memory; the vmapped step it maps: the test above
 def test_seeds_in_turns_train_as_the_seeds_at_once(pretrain_data, tmp_path, three, monkeypatch):
     """``seeds_at_once=2`` of 3 seeds (two vmapped, then the third, in one program: the memory of two seeds'
     steps): every seed ends where the 3-seed vmapped run did, each seed's recorded config a run of its own."""

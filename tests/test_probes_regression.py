@@ -276,3 +276,51 @@ def test_draws_fitted_together_are_the_draws_fitted_alone(data):
         np.testing.assert_allclose(mlp.predict(test["features"]), alone.predict(test["features"]), atol=1e-4)
     with pytest.raises(ValueError, match="2 training sets and 1 seeds"):
         regression.fit_regressors(draws, seeds=[3])
+
+
+def _figures(result, prefix=""):
+    """``{path: number}`` of a result's floats (the per-touch sums and sample arrays left out)."""
+    out = {}
+    for key, value in result.items():
+        if key in ("by_touch", "truth", "prediction", "error", "confusion"):
+            continue
+        if isinstance(value, dict):
+            out.update(_figures(value, f"{prefix}{key}/"))
+        elif isinstance(value, list) and value and isinstance(value[0], dict):
+            for i, item in enumerate(value):
+                out.update(_figures(item, f"{prefix}{key}/{i}/"))
+        elif isinstance(value, (float, np.floating)) and np.isfinite(value):
+            out[prefix + key] = float(value)
+    return out
+
+
+def test_a_variants_seeds_evaluated_together_are_each_seed_alone():
+    """Every readout's ``run_many`` (all of a variant's seed rows fitted by one program) gives each row what
+    its ``run`` gives, and the rows stay apart (each seed's encoder its own features)."""
+    from fgcltp_jax import eval as registry
+
+    rng = np.random.default_rng(1)
+    train, test = _labels(400, rng), _labels(160, rng)  # small: every readout fits each row twice
+    touch = {"train": np.arange(len(train["depth"])) // 4, "test": np.arange(len(test["depth"])) // 4}
+
+    def row(k):
+        rng = np.random.default_rng(100 + k)
+        split = lambda name, s: {**s, "touch": touch[name], "features": _linear_features(s, mix_seed=200 + k, noise=0.4, rng=rng)}  # noqa: E731
+        return registry.Inputs(features={(d, name): split(name, s) for d in ("gelstereo2", "gelstereo2_proxy", "dmtac")
+                                         for name, s in (("train", train), ("test", test))}, seed=3)
+
+    rows = [row(k) for k in range(2)]
+    # label efficiency's rows together: tests/test_label_efficiency.py (its evaluator passes the rows on)
+    for name, tolerance in (("probes", 0.01), ("regression", 0.02), ("transfer", 0.01), ("fine_probes", 0.01)):
+        evaluator = registry.get(name)
+        together = evaluator.run_many(rows)
+        alone = [evaluator.run(one) for one in rows]
+        assert len(together) == 2
+        for many, one in zip(together, alone):
+            a, b = _figures(many), _figures(one)
+            assert set(a) == set(b) and a, name
+            worst = max(abs(a[k] - b[k]) for k in a)
+            assert worst <= tolerance, (name, worst)
+        # another row's result is farther than float-level noise: the rows are not mixed
+        first, second = _figures(alone[0]), _figures(alone[1])
+        assert max(abs(first[k] - second[k]) for k in first if k in second) > 2 * tolerance, name

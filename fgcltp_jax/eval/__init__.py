@@ -5,6 +5,7 @@ An evaluator is looked up by name, says what it needs, runs on it and lays its r
     probes = get("probes")
     probes.needs                 # Needs(features=(("gelstereo2", "train"), ("gelstereo2", "test")), model=False)
     result = probes.run(inputs)  # a JSON-able dict
+    results = probes.run_many([inputs_s0, inputs_s1])  # several rows' (seeds'), fitted together where it can
     probes.tables({"fgcltp": result, "cltp": ...})   # [Table], one row per variant
     probes.plots({"fgcltp": result}, folder)          # its PNGs, if any
 
@@ -106,6 +107,12 @@ class Evaluator(abc.ABC):
     @abc.abstractmethod
     def run(self, inputs: Inputs) -> dict:
         """The evaluation's JSON-able result on ``inputs``."""
+
+    def run_many(self, inputs: Sequence[Inputs]) -> list[dict]:
+        """``run`` of each of ``inputs`` (the rows of one variant's seeds, say), in order. An evaluator whose
+        fits stack overrides it to fit every row's readouts by one program; each result is still its row's
+        ``run`` (to float tolerance)."""
+        return [self.run(one) for one in inputs]
 
     def tables(self, results: Mapping[str, dict]) -> list[Table]:
         return []

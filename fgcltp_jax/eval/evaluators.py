@@ -1,7 +1,9 @@
 """The built-in evaluators (registered in ``fgcltp_jax.eval``): linear probes (Fig. 5), MLP regression
 (Table II; and a ridge readout beside it), zero-shot classification from prompts, zero-shot regression and
 text-to-touch retrieval, cross-sensor transfer (Table III), readouts on a share of the labels, probes on
-finer bins and touch-to-text decoding scored slot by slot, each of every variant's encoder.
+finer bins and touch-to-text decoding scored slot by slot, each of every variant's encoder. The readouts
+that fit (probes, regression, transfer, label efficiency, fine probes) fit every row of ``run_many`` (a
+variant's seeds) by one program.
 
 The dataset names are those of the paper's data stage (``eval.study.dataset_specs``): ``gelstereo2``
 (the source every variant trains on), ``gelstereo2_proxy`` (its real-proxy twin) and ``dmtac``.
@@ -9,7 +11,7 @@ The dataset names are those of the paper's data stage (``eval.study.dataset_spec
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -73,9 +75,11 @@ class Probes(Evaluator):
     needs = Needs(features=_SOURCE_SPLITS)
 
     def run(self, inputs: Inputs) -> dict:
-        result = probes_lib.probe_all(inputs.features[SOURCE, "train"], inputs.features[SOURCE, "test"], tasks=PROBE_TASKS, by_touch=True)
-        result.pop("_probes", None)
-        return result
+        return self.run_many([inputs])[0]
+
+    def run_many(self, inputs: Sequence[Inputs]) -> list[dict]:
+        fitted = probes_lib.fit_probes_many([one.features[SOURCE, "train"] for one in inputs], tasks=PROBE_TASKS)
+        return [probes_lib.evaluate_probes(probes, one.features[SOURCE, "test"], by_touch=True) for probes, one in zip(fitted, inputs)]
 
     def tables(self, results):
         return [Table.build("fig5_classification", "Contact-state classification, linear-probe accuracy (Fig. 5)",
@@ -104,11 +108,19 @@ class Regression(Evaluator):
     needs = Needs(features=_SOURCE_SPLITS)
 
     def run(self, inputs: Inputs) -> dict:
-        train, test = inputs.features[SOURCE, "train"], inputs.features[SOURCE, "test"]
-        result = regression_lib.evaluate_regression(regression_lib.fit_regressor(train, seed=inputs.seed), test, by_touch=True)
-        ridge = regression_lib.evaluate_regression(regression_lib.fit_ridge(train), test, by_touch=True)
-        result["ridge"] = {q: {k: v for k, v in m.items() if k not in ("truth", "prediction", "error")} for q, m in ridge.items()}
-        return result
+        return self.run_many([inputs])[0]
+
+    def run_many(self, inputs: Sequence[Inputs]) -> list[dict]:
+        # the MLPs of every row by one program; the ridge (float64 moments, on the host) a row
+        trains = [one.features[SOURCE, "train"] for one in inputs]
+        out = []
+        for train, one, mlp in zip(trains, inputs, regression_lib.fit_regressors(trains, seeds=[one.seed for one in inputs])):
+            test = one.features[SOURCE, "test"]
+            result = regression_lib.evaluate_regression(mlp, test, by_touch=True)
+            ridge = regression_lib.evaluate_regression(regression_lib.fit_ridge(train), test, by_touch=True)
+            result["ridge"] = {q: {k: v for k, v in m.items() if k not in ("truth", "prediction", "error")} for q, m in ridge.items()}
+            out.append(result)
+        return out
 
     def tables(self, results):
         ridge = [Column(c.header, lambda r, c=c: c.pick(r.get("ridge", {}))) for c in REGRESSION]
@@ -182,19 +194,25 @@ class Transfer(Evaluator):
     needs = Needs(features=(*_SOURCE_SPLITS, *((target, split) for target in TARGETS for split in ("train", "test"))))
 
     def run(self, inputs: Inputs) -> dict:
-        features = inputs.features
-        fitted = probes_lib.fit_probes(features[SOURCE, "train"], tasks=PROBE_TASKS)
-        out = {SOURCE: {"transfer": probes_lib.evaluate_probes(fitted, features[SOURCE, "test"])}}
-        for target in TARGETS:
-            test = features[target, "test"]
-            out[target] = {
-                "transfer": probes_lib.evaluate_probes(fitted, test),
-                "target_fitted": probes_lib.evaluate_probes(probes_lib.fit_probes(features[target, "train"], tasks=PROBE_TASKS), test),
-            }
-        source = out[SOURCE]["transfer"]["average"]["accuracy"]
-        out["sim_to_real_gap"] = source - out["gelstereo2_proxy"]["transfer"]["average"]["accuracy"]
-        out["cross_sensor_gap"] = source - out["dmtac"]["transfer"]["average"]["accuracy"]
-        return out
+        return self.run_many([inputs])[0]
+
+    def run_many(self, inputs: Sequence[Inputs]) -> list[dict]:
+        # a domain's probes of every row by one program (a program a domain: their sizes differ)
+        fitted = {domain: probes_lib.fit_probes_many([one.features[domain, "train"] for one in inputs], tasks=PROBE_TASKS)
+                  for domain in (SOURCE, *TARGETS)}
+        outs = []
+        for i, one in enumerate(inputs):
+            features, source_probes = one.features, fitted[SOURCE][i]
+            out = {SOURCE: {"transfer": probes_lib.evaluate_probes(source_probes, features[SOURCE, "test"])}}
+            for target in TARGETS:
+                test = features[target, "test"]
+                out[target] = {"transfer": probes_lib.evaluate_probes(source_probes, test),
+                               "target_fitted": probes_lib.evaluate_probes(fitted[target][i], test)}
+            source = out[SOURCE]["transfer"]["average"]["accuracy"]
+            out["sim_to_real_gap"] = source - out["gelstereo2_proxy"]["transfer"]["average"]["accuracy"]
+            out["cross_sensor_gap"] = source - out["dmtac"]["transfer"]["average"]["accuracy"]
+            outs.append(out)
+        return outs
 
     def tables(self, results):
         kinds = (("transfer", "source probes"), ("target_fitted", "target probes"))
@@ -219,8 +237,12 @@ class LabelEfficiency(Evaluator):
     needs = Needs(features=_SOURCE_SPLITS)
 
     def run(self, inputs: Inputs) -> dict:
-        return label_efficiency_lib.label_efficiency(inputs.features[SOURCE, "train"], inputs.features[SOURCE, "test"],
-                                                     tasks=PROBE_TASKS, quantities=QUANTITY_TASKS, seed=inputs.seed)
+        return self.run_many([inputs])[0]
+
+    def run_many(self, inputs: Sequence[Inputs]) -> list[dict]:
+        return label_efficiency_lib.label_efficiency_many([one.features[SOURCE, "train"] for one in inputs],
+                                                          [one.features[SOURCE, "test"] for one in inputs],
+                                                          tasks=PROBE_TASKS, quantities=QUANTITY_TASKS, seeds=[one.seed for one in inputs])
 
     def tables(self, results):
         shares = list(dict.fromkeys(share for result in results.values() for share in result))
@@ -282,7 +304,11 @@ class FineProbes(Evaluator):
     needs = Needs(features=_SOURCE_SPLITS)
 
     def run(self, inputs: Inputs) -> dict:
-        return fine_probes_lib.fine_probes(inputs.features[SOURCE, "train"], inputs.features[SOURCE, "test"], seed=inputs.seed)
+        return self.run_many([inputs])[0]
+
+    def run_many(self, inputs: Sequence[Inputs]) -> list[dict]:
+        return fine_probes_lib.fine_probes_many([one.features[SOURCE, "train"] for one in inputs], [one.features[SOURCE, "test"] for one in inputs],
+                                                seeds=[one.seed for one in inputs])
 
     def tables(self, results):
         units = {t: zero_shot_regression_lib.UNITS[t] for t in fine_probes_lib.FINE_TASKS}

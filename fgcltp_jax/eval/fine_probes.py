@@ -19,7 +19,7 @@ points or % of the face, degrees), so a near miss counts less than a far one.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -91,28 +91,43 @@ def fine_probes(train: Mapping[str, np.ndarray], test: Mapping[str, np.ndarray],
     """Per task ``{"accuracy", "majority", "error", "unit", "classes", "num_train", "num_test"}``
     (``error``: the mean physical error of the predicted class's centre); tasks without two classes
     in the training frames are skipped with a reason."""
-    bins = binning(train)
-    fit_on, score_on = fine_classes(train, bins), fine_classes(test, bins)
-    out: dict = {}
-    fitted = []
-    for task in FINE_TASKS:
-        y, valid, _ = fit_on[task]
-        if np.unique(y[valid]).size < 2 or not score_on[task][1].any():
-            out[task] = {"skipped": "fewer than two classes in the training frames or no valid test frame"}
-            continue
-        out[task] = None  # the task order kept
-        fitted.append(task)
-    specs = [(fit_on[task][0], fit_on[task][1], len(bins[task]["centres"])) for task in fitted]
-    for task, probe in zip(fitted, probes_lib.fit_linear_probes(train["features"], specs, seed=seed)):
-        y, valid, _ = fit_on[task]
-        yt, vt, truth = score_on[task]
-        centres = bins[task]["centres"]
-        pred = probe.predict(test["features"][vt])
-        majority = np.bincount(y[valid], minlength=len(centres)).argmax()
-        out[task] = {
-            "accuracy": float(np.mean(pred == yt[vt])), "majority": float(np.mean(yt[vt] == majority)),
-            "error": float(distance(task, centres[pred], truth[vt]).mean()),
-            "majority_error": float(distance(task, centres[majority], truth[vt]).mean()),
-            "unit": UNITS[task], "classes": len(centres), "num_train": int(valid.sum()), "num_test": int(vt.sum()),
-        }
-    return out
+    return fine_probes_many([train], [test], seeds=[seed])[0]
+
+
+def fine_probes_many(trains: Sequence[Mapping[str, np.ndarray]], tests: Sequence[Mapping[str, np.ndarray]], *,
+                     seeds: Sequence[int]) -> list[dict]:
+    """``fine_probes`` of each ``(trains[i], tests[i], seeds[i])`` (the rows of several seeds), every row's
+    probes fitted by one program."""
+    if not len(trains) == len(tests) == len(seeds):
+        raise ValueError(f"fine probes: {len(trains)} training splits, {len(tests)} test splits and {len(seeds)} seeds")
+    outs, rows = [], []
+    for train, test in zip(trains, tests):
+        bins = binning(train)
+        fit_on, score_on = fine_classes(train, bins), fine_classes(test, bins)
+        out: dict = {}
+        fitted = []
+        for task in FINE_TASKS:
+            y, valid, _ = fit_on[task]
+            if np.unique(y[valid]).size < 2 or not score_on[task][1].any():
+                out[task] = {"skipped": "fewer than two classes in the training frames or no valid test frame"}
+                continue
+            out[task] = None  # the task order kept
+            fitted.append(task)
+        outs.append(out)
+        rows.append((bins, fit_on, score_on, fitted))
+    specs = [[(fit_on[task][0], fit_on[task][1], len(bins[task]["centres"])) for task in fitted] for bins, fit_on, _, fitted in rows]
+    probes = probes_lib.fit_linear_probes_many([train["features"] for train in trains], specs, seed=list(seeds))
+    for out, test, (bins, fit_on, score_on, fitted), row_probes in zip(outs, tests, rows, probes):
+        for task, probe in zip(fitted, row_probes):
+            y, valid, _ = fit_on[task]
+            yt, vt, truth = score_on[task]
+            centres = bins[task]["centres"]
+            pred = probe.predict(test["features"][vt])
+            majority = np.bincount(y[valid], minlength=len(centres)).argmax()
+            out[task] = {
+                "accuracy": float(np.mean(pred == yt[vt])), "majority": float(np.mean(yt[vt] == majority)),
+                "error": float(distance(task, centres[pred], truth[vt]).mean()),
+                "majority_error": float(distance(task, centres[majority], truth[vt]).mean()),
+                "unit": UNITS[task], "classes": len(centres), "num_train": int(valid.sum()), "num_test": int(vt.sum()),
+            }
+    return outs

@@ -5,7 +5,8 @@ For each share (1 % and 10 % by default) and each of ``draws`` draws, whole touc
 training split (every frame of a drawn touch, none of the others: frames of one touch are near
 copies, so sampling frames would leak), the linear probes and both regression readouts (the MLP and
 the ridge) are fitted on those frames alone and scored on the whole test split (a share's draws fitted
-together, by one program for the probes and one for the MLPs). A draw is seeded by
+together, by one program for the probes and one for the MLPs; with ``label_efficiency_many``, those of
+several seeds' rows too). A draw is seeded by
 ``(seed, share, draw)``, so every variant is read on the same touches: the draws pair across
 variants. Results keep each draw's figures and their mean and standard deviation.
 """
@@ -53,29 +54,41 @@ def label_efficiency(train: Mapping[str, np.ndarray], test: Mapping[str, np.ndar
     """``{"<share>": {"draws": [...], <figure>: {"mean", "std"}}}`` (module notes). Figures of a draw:
     the probe average over ``tasks`` evaluated, the probe average over ``quantities`` (those of
     ``tasks`` that are contact quantities), the regression macro R^2 and MAE of the MLP and the ridge."""
-    if "touch" not in train:
+    return label_efficiency_many([train], [test], tasks=tasks, quantities=quantities, shares=shares, draws=draws, seeds=[seed])[0]
+
+
+def label_efficiency_many(trains: Sequence[Mapping[str, np.ndarray]], tests: Sequence[Mapping[str, np.ndarray]], *,
+                          tasks: Sequence[str], quantities: Sequence[str], shares: Sequence[float] = SHARES, draws: int = DRAWS,
+                          seeds: Sequence[int]) -> list[dict]:
+    """``label_efficiency`` of each ``(trains[i], tests[i], seeds[i])`` (the rows of several seeds of one
+    variant), a share's draws of every row fitted together: one probe program and one MLP program a share."""
+    if not len(trains) == len(tests) == len(seeds):
+        raise ValueError(f"label efficiency: {len(trains)} training splits, {len(tests)} test splits and {len(seeds)} seeds")
+    if any("touch" not in train for train in trains):
         raise KeyError("label efficiency samples by touch: the training features have no 'touch' field")
     if draws < 1:
         raise ValueError(f"draws must be >= 1, got {draws}")
-    out: dict = {}
+    outs: list[dict] = [{} for _ in trains]
     for share in shares:
-        rows = []
-        masks = [sample_touches(train["touch"], share, np.random.default_rng([seed, round(share * 1e6), draw])) for draw in range(draws)]
-        parts = [_subset(train, mask) for mask in masks]
-        # a share's draws fitted together: one probe program and one MLP program for all of them
+        masks = [[sample_touches(train["touch"], share, np.random.default_rng([seed, round(share * 1e6), draw])) for draw in range(draws)]
+                 for train, seed in zip(trains, seeds)]
+        parts = [_subset(train, mask) for train, row in zip(trains, masks) for mask in row]
         fitted = probes_lib.fit_probes_many(parts, tasks=tasks)
-        mlps = regression_lib.fit_regressors(parts, seeds=[seed + draw for draw in range(draws)])
-        for mask, part, probe_fits, mlp_fit in zip(masks, parts, fitted, mlps):
-            probes = probes_lib.evaluate_probes(probe_fits, test)
-            scored = [t for t in quantities if probes.get(t, {}).get("accuracy") is not None]
-            mlp = regression_lib.evaluate_regression(mlp_fit, test)["macro"]
-            ridge = regression_lib.evaluate_regression(regression_lib.fit_ridge(part), test)["macro"]
-            rows.append({
-                "frames": int(mask.sum()), "touches": int(np.unique(np.asarray(train["touch"])[mask]).size),
-                "probe_average": probes["average"]["accuracy"],
-                "quantity_average": float(np.mean([probes[t]["accuracy"] for t in scored])) if scored else float("nan"),
-                "mlp_r2": mlp["r2"], "mlp_mae": mlp["mae"], "ridge_r2": ridge["r2"], "ridge_mae": ridge["mae"],
-            })
-        figures = [k for k in rows[0] if k not in ("frames", "touches")]
-        out[f"{share:g}"] = {"draws": rows, **{k: _summary([r[k] for r in rows]) for k in figures}}
-    return out
+        mlps = regression_lib.fit_regressors(parts, seeds=[seed + draw for seed in seeds for draw in range(draws)])
+        for i, (train, test, row) in enumerate(zip(trains, tests, masks)):
+            rows = []
+            for draw, mask in enumerate(row):
+                k = i * draws + draw
+                probes = probes_lib.evaluate_probes(fitted[k], test)
+                scored = [t for t in quantities if probes.get(t, {}).get("accuracy") is not None]
+                mlp = regression_lib.evaluate_regression(mlps[k], test)["macro"]
+                ridge = regression_lib.evaluate_regression(regression_lib.fit_ridge(parts[k]), test)["macro"]
+                rows.append({
+                    "frames": int(mask.sum()), "touches": int(np.unique(np.asarray(train["touch"])[mask]).size),
+                    "probe_average": probes["average"]["accuracy"],
+                    "quantity_average": float(np.mean([probes[t]["accuracy"] for t in scored])) if scored else float("nan"),
+                    "mlp_r2": mlp["r2"], "mlp_mae": mlp["mae"], "ridge_r2": ridge["r2"], "ridge_mae": ridge["mae"],
+                })
+            figures = [k for k in rows[0] if k not in ("frames", "touches")]
+            outs[i][f"{share:g}"] = {"draws": rows, **{k: _summary([r[k] for r in rows]) for k in figures}}
+    return outs

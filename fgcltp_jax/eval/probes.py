@@ -144,12 +144,16 @@ def _standardise(x, rows):
 
 
 def fit_linear_probes_many(xs: Sequence, tasks: Sequence[Sequence[tuple[np.ndarray, np.ndarray, int]]], *, l2: float = 1e-3,
-                           steps: int = 300, lr: float = 1e-2, seed: int = 0) -> list[list[LinearProbe]]:
+                           steps: int = 300, lr: float = 1e-2, seed: int | Sequence[int] = 0) -> list[list[LinearProbe]]:
     """``fit_linear_probes`` of each feature matrix ``xs[s]`` (N_s, D) with its ``tasks[s]``, all fitted by one
     program (vmapped over the matrices, rows padded to the largest's size class): the readouts of several
-    draws of a split in one call rather than one call a draw."""
+    draws of a split, or of several seeds' features, in one call rather than one call each. ``seed``: the
+    inits' seed, one for all or one a matrix."""
     if len(xs) != len(tasks):
         raise ValueError(f"fit_linear_probes_many: {len(xs)} feature matrices and {len(tasks)} task lists")
+    seeds = [int(seed)] * len(xs) if np.ndim(seed) == 0 else [int(s) for s in seed]
+    if len(seeds) != len(xs):
+        raise ValueError(f"fit_linear_probes_many: {len(xs)} feature matrices and {len(seeds)} seeds")
     xs = [np.asarray(x, np.float32) for x in xs]
     for x in xs:
         if x.ndim != 2 or x.shape[1] != xs[0].shape[1]:
@@ -175,7 +179,7 @@ def fit_linear_probes_many(xs: Sequence, tasks: Sequence[Sequence[tuple[np.ndarr
             ys[i, t, :n], weights[i, t], class_mask[i, t] = np.where(valid, y, 0), 0.0, False
             weights[i, t, :n], class_mask[i, t, :num_classes] = valid, True
             # the init a probe fitted alone draws (its classes padded on their own), so a task's fit does not depend on the others
-            init[i, t, :, :num_classes] = 0.01 * np.random.default_rng(seed).standard_normal((d, padded_size(num_classes)))[:, :num_classes]
+            init[i, t, :, :num_classes] = 0.01 * np.random.default_rng(seeds[i]).standard_normal((d, padded_size(num_classes)))[:, :num_classes]
     # padded on the device: each matrix crosses once, as it is
     device_x = jnp.stack([jnp.concatenate([jnp.asarray(x), jnp.zeros((rows - len(x), d), jnp.float32)]) for x in xs])
     w, b, mean, std = jax.device_get(_fit_fn(int(steps), float(lr))(

@@ -2,9 +2,9 @@
 the frozen features of one trained run, computed once per (dataset, split) in a process.
 
 * :func:`stage` ``(path, fn)``: ``fn()`` unless ``path`` exists; the result gains ``seconds``.
-* :func:`stage_of` ``(path, names, fn)``: a stage holding several evaluators' results under their
-  names; a reused file that lacks some of ``names`` gets them added (``fn(missing)``). Its ``timing``
-  (seconds by part, where ``fn`` gives them) gathers the parts of every call that filled it.
+* :func:`add_to_stage` ``(path, added, timing)``: a stage holding several evaluators' results under
+  their names, filled one evaluator at a time (:func:`missing_from` says which it lacks); its ``timing``
+  (seconds by part) gathers the parts of every call that filled it.
 * :func:`read_stage` ``(path)``: a stage's result, or a ValueError naming the torn file.
 * :class:`FeatureCache`: ``features(dataset, split)``, and ``inputs(needs)`` for an evaluator.
 * :class:`SeedFeatures`: the features of all seeds of a several-seed run from one pass, a cache a seed.
@@ -36,22 +36,14 @@ def stage(path: Path, fn: Callable[[], dict]) -> dict:
     return json.loads(path.read_text())
 
 
-def stage_of(path: Path, names: Sequence[str], fn: Callable[[list[str]], dict]) -> dict:
-    """:func:`stage` of a file holding ``{name: result}`` for ``names``: where the reused file lacks some
-    (a run that selects another evaluator), ``fn(missing)`` computes those alone and they are added."""
-    if not path.exists():
-        return stage(path, lambda: fn(list(names)))
-    print(f"  reusing {path}")
-    result = read_stage(path)
-    missing = [name for name in names if name not in result]
-    if not missing:
-        return result
-    print(f"  adding {', '.join(missing)} to {path}")
-    start = time.perf_counter()
-    added = fn(missing)
-    seconds = result.pop("seconds", 0.0) + time.perf_counter() - start
-    timing = {**result.get("timing", {}), **added.get("timing", {})}
-    report.write_json({**result, **added, **({"timing": timing} if timing else {}), "seconds": round(seconds, 1)}, path)
+def add_to_stage(path: Path, added: dict, timing: dict[str, float]) -> dict:
+    """Merge ``added`` (``{name: result}``) into the stage file ``path`` (made where absent) and write it
+    at once, atomically: a stage filled evaluator by evaluator resumes at the first one not written.
+    ``timing`` (seconds by part) joins the file's ``timing``, and its sum the file's ``seconds``."""
+    held = read_stage(path) if path.exists() else {}
+    seconds = held.pop("seconds", 0.0) + sum(timing.values())
+    merged = {**held, **added, "timing": {**held.get("timing", {}), **timing}, "seconds": round(seconds, 2)}
+    report.write_json(merged, path)
     return json.loads(path.read_text())
 
 

@@ -4,7 +4,8 @@ from ``OUT`` when it is there (``eval.stages``). ``experiments.paper`` is its co
 
 The evaluations are those of ``PaperConfig.evals``, by name from the registry (``fgcltp_jax.eval``).
 The evaluators of every variant share a stage, ``OUT/eval/<variant>.json`` ``{name: result}`` (one a
-seed with several: ``OUT/eval/<variant>.s<seed>.json``); an evaluator of the text alignment is skipped
+seed with several: ``OUT/eval/<variant>.s<seed>.json``, each evaluator run once over all of them and
+written into each before the next); an evaluator of the text alignment is skipped
 for a variant trained without one (``touch_image``). An evaluator of one variant's encoder alone
 (``Evaluator.variant``; none is built in) has its own, ``OUT/eval/<name>.json``, run right after that
 variant's, on the same cached features.
@@ -23,7 +24,7 @@ from fgcltp_jax.data.generate import GeneratorConfig, generate, proxy_twin
 from fgcltp_jax.eval import paper_report
 from fgcltp_jax.eval.features import EvalBatches
 from fgcltp_jax.io_utils import atomic_path
-from fgcltp_jax.eval.stages import FeatureCache, SeedFeatures, missing_from, read_stage, stage, stage_of
+from fgcltp_jax.eval.stages import FeatureCache, SeedFeatures, add_to_stage, missing_from, read_stage, stage
 from fgcltp_jax.models.fgcltp import PAPER_VARIANTS, VARIANTS, ModelConfig
 from fgcltp_jax.train import compilation_cache, restore
 from fgcltp_jax.train.runs import config_of
@@ -239,30 +240,51 @@ def _pending(config: PaperConfig, variant: str) -> bool:
     return not all(_done(config, variant, name, evaluators) for name, evaluators in stages(config, variant))
 
 
+def _evaluate_rows(config: PaperConfig, own: list[tuple[str, tuple[registry.Evaluator, ...]]], features: dict[str, FeatureCache]) -> None:
+    """The every-variant evaluators of a variant's rows (its seeds): each evaluator runs once over every row
+    still lacking it (``Evaluator.run_many``: a readout fits all rows by one program) and is written into
+    each row's stage before the next starts, so a stopped evaluation resumes at its first missing
+    evaluator. Timed part by part: a row's inputs, then each evaluator's seconds over its rows, a row's
+    share in each row's ``timing``."""
+    missing = {row: missing_from(_path(config, row), [e.name for e in evaluators]) for row, evaluators in own}
+    for row, evaluators in own:
+        print(f"[evaluate] {row}")
+        path = _path(config, row)
+        if not missing[row]:
+            print(f"  reusing {path}")
+        elif len(missing[row]) < len(evaluators):
+            print(f"  reusing {path}; adding {', '.join(missing[row])} to it")
+    todo = [(row, evaluators) for row, evaluators in own if missing[row]]
+    inputs, pending = {}, {}  # pending: each row's timing parts not written yet
+    for row, evaluators in todo:
+        began = time.perf_counter()
+        chosen = [e for e in evaluators if e.name in missing[row]]
+        inputs[row] = features[row].inputs(registry.Needs.union(e.needs for e in chosen), seed=config.seed)
+        pending[row] = {"inputs": round(time.perf_counter() - began, 2)}
+    if todo:  # each part as it ends: a long evaluation shows where it is
+        print(f"  inputs: {sum(t['inputs'] for t in pending.values()):.1f} s for {len(todo)} row(s)", flush=True)
+    for evaluator in dict.fromkeys(e for _, evaluators in todo for e in evaluators):
+        chosen = [row for row, _ in todo if evaluator.name in missing[row]]
+        if not chosen:
+            continue
+        began = time.perf_counter()
+        out = evaluator.run_many([inputs[row] for row in chosen])
+        seconds = time.perf_counter() - began
+        print(f"  {evaluator.name}: {seconds:.1f} s for {len(chosen)} row(s)", flush=True)
+        for row, result in zip(chosen, out, strict=True):
+            add_to_stage(_path(config, row), {evaluator.name: result}, {**pending.pop(row, {}), evaluator.name: round(seconds / len(chosen), 2)})
+
+
 def evaluate(config: PaperConfig, variant: str, features: dict[str, FeatureCache], results: dict) -> None:
     """Run (or reuse) ``variant``'s evaluation stages into ``results``; ``features``: ``{row: cache}``
     (``row_features``)."""
     first = features[rows(config, variant)[0]]
+    own = [(name, evaluators) for name, evaluators in stages(config, variant) if name in features]
+    _evaluate_rows(config, own, features)
+    for name, _ in own:
+        results["variants"][name] = read_stage(_path(config, name))
     for name, evaluators in stages(config, variant):
-        if name in features:
-            print(f"[evaluate] {name}")
-
-            def run_some(names, evaluators=evaluators, cache=features[name]):
-                # Timed part by part: the inputs (features, model), then each evaluator on them.
-                chosen = [e for e in evaluators if e.name in names]
-                began = time.perf_counter()
-                inputs = cache.inputs(registry.Needs.union(e.needs for e in chosen), seed=config.seed)
-                timing, out = {"inputs": round(time.perf_counter() - began, 1)}, {}
-                print(f"  inputs: {timing['inputs']} s", flush=True)  # each part as it ends: a long evaluation shows where it is
-                for e in chosen:
-                    began = time.perf_counter()
-                    out[e.name] = e.run(inputs)
-                    timing[e.name] = round(time.perf_counter() - began, 1)
-                    print(f"  {e.name}: {timing[e.name]} s", flush=True)
-                return {**out, "timing": timing}
-
-            results["variants"][name] = stage_of(_path(config, name), [e.name for e in evaluators], run_some)
-        else:
+        if name not in features:
             (evaluator,) = evaluators
             print(f"[{name}] {variant}")
             results[name] = stage(_path(config, name), lambda: evaluator.run(first.inputs(evaluator.needs, seed=config.seed)))
