@@ -118,11 +118,11 @@ def fine_probes_many(trains: Sequence[Mapping[str, np.ndarray]], tests: Sequence
     specs = [[(fit_on[task][0], fit_on[task][1], len(bins[task]["centres"])) for task in fitted] for bins, fit_on, _, fitted in rows]
     probes = probes_lib.fit_linear_probes_many([train["features"] for train in trains], specs, seed=list(seeds))
     for out, test, (bins, fit_on, score_on, fitted), row_probes in zip(outs, tests, rows, probes):
-        for task, probe in zip(fitted, row_probes):
+        for task, predicted in zip(fitted, probes_lib.predict_all(row_probes, test["features"])):  # one product for the row's probes
             y, valid, _ = fit_on[task]
             yt, vt, truth = score_on[task]
             centres = bins[task]["centres"]
-            pred = probe.predict(test["features"][vt])
+            pred = predicted[vt]
             majority = np.bincount(y[valid], minlength=len(centres)).argmax()
             out[task] = {
                 "accuracy": float(np.mean(pred == yt[vt])), "majority": float(np.mean(yt[vt] == majority)),

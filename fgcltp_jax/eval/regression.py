@@ -158,8 +158,12 @@ def _train_loop(head: MLPHead, steps: int, lr: float, weight_decay: float, batch
 def fit_regressor(train: Mapping[str, np.ndarray], *, steps: int = 1000, lr: float = 3e-3, hidden: int = 256,
                   batch_size: int | None = None, weight_decay: float = 0.0, seed: int = 0,
                   image_size: Sequence[int] | None = None) -> Regressor:
-    """Fit the MLP head on ``train["features"]`` against its normalised targets (masked MSE)."""
+    """Fit the MLP head on ``train["features"]`` against its normalised targets (masked MSE); full batch
+    (``batch_size`` None or past the rows) is ``fit_regressors`` of this one split."""
     x = np.asarray(train["features"], np.float32)
+    bs = None if batch_size is None or batch_size >= len(x) else int(batch_size)
+    if bs is None:
+        return fit_regressors([train], seeds=[seed], steps=steps, lr=lr, hidden=hidden, weight_decay=weight_decay, image_size=image_size)[0]
     t, v = targets_of(train, image_size)
     if x.ndim != 2 or t.shape != (x.shape[0], NUM_TARGETS):
         raise ValueError(f"fit_regressor: features (N, D) and targets (N, {NUM_TARGETS}), got {x.shape}, {t.shape}")
@@ -168,26 +172,19 @@ def fit_regressor(train: Mapping[str, np.ndarray], *, steps: int = 1000, lr: flo
     head = MLPHead(hidden=hidden)
     init_key, train_key = jax.random.split(jax.random.PRNGKey(seed))
     params = head.init(init_key, jnp.zeros((1, x.shape[1]), jnp.float32))["params"]
-    bs = None if batch_size is None or batch_size >= x.shape[0] else int(batch_size)
-    fn = _train_fn(head, int(steps), float(lr), float(weight_decay), bs)
-    n = len(x)
-    xs, t, v = jnp.asarray(x), np.asarray(t, np.float32), np.asarray(v, np.float32)
-    if bs is None:  # full batch: rows padded to a power of two with no valid target, so one compile serves a size class
-        pad = padded_size(n) - n
-        xs = jnp.concatenate([xs, jnp.zeros((pad, x.shape[1]), jnp.float32)])  # on the device
-        t, v = (np.concatenate([a, np.zeros((pad, a.shape[1]), np.float32)]) for a in (t, v))
     # standardised on the device (the matrix crosses as it is), by a program of its own: inside the loop's, XLA
     # would fuse it into every step's product
-    xs = _standardise(xs, jnp.asarray(mean), jnp.asarray(std))
-    params, _ = fn(params, xs, jnp.asarray(t), jnp.asarray(v), train_key)
+    xs = _standardise(jnp.asarray(x), jnp.asarray(mean), jnp.asarray(std))
+    fn = _train_fn(head, int(steps), float(lr), float(weight_decay), bs)
+    params, _ = fn(params, xs, jnp.asarray(t, jnp.float32), jnp.asarray(v, jnp.float32), train_key)
     return Regressor(head=head, params=jax.device_get(params), mean=mean, std=std)
 
 
 def fit_regressors(trains: Sequence[Mapping[str, np.ndarray]], *, seeds: Sequence[int], steps: int = 1000, lr: float = 3e-3,
                    hidden: int = 256, weight_decay: float = 0.0, image_size: Sequence[int] | None = None) -> list[Regressor]:
     """``fit_regressor`` (full batch) of each of ``trains`` with its seed, all fitted by one program vmapped
-    over the fits (rows padded to the largest's size class, with no valid target): the readouts of several
-    draws of a split in one call rather than one call a draw."""
+    over the fits (rows padded to the largest's size class with no valid target, so one compile serves a size
+    class): the readouts of several draws of a split, or of several seeds' features, in one call."""
     if len(seeds) != len(trains):
         raise ValueError(f"fit_regressors: {len(trains)} training sets and {len(seeds)} seeds")
     if not trains:
