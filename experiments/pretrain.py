@@ -6,7 +6,7 @@ PRESET (``fgcltp_jax.train.presets``): ``cpu-small`` (tiny towers, a few minutes
 the folder is missing) or ``gpu-full`` (the 100k dataset, base towers, bf16: paper scale). Every field
 of ``PretrainConfig`` is a flag; ``--seeds N`` trains seeds SEED..SEED+N-1 as one vmapped program, each
 a run of its own in ``WORKDIR/seed<s>``. Rerunning the same command resumes from the last checkpoint; Ctrl-C
-saves one first. ``JAX_COMPILATION_CACHE_DIR=outputs/jax_cache`` (JAX's own setting) keeps the compiled
+or SIGTERM saves one first. ``JAX_COMPILATION_CACHE_DIR=outputs/jax_cache`` (JAX's own setting) keeps the compiled
 step for the next run. A corrupt checkpoint, a corrupt or other-version dataset, a non-finite loss and a
 work folder of other seeds stop the run with one line naming the problem (exit status 1); ``--resume-from-last-good`` resumes
 past a corrupt checkpoint from the newest good one.

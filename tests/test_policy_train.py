@@ -8,6 +8,7 @@ checkpoints share one compiled step (``train._static``).
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -199,6 +200,39 @@ def test_resume_gives_the_same_params(dp_alone, demos, features, tmp_path):
         np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
     steps = [m["step"] for m in read_metrics(ptrain.run_dir(tmp_path, config("dp"), 0))]
     assert steps == list(range(10, STEPS + 1, 10))  # the steps run twice are logged once
+
+
+def test_sigterm_saves_at_the_step_reached_and_the_run_resumes_there(dp_alone, demos, features, tmp_path, monkeypatch):
+    """SIGTERM (what ``timeout`` or a scheduler sends) during step 23, between checkpoints: the run logs
+    steps 21-23, saves a checkpoint of step 23 and raises KeyboardInterrupt; rerun, it resumes there and
+    ends where the run without a stop does."""
+    import signal
+
+    from fgcltp_jax.train.checkpoints import Checkpointer
+
+    calls, step_once = [0], ptrain.train_step
+
+    def stopped_in_step_23(*args):
+        calls[0] += 1
+        if calls[0] == 23:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return step_once(*args)
+
+    monkeypatch.setattr(ptrain, "train_step", stopped_in_step_23)
+    changes = dict(seeds=(0,), checkpoint_every=1_000)
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        train("dp", demos, features, tmp_path, **changes)
+    assert signal.getsignal(signal.SIGTERM) is before and calls[0] == 23
+    folder = ptrain.run_dir(tmp_path, config("dp"), 0)
+    assert Checkpointer(folder / "checkpoints").all_steps() == [23]
+    assert [m["step"] for m in read_metrics(folder)] == [10, 20, 23]
+    monkeypatch.setattr(ptrain, "train_step", step_once)
+    resumed = train("dp", demos, features, tmp_path, **changes)
+    assert resumed.step == STEPS and calls[0] == 23
+    a, b = flat(dp_alone[0].state), flat(resumed.state)
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
 
 def test_the_flat_optimizer_trains_as_the_tree_one_and_its_folder_refuses_the_other(dp_alone, demos, features, tmp_path):

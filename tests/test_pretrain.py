@@ -221,18 +221,20 @@ def test_ctrl_c_with_loader_workers_exits_and_keeps_its_steps(dataset, tmp_path)
     assert "interrupted" in out and steps and max(steps) >= 3 and max(steps) >= logged, (steps, logged, out[-2000:])
 
 
-def test_deferred_interrupt_sets_a_flag_then_raises_on_the_second():
+@pytest.mark.parametrize("name", ["SIGINT", "SIGTERM"])
+def test_deferred_interrupt_sets_a_flag_then_raises_on_the_second(name):
     import signal
 
     from fgcltp_jax.train.interrupt import DeferredInterrupt
 
-    before = signal.getsignal(signal.SIGINT)
+    sig = getattr(signal, name)
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     with DeferredInterrupt() as stop:
-        os.kill(os.getpid(), signal.SIGINT)
-        assert stop.requested  # the first Ctrl-C only asks
+        os.kill(os.getpid(), sig)
+        assert stop.requested  # the first signal only asks
         with pytest.raises(KeyboardInterrupt):
-            os.kill(os.getpid(), signal.SIGINT)
-    assert signal.getsignal(signal.SIGINT) is before
+            os.kill(os.getpid(), sig)
+    assert {s: signal.getsignal(s) for s in before} == before
 
 
 @pytest.mark.slow

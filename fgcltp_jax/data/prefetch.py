@@ -124,10 +124,12 @@ def init_host_worker() -> None:
     machine: out of memory). XLA's CPU threading is left as it is, so a worker computes the same bits
     as the main process.
 
-    Ctrl-C (SIGINT to the whole process group) is left to the main process, which then shuts its pool
-    down: a worker interrupted inside the pool's queue lock left the main process hanging at exit
-    (seen on a GPU machine, a ``timeout -s INT`` run that never ended)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    Ctrl-C and termination requests (SIGINT, SIGTERM to the whole process group, as ``timeout``
+    sends them) are left to the main process, which then shuts its pool down: a worker interrupted
+    inside the pool's queue lock left the main process hanging at exit (seen on a GPU machine, a
+    ``timeout -s INT`` run that never ended)."""
+    for stop in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(stop, signal.SIG_IGN)
     jax.config.update("jax_platforms", "cpu")
 
 

@@ -45,6 +45,7 @@ from fgcltp_jax.policy import tla as tla_model
 from fgcltp_jax.policy.tla import TLA, TLAConfig, with_minilm
 from fgcltp_jax.train import compilation_cache, guards
 from fgcltp_jax.train.checkpoints import Checkpointer
+from fgcltp_jax.train.interrupt import DeferredInterrupt
 from fgcltp_jax.train.metrics import MetricsWriter
 from fgcltp_jax.train.flat_adamw import flat_global_norm
 from fgcltp_jax.train.packing import Packing, pack_by_default
@@ -588,6 +589,7 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
     checkpointers = [Checkpointer(d / "checkpoints", keep=config.keep_checkpoints) for d in dirs]
     writers = []
     last = [{} for _ in config.seeds]
+    stop = DeferredInterrupt()
     try:
         state, start = _resume(checkpointers, state, config)
         # Packed on the host (no compile) and committed to one device, whether fresh or restored (orbax commits).
@@ -615,9 +617,17 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         # is still running; a checkpoint first writes every window up to its step.
         # A call never runs past a logging or checkpoint step; a shorter stretch (the run's or this call's end)
         # runs one step a call.
+        def checkpoint(step):
+            record = {"method": config.method, "stage": config.stage, "step": step, "config": _record(config),
+                      "normalizers": json.loads(normalizers_to_json(normalizers))}
+            host = packing.unpack(jax.device_get(packed), np)
+            for i, c in enumerate(checkpointers):
+                c.save(step, _to_saved(seed_slice(host, i)), {**record, "seed": config.seeds[i]}, {"loss": last[i]["loss"]})
+
         pending, first, in_flight = [], start + 1, None
         end = config.steps if stop_after is None else min(config.steps, start + stop_after)
         step, k = start, config.steps_per_call
+        stop.install()  # Ctrl-C or SIGTERM from here on: a checkpoint at the step reached, then KeyboardInterrupt
         while step < end:
             count = min(k - step % k, end - step)
             if count == k and k > 1:
@@ -637,17 +647,23 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
                 if in_flight is not None:
                     write(in_flight)
                 in_flight, pending, first = window, [], step + 1
-            if save:
-                write(in_flight)
+            if stop.requested and not save:
+                print(f"interrupted: saving a checkpoint at step {step}", flush=True)
+                if pending:  # the steps since the last logging window, written as one
+                    if in_flight is not None:
+                        write(in_flight)
+                    in_flight, pending, first = (first, step, pending, None), [], step + 1
+            if save or stop.requested:
+                if in_flight is not None:
+                    write(in_flight)
                 in_flight = None
-                record = {"method": config.method, "stage": config.stage, "step": step, "config": _record(config),
-                          "normalizers": json.loads(normalizers_to_json(normalizers))}
-                host = packing.unpack(jax.device_get(packed), np)
-                for i, c in enumerate(checkpointers):
-                    c.save(step, _to_saved(seed_slice(host, i)), {**record, "seed": config.seeds[i]}, {"loss": last[i]["loss"]})
+                checkpoint(step)
+                if stop.requested:
+                    raise KeyboardInterrupt
         if in_flight is not None:  # a call stopped early (``stop_after``) still writes what it logged
             write(in_flight)
     finally:
+        stop.restore()
         for c in checkpointers:
             c.close()
         for w in writers:

@@ -402,8 +402,8 @@ def _check(metrics, step: int, runs: list[PretrainConfig]) -> None:
 
 
 def _save_on_interrupt(checkpoints: SeedCheckpoints, state_of, runs: list[PretrainConfig], start: int, last: list[dict], step_metrics) -> None:
-    """Ctrl-C keeps the work done so far: a checkpoint at the current step, so the next run resumes
-    there. A second Ctrl-C can land inside a step (the first only sets ``DeferredInterrupt``'s flag);
+    """A stop request (Ctrl-C, SIGTERM) keeps the work done so far: a checkpoint at the current step, so
+    the next run resumes there. A second one can land inside a step (the first only sets ``DeferredInterrupt``'s flag);
     the state passed in was then donated to that step and is gone, and the run resumes from the last
     regular checkpoint. ``state_of()``: the TrainState (unpacked from the step's)."""
     try:
@@ -574,7 +574,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     await_each = mesh.devices.size > 1 and jax.default_backend() == "cpu"
     in_flight = None
     batches = None
-    stop = DeferredInterrupt().install()  # Ctrl-C from here on stops at a step boundary
+    stop = DeferredInterrupt().install()  # Ctrl-C or SIGTERM from here on stops at a step boundary
     try:
         step = start
         if total_steps == 0 and restored is None:  # nothing to train: the initial state is the run
@@ -586,7 +586,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
             for batch in batches:
                 if step >= total_steps or (stop_after is not None and step - start >= stop_after):
                     break
-                if stop.requested:  # Ctrl-C came during the last step or the wait for this batch
+                if stop.requested:  # a stop request came during the last step or the wait for this batch
                     raise KeyboardInterrupt
                 device_batch = sharding.shard_batch(_model_batch(batch), mesh)
                 if step == start and isinstance(step_fn, TrainStep):  # compiled ahead: the start-up log tells compiling from stepping
