@@ -65,8 +65,10 @@ class PretrainConfig:
     seeds_at_once: int | None = None
     """With several seeds, how many the step program runs at once (vmapped); the others take their turn in the
     same program, that many at a time (``jax.lax.map`` with ``batch_size``): one compile still, the memory of
-    that many seeds' steps (5 base seeds of batch 256 do not fit one 80 GB H100; docs/results.md). None: all
-    at once. One device only (seeds split over devices already run side by side)."""
+    that many seeds' steps (5 base seeds of batch 256 do not fit one 80 GB H100; docs/results.md). Where it
+    does not divide the seeds, the remainder runs through a second vmapped copy of the step in that program
+    (``lax.map``'s remainder): two step bodies to compile. None: all at once. One device only
+    (seeds split over devices already run side by side)."""
     pack_state: bool | None = False
     """Pass the train state to the step packed into one vector per dtype (``train.packing``): a GPU call's host
     time grows with the arrays it passes, and the state is about a thousand. Off by default: the loop keeps
