@@ -617,13 +617,6 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
         # is still running; a checkpoint first writes every window up to its step.
         # A call never runs past a logging or checkpoint step; a shorter stretch (the run's or this call's end)
         # runs one step a call.
-        def checkpoint(step):
-            record = {"method": config.method, "stage": config.stage, "step": step, "config": _record(config),
-                      "normalizers": json.loads(normalizers_to_json(normalizers))}
-            host = packing.unpack(jax.device_get(packed), np)
-            for i, c in enumerate(checkpointers):
-                c.save(step, _to_saved(seed_slice(host, i)), {**record, "seed": config.seeds[i]}, {"loss": last[i]["loss"]})
-
         pending, first, in_flight = [], start + 1, None
         end = config.steps if stop_after is None else min(config.steps, start + stop_after)
         step, k = start, config.steps_per_call
@@ -637,7 +630,8 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
                 packed, metrics = train_step(static, packing, packed, data, numbers)
             pending.append((count, metrics))
             step += count
-            save = step % config.checkpoint_every == 0 or step == config.steps
+            stopping = stop.requested  # read once: a signal may come while this step is written
+            save = stopping or step % config.checkpoint_every == 0 or step == config.steps
             if save or step % config.log_every == 0:
                 val = None
                 if val_data is not None:  # the weights inference uses: DP's EMA, 3D-TLA's LoRA in the tree
@@ -647,18 +641,17 @@ def train_seeds(config: PolicyTrainConfig, demos: TaskDemos, features: np.ndarra
                 if in_flight is not None:
                     write(in_flight)
                 in_flight, pending, first = window, [], step + 1
-            if stop.requested and not save:
-                print(f"interrupted: saving a checkpoint at step {step}", flush=True)
-                if pending:  # the steps since the last logging window, written as one
-                    if in_flight is not None:
-                        write(in_flight)
-                    in_flight, pending, first = (first, step, pending, None), [], step + 1
-            if save or stop.requested:
-                if in_flight is not None:
-                    write(in_flight)
+            if save:
+                if stopping:
+                    print(f"interrupted: saving a checkpoint at step {step}", flush=True)
+                write(in_flight)
                 in_flight = None
-                checkpoint(step)
-                if stop.requested:
+                record = {"method": config.method, "stage": config.stage, "step": step, "config": _record(config),
+                          "normalizers": json.loads(normalizers_to_json(normalizers))}
+                host = packing.unpack(jax.device_get(packed), np)
+                for i, c in enumerate(checkpointers):
+                    c.save(step, _to_saved(seed_slice(host, i)), {**record, "seed": config.seeds[i]}, {"loss": last[i]["loss"]})
+                if stopping:
                     raise KeyboardInterrupt
         if in_flight is not None:  # a call stopped early (``stop_after``) still writes what it logged
             write(in_flight)
