@@ -182,9 +182,14 @@ class TrainStep:
     def lower(self, state, batch):
         return self.program.lower(state, batch, self.numbers)
 
-    def compiled(self, state, batch) -> TrainStep:
-        """The step compiled now for the shapes of ``state`` and ``batch``: calls then compile nothing."""
-        return TrainStep(self.lower(state, batch).compile(), self.numbers, self.packing, self.mesh)
+    def compiled(self, state, batch, on_lowered=None) -> TrainStep:
+        """The step compiled now for the shapes of ``state`` and ``batch``: calls then compile nothing.
+        ``on_lowered()`` is called between the tracing and the compile (or the compilation cache's read),
+        so that a start-up log can time them apart."""
+        lowered = self.lower(state, batch)
+        if on_lowered is not None:
+            on_lowered()
+        return TrainStep(lowered.compile(), self.numbers, self.packing, self.mesh)
 
     @property
     def packed(self) -> bool:
@@ -525,8 +530,9 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     preemption would (for time-sliced jobs and tests); the next call resumes from the last checkpoint.
     With several seeds the metrics are lists, one value a seed, and ``params`` is stacked.
 
-    The start-up (loader, first batch, model, restore, compile, first step) is timed part by part,
-    printed, and appended to ``WORKDIR/startup.jsonl`` (one line a start).
+    The start-up (loader, first batch, model, restore, packing and the loop's first batch, the step's
+    tracing, its compile or cache read, first step) is timed part by part, printed, and appended to
+    ``WORKDIR/startup.jsonl`` (one line a start).
     """
     clock0 = time.perf_counter()
     startup: dict[str, float] = {}
@@ -592,7 +598,8 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                     raise KeyboardInterrupt
                 device_batch = sharding.shard_batch(_model_batch(batch), mesh)
                 if step == start and isinstance(step_fn, TrainStep):  # compiled ahead: the start-up log tells compiling from stepping
-                    step_fn = step_fn.compiled(state, device_batch)
+                    mark("pack_and_batch_s")  # the state's packing and the wait for the workers' first batch, apart from the compile
+                    step_fn = step_fn.compiled(state, device_batch, on_lowered=lambda: mark("trace_s"))
                     mark("compile_s")
                 state, metrics = step_fn(state, device_batch)
                 # Back-to-back sharded steps on many host CPU devices can stall a collective's
