@@ -6,7 +6,7 @@ cache cold, then warm, part by part.
 Each start is a fresh ``python -m experiments.pretrain PRESET --max-steps 2`` in a new work folder: the
 first with an empty compilation cache, the second with the cache the first filled (``JAX_COMPILATION_
 CACHE_DIR``, JAX's own setting). Its parts are the ones ``train`` logs in ``WORKDIR/startup.jsonl``
-(loader and dataset check, first batch, model and text weights, restore, the packing of the state and the
+(loader and dataset check, first batch, model and text weights, restore, the packing of the state (awaited), the
 wait for the workers' first batch, the step's tracing, its compile or read from the cache, first step);
 "imports" is the rest, from the process's start to ``train``. ``--data``: the dataset (default: the small
 one, generated first if missing, not timed). Flags after ``--`` go to the command (``--no-pretrained-text``).
@@ -29,7 +29,7 @@ from fgcltp_jax.train.loop import read_startup
 from fgcltp_jax.train.presets import PRETRAIN_PRESETS, ensure_data
 from fgcltp_jax.train.seeds import seed_values, seed_workdirs
 
-PARTS = ("loader_s", "first_batch_s", "model_s", "restore_s", "pack_and_batch_s", "trace_s", "compile_s", "first_step_s")
+PARTS = ("loader_s", "first_batch_s", "model_s", "restore_s", "pack_s", "batch_wait_s", "trace_s", "compile_s", "first_step_s")
 
 
 def start(preset: str, data: str, workdir: Path, cache: Path, seeds: int, extra: list[str]) -> dict:

@@ -26,6 +26,10 @@ from fgcltp_jax.policy.data import NORMALIZER_KIND
 from fgcltp_jax.policy.normalize import Normalizer, fit
 from fgcltp_jax.policy.tactile import TouchEncoder
 from fgcltp_jax.policy.tla import TLA, TLAConfig
+from fgcltp_jax.train.compilation_cache import FAST_COMPILE_OPTIONS
+
+HOST_INIT = dict(compiler_options=FAST_COMPILE_OPTIONS)
+"""Random weights' inits run once: compiled at XLA's backend level 0, in about half the time (as the library's own inits)."""
 
 HORIZON = 10
 INSTRUCTION = (np.array([1, 5, 7, 2, 0, 0, 0, 0], np.int32), np.array([1, 1, 1, 1, 0, 0, 0, 0], np.int32))
@@ -42,7 +46,7 @@ def env():
 def encoder():
     config = ModelConfig(variant="fgcltp", point_preset="tiny", displacement_channels=True)
     points = jnp.zeros((1, 529, 6))
-    params = jax.jit(lambda k: FGCLTP(config).init(k, {"points": points}, method=FGCLTP.encode)["params"])(jax.random.PRNGKey(0))
+    params = jax.jit(lambda k: FGCLTP(config).init(k, {"points": points}, method=FGCLTP.encode)["params"], **HOST_INIT)(jax.random.PRNGKey(0))
     return TouchEncoder.from_params(params, config)
 
 
@@ -71,7 +75,7 @@ def policy_of(method: str, env, encoder, *, abstract: bool = False):
             return DiffusionPolicy(net).init(key, window, jnp.zeros((1, net.horizon, 10)), jnp.zeros(1, jnp.int32))["params"]
         return ACT(net).init(key, frame)["params"]
 
-    params = jax.eval_shape(init, key) if abstract else jax.jit(init)(key)  # one compile, not one per op
+    params = jax.eval_shape(init, key) if abstract else jax.jit(init, **HOST_INIT)(key)  # one compile, not one per op
     kind = NORMALIZER_KIND[method]
     return runtime.make_policy(config, params, normalizers(env, kind), encoder, INSTRUCTION if config.family == "tla" else None)
 

@@ -37,6 +37,7 @@ NETS = {
 }
 STEPS = 40
 F = 8  # touch feature width
+CLOCK = 12  # the episode clock ACT is trained with (--obs.clock): proprio gains a column
 
 
 def config(method: str, **changes) -> ptrain.PolicyTrainConfig:
@@ -89,7 +90,8 @@ def flat(tree) -> dict:
 
 
 def losses(run_dir: Path) -> list[float]:
-    return [m["loss"] for m in read_metrics(run_dir)]
+    """The training losses logged (not the validation ones)."""
+    return [m["loss"] for m in read_metrics(run_dir) if m["split"] == "train"]
 
 
 @pytest.fixture(scope="module")
@@ -128,14 +130,22 @@ def dp_alone(demos, features, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def act_t(demos, features, out):
-    return train("act_t", demos, features, out)
+def val_demos(tmp_path_factory):
+    """``demos`` with its last episode of a validation seed (150): three training episodes, one held out."""
+    return pdata.load_task_demos(fake_demos(tmp_path_factory.mktemp("val_demos") / "insert_tube", seeds=(0, 1, 2, 150)))
+
+
+@pytest.fixture(scope="module")
+def act_t(val_demos, features, out):
+    """ACT-T with the episode clock and a held-out validation episode: one run (one compiled step and
+    validation loss) for the loss, run-folder, non-finite and validation tests."""
+    return train("act_t", val_demos, features, out, clock=CLOCK)
 
 
 @pytest.mark.parametrize("method", ["tla", "dp", "act_t"])
 def test_each_methods_loss_falls_and_seeds_differ(method, tla1, dp, act_t, out):
     result = {"tla": tla1, "dp": dp, "act_t": act_t}[method]
-    c = config(method)
+    c = config(method)  # act_t's run has the clock too: the folder and the steps are the same
     assert result.step == STEPS
     for seed in c.seeds:
         logged = losses(ptrain.run_dir(out, c, seed))
@@ -263,21 +273,21 @@ def test_steps_per_call_divides_the_logging_and_checkpoint_steps():
         config("dp", steps_per_call=3)
 
 
-def test_validation_episodes_are_held_out_and_their_loss_logged(features, tmp_path):
+def test_validation_episodes_are_held_out_and_their_loss_logged(act_t, val_demos, features, out, tmp_path):
     # Trained with the episode clock (--obs.clock): proprio gains a column, recorded with the run.
-    demos = pdata.load_task_demos(fake_demos(tmp_path / "insert_tube", seeds=(0, 1, 2, 150)))
-    result = train("act_t", demos, features, tmp_path / "out", steps=20, clock=12)
-    folder = ptrain.run_dir(tmp_path / "out", config("act_t"), 0)
+    folder = ptrain.run_dir(out, config("act_t"), 0)
     rows = read_metrics(folder)
     val = [r for r in rows if r["split"] == "val"]
-    assert [r["step"] for r in val] == [10, 20] and all(np.isfinite(r["loss"]) for r in val)
-    assert result.metrics[0].keys() == {"loss", "l1", "kl", "grad_norm"}  # the last train line, not the val one
+    assert [r["step"] for r in val] == list(range(10, STEPS + 1, 10)) and all(np.isfinite(r["loss"]) for r in val)
+    assert act_t.metrics[0].keys() == {"loss", "l1", "kl", "grad_norm"}  # the last train line, not the val one
     _, _, normalizers, loaded = ptrain.load_policy(folder, "act_t")
-    assert loaded.clock == 12 and normalizers["proprio"].offset.shape == (11,)
+    assert loaded.clock == CLOCK and normalizers["proprio"].offset.shape == (11,)
     # 3D-TLA's state token is sized by its config, not the data: the clock widens it too.
-    assert config("tla", clock=12).model_config(F).proprio_dim == config("tla").model_config(F).proprio_dim + 1
-    with pytest.raises(ValueError, match="trained with clock 12"):
-        train("act_t", demos, features, tmp_path / "out", steps=20)
+    assert config("tla", clock=CLOCK).model_config(F).proprio_dim == config("tla").model_config(F).proprio_dim + 1
+    copy = tmp_path / "copy"  # the refusal on a copy of the run: the module's folder stays as it is
+    shutil.copytree(folder, ptrain.run_dir(copy, config("act_t"), 0))
+    with pytest.raises(ValueError, match=f"trained with clock {CLOCK}"):
+        train("act_t", val_demos, features, copy, seeds=(0,))
 
 
 def test_run_folders_and_another_methods_checkpoint(act_t, demos, out):
@@ -296,11 +306,11 @@ def test_run_folders_and_another_methods_checkpoint(act_t, demos, out):
         ptrain.train_seeds(config("act", seeds=(0,)), demos, None, moved)
 
 
-def test_a_non_finite_loss_stops_the_run_naming_the_step(act_t, demos, features, tmp_path):
+def test_a_non_finite_loss_stops_the_run_naming_the_step(act_t, val_demos, features, tmp_path):
     from fgcltp_jax.train.guards import NonFiniteLossError
 
-    with pytest.raises(NonFiniteLossError, match=r"^step 1: non-finite loss nan") as err:
-        train("act_t", demos, np.full_like(features, np.nan), tmp_path)
+    with pytest.raises(NonFiniteLossError, match=r"^step 1: non-finite loss nan") as err:  # act_t's run, its step compiled
+        train("act_t", val_demos, np.full_like(features, np.nan), tmp_path, clock=CLOCK)
     assert err.value.__notes__ == ["seed 0 of (0, 1)"]
     checkpoints = ptrain.run_dir(tmp_path, config("act_t"), 0) / "checkpoints"
     assert not any(p.name.isdigit() for p in checkpoints.iterdir())  # nothing saved after the bad step

@@ -34,14 +34,15 @@ def flat(params):
 def test_loss_falls_and_frozen_weights_do_not_move(dataset, tmp_path):
     from fgcltp_jax.train.loop import build, loader_for
 
-    config = tiny_config(dataset, tmp_path / "run", max_steps=48, checkpoint_every=48)  # one save: checkpoints are tested elsewhere
+    # 24 steps: the loss of the last six is about 0.83 of the first six's (warm-up of 6); one save: checkpoints are tested elsewhere
+    config = tiny_config(dataset, tmp_path / "run", max_steps=24, checkpoint_every=24)
     first = next(iter(loader_for(config).epoch(0)))
     _, initial = build(config, first)
     before = flat(initial.params)
     result = train(config)
     after = flat(result["params"])
     losses = [m["loss"] for m in read_metrics(tmp_path / "run")]
-    assert len(losses) == 48
+    assert len(losses) == 24
     assert np.mean(losses[-6:]) < 0.95 * np.mean(losses[:6])
     text = [k for k in before if k.startswith("['text']")]
     numeric = [k for k in text if "numeric" in k]
@@ -57,15 +58,15 @@ def test_loss_falls_and_frozen_weights_do_not_move(dataset, tmp_path):
 
 
 def test_resume_gives_the_same_parameters(dataset, tmp_path):
-    whole = train(tiny_config(dataset, tmp_path / "whole", max_steps=10))
-    # Killed after 7 steps (mid-epoch, three steps past its last checkpoint), then run again.
-    train(tiny_config(dataset, tmp_path / "split", max_steps=10), stop_after=7)
-    assert not finished(tiny_config(dataset, tmp_path / "split", max_steps=10))  # stopped at step 7
-    resumed = train(tiny_config(dataset, tmp_path / "split", max_steps=10))
-    assert finished(tiny_config(dataset, tmp_path / "split", max_steps=10))
-    assert not finished(tiny_config(dataset, tmp_path / "split", max_steps=12))
-    assert not finished(tiny_config(dataset, tmp_path / "never-run", max_steps=10))
-    assert resumed["step"] == whole["step"] == 10
+    whole = train(tiny_config(dataset, tmp_path / "whole", max_steps=8))
+    # Killed after 7 steps (mid-epoch of 5 steps, three steps past its last checkpoint), then run again.
+    train(tiny_config(dataset, tmp_path / "split", max_steps=8), stop_after=7)
+    assert not finished(tiny_config(dataset, tmp_path / "split", max_steps=8))  # stopped at step 7
+    resumed = train(tiny_config(dataset, tmp_path / "split", max_steps=8))
+    assert finished(tiny_config(dataset, tmp_path / "split", max_steps=8))
+    assert not finished(tiny_config(dataset, tmp_path / "split", max_steps=10))
+    assert not finished(tiny_config(dataset, tmp_path / "never-run", max_steps=8))
+    assert resumed["step"] == whole["step"] == 8
     a, b = flat(whole["params"]), flat(resumed["params"])
     for k in a:
         np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
@@ -155,8 +156,9 @@ def test_trainable_grads_match_the_plain_gradient(dataset, tmp_path):
     batch = next(iter(loop.loader_for(config).epoch(0)))
     model, state = loop.build(config, batch)
     inputs = jax.tree.map(jnp.asarray, loop._model_batch(batch))
-    plain, _ = jax.jit(lambda p: jax.grad(loop.loss_fn, has_aux=True)(p, inputs, model, config))(state.params)
-    stopped, _ = jax.jit(lambda p: loop.trainable_grads(p, inputs, model, config))(state.params)
+    # Both gradients from one program: one compile rather than two.
+    plain, stopped = jax.jit(lambda p: (jax.grad(loop.loss_fn, has_aux=True)(p, inputs, model, config)[0],
+                                        loop.trainable_grads(p, inputs, model, config)[0]))(state.params)
     mask = flat(trainable_mask(state.params, config.optimizer))
     plain, stopped = flat(plain), flat(stopped)
     assert any(not m for m in mask.values()) and any(mask.values())
@@ -300,12 +302,18 @@ def test_a_pretrained_text_tower_is_loaded_not_initialised(dataset, tmp_path):
 
 
 def test_numeric_rows_freeze_where_no_caption_holds_a_token(dataset, tmp_path):
-    """A words-captioned run never reads the numeric-token rows: they are frozen (so the step skips the
-    text tower's backward pass), and every other parameter moves exactly as with them trainable."""
+    """A run whose captions hold no numeric token (cltp's words, fgcltp_notoken's numbers written out)
+    never reads the numeric-token rows: they are frozen (so the step skips the text tower's backward
+    pass), and every other parameter moves exactly as with them trainable. The frozen step is
+    fgcltp_notoken's own train step (its packing as ``train`` passes it): in this module
+    test_every_variant_trains compiled it already, and this test reuses that jitted program."""
     from fgcltp_jax.train import sharding
-    from fgcltp_jax.train.loop import MODEL_INPUTS, build, loader_for, make_train_step, optimizer_of
+    from fgcltp_jax.train.loop import MODEL_INPUTS, build, loader_for, make_train_step, optimizer_of, state_packing
 
-    config = tiny_config(dataset, tmp_path / "run", model=dataclasses.replace(tiny_config(dataset, tmp_path).model, variant="cltp"))
+    base = tiny_config(dataset, tmp_path).model
+    words = tiny_config(dataset, tmp_path / "w", model=dataclasses.replace(base, variant="cltp"))
+    assert optimizer_of(words.optimizer, words).frozen_rules[0] == optim.NUMERIC_ROWS_REGEX
+    config = tiny_config(dataset, tmp_path / "run", model=dataclasses.replace(base, variant="fgcltp_notoken"))
     assert optimizer_of(config.optimizer, config).frozen_rules[0] == optim.NUMERIC_ROWS_REGEX
     tokens = tiny_config(dataset, tmp_path / "t")
     assert optimizer_of(tokens.optimizer, tokens) == tokens.optimizer
@@ -321,9 +329,11 @@ def test_numeric_rows_freeze_where_no_caption_holds_a_token(dataset, tmp_path):
         numeric = [k for k in mask if "numeric" in k]
         assert numeric and all(mask[k] == (name == "trainable") for k in numeric)
         state = jax.device_put(state, sharding.replicated(mesh))
-        step = make_train_step(model, run, mesh)
+        step = make_train_step(model, run, mesh, state_packing(run, state))
+        state = step.pack(state)
         for _ in range(2):
             state, _ = step(state, sharding.shard_batch(inputs, mesh))
+        state = step.unpack(state)
         after[name] = flat(jax.device_get(state.params))
     for k, value in after["trainable"].items():
         if "numeric" in k:  # no gradient, only the weight decay moved them
@@ -414,11 +424,12 @@ def test_fields_the_step_does_not_read_leave_its_program_and_runs_share_one_trac
     def text(run):  # the step as built from the raw config, no normalising, no sharing
         return loop._step_program.__wrapped__(model, run, mesh).lower(state, inputs, run.optimizer.numbers()).as_text()
 
-    assert text(other) == text(config)
+    plain = text(config)  # lowered once, compared twice
+    assert text(other) == plain
     assert loop.make_train_step(model, other, mesh).program is loop.make_train_step(model, config, mesh).program
     hits = loop._jitted_init.cache_info().hits
     assert loop.build(dataclasses.replace(config, seed=5), batch)[0] == model and loop._jitted_init.cache_info().hits == hits + 1
     # A field the program reads: another loss weight is another program.
     weighted = dataclasses.replace(config, regression_weight=0.5)
     assert loop.make_train_step(model, weighted, mesh).program is not loop.make_train_step(model, config, mesh).program
-    assert text(weighted) != text(config)
+    assert text(weighted) != plain

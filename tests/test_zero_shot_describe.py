@@ -169,16 +169,21 @@ def test_bad_files_raise_naming_the_file(tmp_path, name, content, match):
         real_clouds.load_cloud(tmp_path / "missing.txt")
 
 
-def test_describe_cli(run):
+def test_describe_cli(run, capsys):
     config, *_ = run
-    base = [sys.executable, "-m", "data_tools.describe", "--workdir", config.workdir, "--data", config.data]
-    proc = subprocess.run(base + ["--index", "3"], capture_output=True, text=True, cwd=REPO, timeout=300)
+    args = ["--workdir", config.workdir, "--data", config.data]
+    proc = subprocess.run([sys.executable, "-m", "data_tools.describe", *args, "--index", "3"], capture_output=True, text=True, cwd=REPO, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "true:" in proc.stdout and "described:" in proc.stdout
     if TAC3D.is_file():
-        proc = subprocess.run(base + ["--cloud", str(TAC3D)], capture_output=True, text=True, cwd=REPO, timeout=300)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        assert "described:" in proc.stdout and "400 markers" in proc.stdout
+        # The module's entry point ran above; the cloud's branch through its main() in this process, which
+        # has the run's programs compiled already (a second process would import, restore and compile anew).
+        from data_tools import describe
+
+        capsys.readouterr()
+        describe.main([*args, "--cloud", str(TAC3D)])
+        out = capsys.readouterr().out
+        assert "described:" in out and "400 markers" in out
 
 
 def test_features_from_worker_processes_equal_in_process(run):

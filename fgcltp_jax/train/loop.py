@@ -530,8 +530,8 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     preemption would (for time-sliced jobs and tests); the next call resumes from the last checkpoint.
     With several seeds the metrics are lists, one value a seed, and ``params`` is stacked.
 
-    The start-up (loader, first batch, model, restore, packing and the loop's first batch, the step's
-    tracing, its compile or cache read, first step) is timed part by part, printed, and appended to
+    The start-up (loader, first batch, model, restore, the state's packing, the wait for the loop's first
+    batch, the step's tracing, its compile or cache read, first step) is timed part by part, printed, and appended to
     ``WORKDIR/startup.jsonl`` (one line a start).
     """
     clock0 = time.perf_counter()
@@ -575,6 +575,8 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
     mark("restore_s")
     step_fn = make_train_step(model, config, mesh, state_packing(config, state))
     state = step_fn.pack(state)  # from here on, what the step takes: step_fn.unpack gives the TrainState
+    jax.block_until_ready(state)
+    mark("pack_s")  # the packing's own compile and copy, awaited once
     writers = [MetricsWriter(run.workdir) for run in runs]
     last: list[dict] = []
     bar = tqdm(total=total_steps, initial=start, unit="step", disable=not config.progress, dynamic_ncols=True)
@@ -598,7 +600,7 @@ def train(config: PretrainConfig, *, stop_after: int | None = None) -> dict:
                     raise KeyboardInterrupt
                 device_batch = sharding.shard_batch(_model_batch(batch), mesh)
                 if step == start and isinstance(step_fn, TrainStep):  # compiled ahead: the start-up log tells compiling from stepping
-                    mark("pack_and_batch_s")  # the state's packing and the wait for the workers' first batch, apart from the compile
+                    mark("batch_wait_s")  # the wait for the workers' first batch, apart from the compile
                     step_fn = step_fn.compiled(state, device_batch, on_lowered=lambda: mark("trace_s"))
                     mark("compile_s")
                 state, metrics = step_fn(state, device_batch)
